@@ -1,0 +1,23 @@
+//! res_core kernels: the target computations of RES (Regularized Softmax deep multi-agent
+//! Q-learning, Pan et al., NeurIPS 2021) on flat row-major buffers, generic over f32 and f64.
+//!
+//! No pyo3 here: the bindings crate converts arrays, maps [`KernelError`] to Python exceptions and
+//! picks the rayon pool. Every kernel validates its buffers first and never panics on user input;
+//! work is split over states with rayon, one state per sequential loop, so results are bitwise
+//! independent of the thread count.
+
+pub mod error;
+pub mod qmix;
+pub mod real;
+pub mod returns;
+pub mod softmax;
+pub mod subspace;
+pub mod vdn;
+
+pub use error::{KernelError, Result};
+pub use qmix::{full_space_target, joint_action_count, qmix_subspace_target, QMixWeights};
+pub use real::Real;
+pub use returns::{discounted_returns, lambda_returns, td_lambda_targets};
+pub use softmax::softmax_value;
+pub use subspace::{greedy_actions, subspace_mask, subspace_utilities, validate_avail, Dims};
+pub use vdn::vdn_subspace_target;

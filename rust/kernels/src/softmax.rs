@@ -1,0 +1,80 @@
+//! Max-shifted softmax-weighted sums over the last axis (Eq. 19 with precomputed Q_tot values).
+
+use rayon::prelude::*;
+
+use crate::error::{check_beta, check_len, KernelError, Result};
+use crate::real::{OnlineSoftmax, Real};
+use crate::subspace::STATES_PER_TASK;
+
+/// `out[r] = sum_j softmax(beta·logits[r, :])_j · values[r, j]` over the entries with `mask[r, j] != 0`.
+///
+/// Shapes: logits, values, mask (R, M) row-major; out (R). The softmax is max-shifted, so any
+/// finite beta·logit is safe. A row whose mask excludes every entry is an error.
+pub fn softmax_value<T: Real>(
+    logits: &[T],
+    values: &[T],
+    mask: Option<&[u8]>,
+    rows: usize,
+    width: usize,
+    beta: f64,
+    out: &mut [T],
+) -> Result<()> {
+    check_beta(beta)?;
+    check_len("logits", logits.len(), rows * width)?;
+    check_len("values", values.len(), rows * width)?;
+    check_len("out", out.len(), rows)?;
+    if let Some(m) = mask {
+        check_len("mask", m.len(), rows * width)?;
+        if width > 0 {
+            if let Some(row) = m.chunks_exact(width).position(|r| r.iter().all(|&x| x == 0)) {
+                return Err(KernelError::EmptyRow { row });
+            }
+        }
+    }
+    if width == 0 && rows > 0 {
+        return Err(KernelError::Shape("logits: the last axis is empty, its softmax is undefined".into()));
+    }
+    let beta = T::of(beta);
+    out.par_iter_mut().enumerate().with_min_len(STATES_PER_TASK).for_each(|(r, o)| {
+        let mut acc = OnlineSoftmax::new();
+        for j in 0..width {
+            let i = r * width + j;
+            if mask.is_none_or(|m| m[i] != 0) {
+                acc.push(beta * logits[i], values[i]);
+            }
+        }
+        *o = acc.value();
+    });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hand_computed_two_entries() {
+        // beta = ln 3: weights 1/4, 3/4 on logits 0, 1 -> 0.25·10 + 0.75·20 = 17.5
+        let mut out = [0.0f64];
+        softmax_value(&[0.0, 1.0], &[10.0, 20.0], None, 1, 2, 3f64.ln(), &mut out).unwrap();
+        assert!((out[0] - 17.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mask_and_huge_logits() {
+        let mut out = [0.0f32];
+        softmax_value(&[1e30, 5e3, 5e3], &[-1.0, 2.0, 4.0], Some(&[0, 1, 1]), 1, 3, 1e4, &mut out).unwrap();
+        assert_eq!(out[0], 3.0);
+    }
+
+    #[test]
+    fn empty_row_is_an_error() {
+        let err = softmax_value(&[0.0f64; 4], &[0.0; 4], Some(&[1, 0, 0, 0]), 2, 2, 1.0, &mut [0.0; 2]).unwrap_err();
+        assert_eq!(err, KernelError::EmptyRow { row: 1 });
+    }
+
+    #[test]
+    fn negative_beta_is_an_error() {
+        assert!(softmax_value(&[0.0f64], &[0.0], None, 1, 1, -1.0, &mut [0.0]).is_err());
+    }
+}

@@ -1,0 +1,82 @@
+//! The RES target for VDN (Q_tot = sum of utilities) over the greedy subspace.
+
+use rayon::prelude::*;
+
+use crate::error::{check_beta, check_len, Result};
+use crate::real::{OnlineSoftmax, Real};
+use crate::subspace::{counts, greedy_of_state, validate_avail, Dims, STATES_PER_TASK};
+
+/// Eq. 19 for VDN: logit of entry (a, k) = sum_b q[b, g_b] + q[a, k] - q[a, g_a], value the same
+/// on `target_agent_qs` (at the greedy actions g of `agent_qs`).
+///
+/// Shapes: agent_qs, target_agent_qs (S, n, K); avail (S, n, K) or None; out (S); greedy_out (S, n).
+#[allow(clippy::too_many_arguments)]
+pub fn vdn_subspace_target<T: Real>(
+    agent_qs: &[T],
+    target_agent_qs: &[T],
+    avail: Option<&[u8]>,
+    dims: Dims,
+    beta: f64,
+    dedup: bool,
+    out: &mut [T],
+    greedy_out: &mut [i64],
+) -> Result<()> {
+    check_beta(beta)?;
+    let per = dims.per_state();
+    check_len("agent_qs", agent_qs.len(), dims.states * per)?;
+    check_len("target_agent_qs", target_agent_qs.len(), dims.states * per)?;
+    validate_avail(avail, dims)?;
+    check_len("out", out.len(), dims.states)?;
+    check_len("greedy_out", greedy_out.len(), dims.states * dims.agents)?;
+    let (n, k) = (dims.agents, dims.actions);
+    let beta = T::of(beta);
+    out.par_chunks_mut(STATES_PER_TASK)
+        .zip(greedy_out.par_chunks_mut(STATES_PER_TASK * n))
+        .enumerate()
+        .for_each(|(chunk, (out, greedy_out))| {
+            let mut g = vec![0usize; n];
+            for (i, o) in out.iter_mut().enumerate() {
+                let s = chunk * STATES_PER_TASK + i;
+                let q = &agent_qs[s * per..(s + 1) * per];
+                let qt = &target_agent_qs[s * per..(s + 1) * per];
+                let av = avail.map(|av| &av[s * per..(s + 1) * per]);
+                greedy_of_state(q, av, k, &mut g);
+                let greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + q[a * k + g[a]]);
+                let target_greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + qt[a * k + g[a]]);
+                let mut acc = OnlineSoftmax::new();
+                for a in 0..n {
+                    for kk in 0..k {
+                        if counts(av, &g, a, kk, k, dedup) {
+                            let logit = greedy_sum + (q[a * k + kk] - q[a * k + g[a]]);
+                            let value = target_greedy_sum + (qt[a * k + kk] - qt[a * k + g[a]]);
+                            acc.push(beta * logit, value);
+                        }
+                    }
+                }
+                *o = acc.value();
+                for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
+                    *dst = src as i64;
+                }
+            }
+        });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hand_computed() {
+        // q = [[0, 2], [1, 1]] -> greedy (1, 0) (tie at agent 1 -> 0), sum 3.
+        // entries: (0,0): 1, (0,1): 3, (1,0): 3, (1,1): 3. beta = 0 -> mean 2.5.
+        let q = [0.0, 2.0, 1.0, 1.0f64];
+        let (mut out, mut g) = ([0.0], [0i64; 2]);
+        vdn_subspace_target(&q, &q, None, Dims::new(1, 2, 2).unwrap(), 0.0, false, &mut out, &mut g).unwrap();
+        assert_eq!(g, [1, 0]);
+        assert!((out[0] - 2.5).abs() < 1e-12);
+        // dedup: (1,0) is the greedy copy of agent 1 -> mean of 1, 3, 3
+        vdn_subspace_target(&q, &q, None, Dims::new(1, 2, 2).unwrap(), 0.0, true, &mut out, &mut g).unwrap();
+        assert!((out[0] - 7.0 / 3.0).abs() < 1e-12);
+    }
+}
