@@ -1,0 +1,156 @@
+"""Argument checks shared by `res_core.ops` and `res_core.reference`.
+
+Every check raises `TypeError` (wrong type or dtype) or `ValueError` (wrong shape or value) with
+a message that names the argument and shows what it got. The Rust side checks again whatever its
+memory safety depends on; these checks exist so that the message is clear and the same for both
+backends.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional, Sequence
+
+import torch
+
+FLOAT_DTYPES = (torch.float32, torch.float64)
+BACKENDS = ("auto", "rust", "torch")
+
+
+class QMixWeights(NamedTuple):
+    """Per-state QMIX mixing weights, already non-negative where QMIX requires it.
+
+    Q_tot(q) = elu(q·w1 + b1)·w2 + b2, for agent utilities q of shape (..., n).
+
+    Attributes:
+        w1: (..., n, E) first-layer weights (|hyper_w_1(s)| in QMIX).
+        b1: (..., E) first-layer bias (hyper_b_1(s)).
+        w2: (..., E) second-layer weights (|hyper_w_final(s)|).
+        b2: (...) output bias (V(s)).
+    """
+
+    w1: torch.Tensor
+    b1: torch.Tensor
+    w2: torch.Tensor
+    b2: torch.Tensor
+
+
+def shape_str(t: torch.Tensor) -> str:
+    return str(tuple(t.shape))
+
+
+def float_tensor(t: object, name: str, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """`t` as a detached float32/float64 tensor (of `dtype`, if given)."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name}: expected dtype float32 or float64, got {t.dtype} (shape {shape_str(t)})")
+    if dtype is not None and t.dtype != dtype:
+        raise TypeError(f"{name}: dtype {t.dtype} differs from the leading argument's {dtype}")
+    return t.detach()
+
+
+def flag_tensor(t: object, name: str, like: torch.Tensor) -> torch.Tensor:
+    """A mask/terminated tensor (bool, integer or float32/64) as `like`'s float dtype, detached."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if t.is_floating_point() and t.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name}: expected bool, integer, float32 or float64, got {t.dtype}")
+    if t.is_complex():
+        raise TypeError(f"{name}: expected a real tensor, got {t.dtype}")
+    return t.detach().to(like.dtype)
+
+
+def agent_qs_tensor(t: object, name: str, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """Agent utilities (..., n, K) with n >= 1 and K >= 1."""
+    t = float_tensor(t, name, dtype)
+    if t.dim() < 2:
+        raise ValueError(f"{name}: expected shape (..., n, K) with at least 2 dimensions, got {shape_str(t)}")
+    if t.shape[-2] == 0 or t.shape[-1] == 0:
+        raise ValueError(f"{name}: n (agents) and K (actions) must be >= 1, got shape {shape_str(t)}")
+    return t
+
+
+def same_shape(t: torch.Tensor, name: str, ref: torch.Tensor, ref_name: str) -> None:
+    if t.shape != ref.shape:
+        raise ValueError(f"{name}: shape {shape_str(t)} differs from {ref_name}'s {shape_str(ref)}")
+
+
+def avail_tensor(avail: object, agent_qs: torch.Tensor) -> Optional[torch.Tensor]:
+    """`avail_actions` as a bool tensor of agent_qs' shape, with an available action per agent."""
+    if avail is None:
+        return None
+    if not isinstance(avail, torch.Tensor):
+        raise TypeError(f"avail_actions: expected a torch.Tensor, got {type(avail).__name__}")
+    if avail.is_floating_point() or avail.is_complex():
+        raise TypeError(f"avail_actions: expected a bool or integer tensor, got {avail.dtype}")
+    same_shape(avail, "avail_actions", agent_qs, "agent_qs")
+    avail = avail.detach() != 0
+    none = ~avail.any(dim=-1)  # (..., n)
+    if none.any():
+        first = torch.nonzero(none)[0].tolist()
+        batch, agent = tuple(first[:-1]), first[-1]
+        raise ValueError(f"avail_actions: agent {agent} at batch index {batch} has no available action")
+    return avail
+
+
+def mix_weights(mix: object, name: str, agent_qs: torch.Tensor) -> QMixWeights:
+    """Checks `mix` against agent_qs (..., n, K): w1 (..., n, E), b1 (..., E), w2 (..., E), b2 (...)."""
+    if not (isinstance(mix, tuple) and len(mix) == 4):
+        raise TypeError(f"{name}: expected QMixWeights(w1, b1, w2, b2), got {type(mix).__name__}")
+    lead, n = tuple(agent_qs.shape[:-2]), agent_qs.shape[-2]
+    w1 = float_tensor(mix[0], f"{name}.w1", agent_qs.dtype)
+    if w1.dim() != len(lead) + 2 or tuple(w1.shape[:-1]) != lead + (n,) or w1.shape[-1] == 0:
+        raise ValueError(f"{name}.w1: expected shape {lead + (n,)} + (E,) with E >= 1 to match agent_qs {shape_str(agent_qs)}, got {shape_str(w1)}")
+    e = w1.shape[-1]
+    expected = {"b1": lead + (e,), "w2": lead + (e,), "b2": lead}
+    parts = []
+    for field, value in zip(("b1", "w2", "b2"), mix[1:]):
+        t = float_tensor(value, f"{name}.{field}", agent_qs.dtype)
+        if tuple(t.shape) != expected[field]:
+            raise ValueError(f"{name}.{field}: expected shape {expected[field]} (agent_qs {shape_str(agent_qs)}, E={e}), got {shape_str(t)}")
+        parts.append(t)
+    return QMixWeights(w1, *parts)
+
+
+def check_beta(beta: object) -> float:
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)):
+        raise TypeError(f"beta: expected a number, got {type(beta).__name__}")
+    beta = float(beta)
+    if not math.isfinite(beta) or beta < 0:
+        raise ValueError(f"beta: expected a finite number >= 0, got {beta}")
+    return beta
+
+
+def check_unit(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    if not (0.0 <= value <= 1.0):
+        raise ValueError(f"{name}: expected a number in [0, 1], got {value}")
+    return value
+
+
+def time_major_pair(rewards: object, mask: object, names: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rewards (B, T) or (B, T, 1) and a same-shaped flag tensor, both as (B, T)."""
+    r = float_tensor(rewards, names[0])
+    if r.dim() not in (2, 3) or (r.dim() == 3 and r.shape[2] != 1):
+        raise ValueError(f"{names[0]}: expected shape (B, T) or (B, T, 1), got {shape_str(r)}")
+    m = flag_tensor(mask, names[1], r)
+    same_shape(m, names[1], r, names[0])
+    return r.reshape(r.shape[0], r.shape[1]), m.reshape(r.shape[0], r.shape[1])
+
+
+def backend_for(backend: object, *tensors: torch.Tensor) -> str:
+    """Resolves `backend` to "rust" or "torch" from the tensors' device."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    devices = {t.device for t in tensors}
+    if len(devices) > 1:
+        raise ValueError(f"all tensors must be on one device, got {sorted(str(d) for d in devices)}")
+    on_cpu = all(d.type == "cpu" for d in devices)
+    if backend == "rust" and not on_cpu:
+        raise ValueError(f"backend='rust' runs on CPU tensors only, got a tensor on {devices.pop()}; use backend='torch' or 'auto'")
+    if backend == "auto":
+        return "rust" if on_cpu else "torch"
+    return str(backend)

@@ -1,0 +1,333 @@
+"""The torch-facing res_core operators: validate, then run the Rust kernels (CPU) or the
+pure-PyTorch reference (CUDA, or `backend="torch"`).
+
+Conventions (PyMARL's): agent utilities are (..., n, K) with any leading batch shape, e.g.
+(B, T, n, K); episode tensors are batch-major (B, T) or (B, T, 1). Inputs are float32 or
+float64 (results keep the dtype); tensors that require grad are read detached, no autograd graph
+is built. Non-contiguous inputs are copied; contiguous CPU inputs are read without a copy.
+
+Paper: Pan et al., "Regularized Softmax Deep Multi-Agent Q-Learning", NeurIPS 2021 (RES).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+import torch
+
+from . import _core
+from . import _validate as v
+from . import reference as ref
+from ._validate import QMixWeights
+
+__all__ = [
+    "QMixWeights",
+    "greedy_actions",
+    "subspace_utilities",
+    "subspace_mask",
+    "softmax_value",
+    "qmix_subspace_target",
+    "vdn_subspace_target",
+    "full_space_target",
+    "discounted_returns",
+    "td_lambda_targets",
+    "lambda_returns",
+    "set_num_threads",
+    "get_num_threads",
+]
+
+
+def set_num_threads(threads: int) -> None:
+    """Sets the threads of the Rust kernels (default: env RES_CORE_NUM_THREADS, else all cores).
+
+    Results are bitwise identical for every thread count.
+    """
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads: expected an integer >= 1, got {threads!r}")
+    _core.set_num_threads(threads)
+
+
+def get_num_threads() -> int:
+    """The number of threads the Rust kernels use."""
+    return int(_core.get_num_threads())
+
+
+# --------------------------------------------------------------------------------------------
+# Conversion to the flat layouts of the kernels
+
+
+def _np(t: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
+    """`t` reshaped to `shape` as a C-contiguous numpy array (a view when already contiguous)."""
+    return t.reshape(shape).contiguous().numpy()
+
+
+def _np_flags(t: Optional[torch.Tensor], shape: tuple[int, ...]) -> Optional[np.ndarray]:
+    """A bool tensor as the kernels' uint8 0/1 bytes (a view of the bool buffer)."""
+    if t is None:
+        return None
+    return _np(t, shape).view(np.uint8)
+
+
+def _mix_np(mix: QMixWeights, states: int, n: int) -> tuple[np.ndarray, ...]:
+    e = mix.w1.shape[-1]
+    return (_np(mix.w1, (states, n, e)), _np(mix.b1, (states, e)), _np(mix.w2, (states, e)), _np(mix.b2, (states,)))
+
+
+def _from_np(a: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+    return torch.from_numpy(a).reshape(shape)
+
+
+def _states(lead: tuple[int, ...]) -> int:
+    return math.prod(lead)
+
+
+# --------------------------------------------------------------------------------------------
+# Greedy subspace
+
+
+def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor] = None, *, backend: str = "auto") -> torch.Tensor:
+    """Greedy action of every agent: argmax_k {agent_qs[..., a, k] : avail_actions[..., a, k]}.
+
+    Args:
+        agent_qs: (..., n, K) float32/float64 utilities.
+        avail_actions: (..., n, K) bool (or integer, nonzero = available); every agent needs one.
+    Returns:
+        int64 (..., n). Ties go to the lowest index; a NaN counts as the maximum (as torch.argmax).
+    """
+    q = v.agent_qs_tensor(agent_qs, "agent_qs")
+    avail = v.avail_tensor(avail_actions, q)
+    if v.backend_for(backend, *[t for t in (q, avail) if t is not None]) == "torch":
+        return ref._greedy_actions(q, avail)
+    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
+    s = _states(lead)
+    out = _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k)))
+    return _from_np(out, lead + (n,))
+
+
+def subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
+    """Agent utilities of the n·K joint actions of the greedy subspace (Algorithm 1).
+
+    out[..., a, k, b] = agent_qs[..., a, k] if b == a else agent_qs[..., b, greedy[..., b]].
+
+    Args:
+        agent_qs: (..., n, K) float32/float64.
+        greedy: int64 (..., n), entries in [0, K).
+    Returns:
+        (..., n, K, n), agent_qs' dtype; feed it to any mixer to get Q_tot over the subspace.
+    """
+    q = v.agent_qs_tensor(agent_qs, "agent_qs")
+    g = ref.check_greedy(greedy, q.shape[-1], tuple(q.shape[:-1]))
+    if v.backend_for(backend, q, g) == "torch":
+        return ref._subspace_utilities(q, g)
+    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
+    s = _states(lead)
+    out = _core.subspace_utilities(_np(q, (s, n, k)), _np(g, (s, n)))
+    return _from_np(out, lead + (n, k, n))
+
+
+def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = None, dedup: bool = False, *,
+                  n_actions: Optional[int] = None, backend: str = "auto") -> torch.Tensor:
+    """Which entries of the greedy subspace count in the softmax.
+
+    Entry (a, k) counts iff action k is available to agent a, and, with `dedup=True`, it is not
+    a later agent's copy of the greedy joint action (k == greedy[a] for a > 0). With
+    `dedup=False` (the authors' released code) the greedy joint action counts n times, once per
+    agent; with `dedup=True` once (the set union U_1 ∪ ... ∪ U_n of Algorithm 1).
+
+    Args:
+        greedy: int64 (..., n).
+        avail_actions: (..., n, K) bool, or None (then give K as `n_actions`).
+        dedup: count the greedy joint action once.
+    Returns:
+        bool (..., n, K).
+    """
+    k = ref._mask_actions(avail_actions, n_actions)
+    g = ref.check_greedy(greedy, k)
+    avail = ref._mask_avail(avail_actions, g, k)
+    if v.backend_for(backend, *[t for t in (g, avail) if t is not None]) == "torch":
+        return ref._subspace_mask(g, k, avail, bool(dedup))
+    lead, n = tuple(g.shape[:-1]), g.shape[-1]
+    s = _states(lead)
+    out = _core.subspace_mask(_np(g, (s, n)), k, _np_flags(avail, (s, n, k)), bool(dedup))
+    return _from_np(out, lead + (n, k))
+
+
+# --------------------------------------------------------------------------------------------
+# Softmax and fused targets
+
+
+def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask: Optional[torch.Tensor] = None, *,
+                  backend: str = "auto") -> torch.Tensor:
+    """Softmax-weighted mean over the last axis (Eq. 19 with precomputed Q_tot):
+
+        out[...] = sum_j exp(beta·l_j - m) v_j / sum_j exp(beta·l_j - m),  m = max_j beta·l_j,
+
+    over the entries with mask[..., j] True. Logits from the current network and values from the
+    target network give the double estimator of the paper.
+
+    Args:
+        logits, values: (..., M) float32/float64, same shape and dtype.
+        beta: inverse temperature, finite and >= 0 (0: plain mean; large: the max).
+        mask: (..., M) bool or None; every row needs one True entry.
+    Returns:
+        (...), the input dtype.
+    """
+    lg, vs, b, mk = ref.check_softmax_args(logits, values, beta, mask)
+    if v.backend_for(backend, *[t for t in (lg, vs, mk) if t is not None]) == "torch":
+        return ref._softmax_value(lg, vs, b, mk)
+    lead, m = tuple(lg.shape[:-1]), lg.shape[-1]
+    r = _states(lead)
+    out = _core.softmax_value(_np(lg, (r, m)), _np(vs, (r, m)), b, _np_flags(mk, (r, m)))
+    return _from_np(out, lead)
+
+
+def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,
+                         beta: float, *, avail_actions: Optional[torch.Tensor] = None, dedup: bool = False,
+                         backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """The RES target of QMIX: Eq. 19 over the greedy subspace, with double estimators.
+
+        g = greedy_actions(agent_qs, avail_actions)
+        target = sum_{(a,k) counted} softmax(beta·Q_tot(mix; u_ak))·Q_tot(target_mix; u_ak)
+
+    where u_ak is the joint action (k for agent a, g for every other agent), the logits use
+    `agent_qs` and the values `target_agent_qs`, and "counted" is `subspace_mask(g, avail_actions,
+    dedup)`. Passing the target tensors twice gives the single-estimator variant. The Rust kernel
+    uses the rank-one structure h(u_ak) = h(g) + (q_ak - q_a,g_a)·w1[a] and never builds the
+    (n, K, n) joint actions.
+
+    Args:
+        agent_qs, target_agent_qs: (..., n, K) float32/float64 (current / target network).
+        mix, target_mix: QMixWeights with leading shape (...), see `QMixWeights`.
+        beta: inverse temperature, finite and >= 0 (the paper: 0.05 in MPE, 5 in SMAC).
+        avail_actions: (..., n, K) bool or None.
+        dedup: count the greedy joint action once instead of n times.
+        backend: "auto" (Rust on CPU, reference on CUDA), "rust" or "torch".
+    Returns:
+        (values (...), greedy int64 (..., n)).
+    """
+    q, tq, m, tm, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions)
+    tensors = [q, tq, *m, *tm] + ([avail] if avail is not None else [])
+    if v.backend_for(backend, *tensors) == "torch":
+        return ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
+    s = _states(lead)
+    values, greedy = _core.qmix_subspace_target(
+        _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup))
+    return _from_np(values, lead), _from_np(greedy, lead + (n,))
+
+
+def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, beta: float, *,
+                        avail_actions: Optional[torch.Tensor] = None, dedup: bool = False,
+                        backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """The RES target of VDN (Q_tot = sum of utilities): Eq. 19 over the greedy subspace.
+
+    Logit of entry (a, k) = sum_b q[b, g_b] + q[a, k] - q[a, g_a] on `agent_qs`, value the same on
+    `target_agent_qs`, at the greedy actions g of `agent_qs`. Shapes as `qmix_subspace_target`.
+
+    Returns:
+        (values (...), greedy int64 (..., n)).
+    """
+    q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions)
+    if v.backend_for(backend, *[t for t in (q, tq, avail) if t is not None]) == "torch":
+        return ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
+    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
+    s = _states(lead)
+    values, greedy = _core.vdn_subspace_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup))
+    return _from_np(values, lead), _from_np(greedy, lead + (n,))
+
+
+def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,
+                      beta: float, *, max_joint_actions: int = 65536, backend: str = "auto") -> torch.Tensor:
+    """Softmax over the whole joint action space U (K**n joint actions), double estimators:
+
+        target = sum_{u in U} softmax_u(beta·Q_tot(mix; agent_qs, u))·Q_tot(target_mix; target_agent_qs, u)
+
+    For small problems, ablations, and the approximation gap of Theorem 1 (appendix B.1).
+
+    Args:
+        as `qmix_subspace_target` (no avail_actions); max_joint_actions: refuse K**n above it.
+    Returns:
+        (...), the input dtype.
+    """
+    q, tq, m, tm, b, _ = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, None)
+    ref.check_joint_actions(q, max_joint_actions)
+    if v.backend_for(backend, q, tq, *m, *tm) == "torch":
+        return ref._full_space_target(q, tq, m, tm, b)
+    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
+    s = _states(lead)
+    out = _core.full_space_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, int(max_joint_actions))
+    return _from_np(out, lead)
+
+
+# --------------------------------------------------------------------------------------------
+# Returns
+
+
+def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float, *, backend: str = "auto") -> torch.Tensor:
+    """Discounted Monte-Carlo return R_t of the RES regularizer lambda·(Q_tot - R_t)^2:
+
+        R_t = sum_{j >= 0} gamma^j r_(t+j), over the steps up to the first step whose mask is 0;
+        R_t = 0 where mask_t = 0.
+
+    Args:
+        rewards: (B, T) or (B, T, 1) float32/float64 (batch dim 0, time dim 1, as PyMARL).
+        mask: same shape, bool or float (PyMARL's filled mask).
+        gamma: discount in [0, 1].
+    Returns:
+        rewards' shape and dtype.
+    """
+    r, m = v.time_major_pair(rewards, mask, ("rewards", "mask"))
+    g = v.check_unit(gamma, "gamma")
+    if v.backend_for(backend, r, m) == "torch":
+        return ref._discounted_returns(r, m, g).reshape(rewards.shape)
+    return _from_np(_core.discounted_returns(_np(r, tuple(r.shape)), _np(m, tuple(r.shape)), g), tuple(rewards.shape))
+
+
+def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor, target_qs: torch.Tensor,
+                      gamma: float, td_lambda: float, *, backend: str = "auto") -> torch.Tensor:
+    """PyMARL's `build_td_lambda_targets`, same numbers (its last-step handling included):
+
+        ret_(T-1) = target_qs_(T-1)·(1 - sum_t terminated_t)
+        ret_t = lambda·gamma·ret_(t+1) + mask_t·(r_t + (1 - lambda)·gamma·target_qs_(t+1)·(1 - terminated_t))
+
+    Args:
+        rewards, terminated, mask: (B, T-1, 1) or (B, T-1).
+        target_qs: (B, T, A) or (B, T).
+        gamma, td_lambda: in [0, 1].
+    Returns:
+        (B, T-1, A) (or (B, T-1) for 2-D target_qs), rewards' dtype.
+    """
+    r, d, m, q, g, lam = ref.check_td_lambda_args(rewards, terminated, mask, target_qs, gamma, td_lambda)
+    if v.backend_for(backend, r, d, m, q) == "torch":
+        out = ref._td_lambda_targets(*ref.td_lambda_as_pymarl(r, d, m, q), g, lam)
+        return out if q.dim() == 3 else out.squeeze(-1)
+    b, steps = r.shape[:2]
+    width = q.shape[2] if q.dim() == 3 else 1
+    out = _core.td_lambda_targets(_np(r, (b, steps)), _np(d, (b, steps)), _np(m, (b, steps)), _np(q, (b, steps + 1, width)), g, lam)
+    return _from_np(out, (b, steps, width) if q.dim() == 3 else (b, steps))
+
+
+def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor,
+                   gamma: float, td_lambda: float, *, backend: str = "auto") -> torch.Tensor:
+    """Truncation-aware lambda-returns:
+
+        G_t = r_t + gamma·(1 - d_t)·((1 - lambda)·V_(t+1) + lambda·G_(t+1)),
+
+    with V_(t+1) = next_values_t, and G_(t+1) := V_(t+1) at the last valid step of an episode
+    (mask_(t+1) = 0 or t = T-1): an episode cut by the time limit bootstraps from V instead of
+    being treated as terminal. G_t = 0 where mask_t = 0.
+
+    Args:
+        rewards, next_values, terminated, mask: (B, T) or (B, T, 1), same shape.
+        gamma, td_lambda: in [0, 1].
+    Returns:
+        rewards' shape and dtype.
+    """
+    r, nv, d, m, g, lam = ref.check_lambda_returns_args(rewards, next_values, terminated, mask, gamma, td_lambda)
+    if v.backend_for(backend, r, nv, d, m) == "torch":
+        return ref._lambda_returns(r, nv, d, m, g, lam).reshape(rewards.shape)
+    shape = tuple(r.shape)
+    out = _core.lambda_returns(_np(r, shape), _np(nv, shape), _np(d, shape), _np(m, shape), g, lam)
+    return _from_np(out, tuple(rewards.shape))

@@ -1,0 +1,343 @@
+"""Pure-PyTorch implementation of the res_core API: the GPU path, the benchmark baseline and a
+test oracle for the Rust kernels.
+
+Vectorized over batch, agents and actions (the only Python loops run over time, as PyMARL's).
+Unlike the fused Rust kernel, the subspace targets here materialize the (..., n, K, n) joint
+actions and their (..., n, K, E) hidden layers: simple and obviously right, at a memory cost.
+
+Every public function validates its arguments exactly as `res_core.ops` does, and never builds
+an autograd graph. Functions prefixed `_` take already validated tensors.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+
+from . import _validate as v
+from ._validate import QMixWeights
+
+__all__ = [
+    "QMixWeights",
+    "mix_q_tot",
+    "greedy_actions",
+    "subspace_utilities",
+    "subspace_mask",
+    "softmax_value",
+    "qmix_subspace_target",
+    "vdn_subspace_target",
+    "full_space_target",
+    "discounted_returns",
+    "td_lambda_targets",
+    "lambda_returns",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Compute functions (validated inputs)
+
+
+def mix_q_tot(utilities: torch.Tensor, mix: QMixWeights) -> torch.Tensor:
+    """Q_tot of many joint actions per state: elu(u·w1 + b1)·w2 + b2.
+
+    Args:
+        utilities: (..., J, n) agent utilities of J joint actions per state.
+        mix: weights with leading shape (...): w1 (..., n, E), b1 (..., E), w2 (..., E), b2 (...).
+    Returns:
+        (..., J) Q_tot of each joint action.
+    """
+    hidden = torch.einsum("...jn,...ne->...je", utilities, mix.w1) + mix.b1.unsqueeze(-2)  # (..., J, E)
+    return (F.elu(hidden) * mix.w2.unsqueeze(-2)).sum(-1) + mix.b2.unsqueeze(-1)  # (..., J)
+
+
+def _greedy_actions(agent_qs: torch.Tensor, avail: Optional[torch.Tensor]) -> torch.Tensor:
+    if avail is not None:
+        agent_qs = agent_qs.masked_fill(~avail, float("-inf"))
+    return agent_qs.argmax(dim=-1)  # (..., n); first maximum, NaN counts as the maximum
+
+
+def _subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor) -> torch.Tensor:
+    n, k = agent_qs.shape[-2:]
+    greedy_q = agent_qs.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # (..., n)
+    others = greedy_q[..., None, None, :].expand(*agent_qs.shape[:-2], n, k, n)  # (..., a, k, b)
+    own = agent_qs.unsqueeze(-1)  # (..., a, k, 1)
+    diagonal = torch.eye(n, dtype=torch.bool, device=agent_qs.device)[:, None, :]  # (a, 1, b)
+    return torch.where(diagonal, own, others)  # (..., n, K, n)
+
+
+def _subspace_mask(greedy: torch.Tensor, k: int, avail: Optional[torch.Tensor], dedup: bool) -> torch.Tensor:
+    n = greedy.shape[-1]
+    actions = torch.arange(k, device=greedy.device)
+    mask = torch.ones(*greedy.shape, k, dtype=torch.bool, device=greedy.device)  # (..., n, K)
+    if avail is not None:
+        mask &= avail
+    if dedup and n > 1:
+        # the greedy joint action sits at (a, g_a) for every agent a: keep agent 0's copy only
+        is_greedy = actions == greedy.unsqueeze(-1)  # (..., n, K)
+        later_agent = (torch.arange(n, device=greedy.device) > 0)[:, None]  # (n, 1)
+        mask &= ~(is_greedy & later_agent)
+    return mask
+
+
+def _softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask: Optional[torch.Tensor]) -> torch.Tensor:
+    z = beta * logits
+    if mask is not None:
+        z = z.masked_fill(~mask, float("-inf"))
+    shift = z.amax(dim=-1, keepdim=True)  # max-shift: no positive exponent
+    weights = torch.exp(z - shift)
+    weighted = weights * values
+    if mask is not None:
+        weights = weights.masked_fill(~mask, 0.0)
+        weighted = weighted.masked_fill(~mask, 0.0)  # keeps NaN in masked values out
+    return weighted.sum(-1) / weights.sum(-1)
+
+
+def _subspace_target(logits: torch.Tensor, values: torch.Tensor, greedy: torch.Tensor, beta: float,
+                     avail: Optional[torch.Tensor], dedup: bool) -> torch.Tensor:
+    k = logits.shape[-1]
+    mask = _subspace_mask(greedy, k, avail, dedup)  # (..., n, K)
+    flat = (*logits.shape[:-2], -1)
+    return _softmax_value(logits.reshape(flat), values.reshape(flat), beta, mask.reshape(flat))  # (...)
+
+
+def _qmix_subspace_target(agent_qs, target_agent_qs, mix, target_mix, beta, avail, dedup):
+    greedy = _greedy_actions(agent_qs, avail)  # (..., n)
+    n, k = agent_qs.shape[-2:]
+    joint = (*agent_qs.shape[:-2], n * k, n)
+    logits = mix_q_tot(_subspace_utilities(agent_qs, greedy).reshape(joint), mix)  # (..., n·K)
+    values = mix_q_tot(_subspace_utilities(target_agent_qs, greedy).reshape(joint), target_mix)  # (..., n·K)
+    shape = agent_qs.shape  # (..., n, K)
+    return _subspace_target(logits.reshape(shape), values.reshape(shape), greedy, beta, avail, dedup), greedy
+
+
+def _vdn_subspace_target(agent_qs, target_agent_qs, beta, avail, dedup):
+    greedy = _greedy_actions(agent_qs, avail)  # (..., n)
+    logits = _subspace_utilities(agent_qs, greedy).sum(-1)  # (..., n, K)
+    values = _subspace_utilities(target_agent_qs, greedy).sum(-1)  # (..., n, K)
+    return _subspace_target(logits, values, greedy, beta, avail, dedup), greedy
+
+
+def _joint_actions(n: int, k: int, device: torch.device) -> torch.Tensor:
+    """All K**n joint actions, (K**n, n), row-major (agent n-1 varies fastest)."""
+    grids = torch.meshgrid(*[torch.arange(k, device=device)] * n, indexing="ij")
+    return torch.stack(grids, dim=-1).reshape(-1, n)
+
+
+def _full_space_target(agent_qs, target_agent_qs, mix, target_mix, beta):
+    n, k = agent_qs.shape[-2:]
+    joint = _joint_actions(n, k, agent_qs.device)  # (J, n)
+    agents = torch.arange(n, device=agent_qs.device)
+    logits = mix_q_tot(agent_qs[..., agents, joint], mix)  # (..., J)
+    values = mix_q_tot(target_agent_qs[..., agents, joint], target_mix)  # (..., J)
+    return _softmax_value(logits, values, beta, None)
+
+
+def _discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
+    out = torch.zeros_like(rewards)  # (B, T)
+    running = torch.zeros_like(rewards[:, 0])  # (B,)
+    valid = mask != 0
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        running = torch.where(valid[:, t], rewards[:, t] + gamma * running, torch.zeros_like(running))
+        out[:, t] = running
+    return out
+
+
+def _td_lambda_targets(rewards, terminated, mask, target_qs, gamma, td_lambda):
+    # PyMARL's build_td_lambda_targets, line for line; rewards/terminated/mask (B, T-1, 1).
+    ret = target_qs.new_zeros(*target_qs.shape)  # (B, T, A)
+    ret[:, -1] = target_qs[:, -1] * (1 - torch.sum(terminated, dim=1))
+    for t in range(ret.shape[1] - 2, -1, -1):
+        ret[:, t] = td_lambda * gamma * ret[:, t + 1] + mask[:, t] * (
+            rewards[:, t] + (1 - td_lambda) * gamma * target_qs[:, t + 1] * (1 - terminated[:, t])
+        )
+    return ret[:, 0:-1]  # (B, T-1, A)
+
+
+def _lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
+    out = torch.zeros_like(rewards)  # (B, T)
+    valid = mask != 0
+    next_return = torch.zeros_like(rewards[:, 0])  # (B,)
+    next_valid = torch.zeros_like(valid[:, 0])
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        tail = torch.where(next_valid, next_return, next_values[:, t])  # bootstrap at the cut
+        g = rewards[:, t] + gamma * (1 - terminated[:, t]) * ((1 - td_lambda) * next_values[:, t] + td_lambda * tail)
+        g = torch.where(valid[:, t], g, torch.zeros_like(g))
+        out[:, t] = g
+        next_return, next_valid = g, valid[:, t]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Validation shared with res_core.ops
+
+
+def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions):
+    q = v.agent_qs_tensor(agent_qs, "agent_qs")
+    tq = v.agent_qs_tensor(target_agent_qs, "target_agent_qs", q.dtype)
+    v.same_shape(tq, "target_agent_qs", q, "agent_qs")
+    m = v.mix_weights(mix, "mix", q) if mix is not None else None
+    tm = v.mix_weights(target_mix, "target_mix", q) if target_mix is not None else None
+    if m is not None and tm is not None and m.w1.shape[-1] != tm.w1.shape[-1]:
+        raise ValueError(f"target_mix.w1: embedding size {tm.w1.shape[-1]} differs from mix.w1's {m.w1.shape[-1]}")
+    return q, tq, m, tm, v.check_beta(beta), v.avail_tensor(avail_actions, q)
+
+
+def check_greedy(greedy: object, k: Optional[int] = None, lead: Optional[tuple] = None) -> torch.Tensor:
+    if not isinstance(greedy, torch.Tensor):
+        raise TypeError(f"greedy: expected a torch.Tensor, got {type(greedy).__name__}")
+    if greedy.dtype != torch.int64:
+        raise TypeError(f"greedy: expected dtype int64, got {greedy.dtype}")
+    if greedy.dim() < 1 or greedy.shape[-1] == 0:
+        raise ValueError(f"greedy: expected shape (..., n) with n >= 1, got {v.shape_str(greedy)}")
+    if lead is not None and tuple(greedy.shape) != lead:
+        raise ValueError(f"greedy: expected shape {lead} to match agent_qs, got {v.shape_str(greedy)}")
+    if k is not None and greedy.numel() and (int(greedy.min()) < 0 or int(greedy.max()) >= k):
+        raise ValueError(f"greedy: action indices must lie in [0, {k}), got values in [{int(greedy.min())}, {int(greedy.max())}]")
+    return greedy.detach()
+
+
+def check_softmax_args(logits, values, beta, mask):
+    lg = v.float_tensor(logits, "logits")
+    vs = v.float_tensor(values, "values", lg.dtype)
+    v.same_shape(vs, "values", lg, "logits")
+    if lg.dim() < 1 or lg.shape[-1] == 0:
+        raise ValueError(f"logits: expected shape (..., M) with M >= 1, got {v.shape_str(lg)}")
+    mk = None
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor):
+            raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
+        v.same_shape(mask, "mask", lg, "logits")
+        mk = mask.detach() != 0
+        empty = ~mk.any(dim=-1)
+        if empty.any():
+            raise ValueError(f"mask: row at batch index {tuple(torch.nonzero(empty)[0].tolist())} excludes every entry, its softmax is undefined")
+    return lg, vs, v.check_beta(beta), mk
+
+
+def check_td_lambda_args(rewards, terminated, mask, target_qs, gamma, td_lambda):
+    r = v.float_tensor(rewards, "rewards")
+    if r.dim() not in (2, 3) or (r.dim() == 3 and r.shape[2] != 1):
+        raise ValueError(f"rewards: expected shape (B, T-1, 1) or (B, T-1), got {v.shape_str(r)}")
+    d = v.flag_tensor(terminated, "terminated", r)
+    m = v.flag_tensor(mask, "mask", r)
+    v.same_shape(d, "terminated", r, "rewards")
+    v.same_shape(m, "mask", r, "rewards")
+    q = v.float_tensor(target_qs, "target_qs", r.dtype)
+    b, steps = r.shape[:2]
+    if q.dim() not in (2, 3) or q.shape[0] != b or q.shape[1] != steps + 1:
+        raise ValueError(f"target_qs: expected shape (B, T, A) = ({b}, {steps + 1}, A) to match rewards {v.shape_str(r)}, got {v.shape_str(q)}")
+    return r, d, m, q, v.check_unit(gamma, "gamma"), v.check_unit(td_lambda, "td_lambda")
+
+
+def check_lambda_returns_args(rewards, next_values, terminated, mask, gamma, td_lambda):
+    r, m = v.time_major_pair(rewards, mask, ("rewards", "mask"))
+    nv = v.float_tensor(next_values, "next_values", r.dtype)
+    d = v.flag_tensor(terminated, "terminated", r)
+    shape = tuple(rewards.shape)
+    for name, t in (("next_values", nv), ("terminated", d)):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name}: shape {v.shape_str(t)} differs from rewards' {shape}")
+    return r, nv.reshape(r.shape), d.reshape(r.shape), m, v.check_unit(gamma, "gamma"), v.check_unit(td_lambda, "td_lambda")
+
+
+def td_lambda_as_pymarl(r, d, m, q):
+    """Shapes PyMARL's loop expects: rewards/terminated/mask (B, T-1, 1), target_qs (B, T, A)."""
+    col = (r.shape[0], r.shape[1], 1)
+    return r.reshape(col), d.reshape(col), m.reshape(col), (q if q.dim() == 3 else q.unsqueeze(-1))
+
+
+# --------------------------------------------------------------------------------------------
+# Public API (same signatures as res_core.ops, without `backend`)
+
+
+def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Per-agent argmax over available actions, (..., n, K) -> int64 (..., n); ties -> lowest index."""
+    q = v.agent_qs_tensor(agent_qs, "agent_qs")
+    return _greedy_actions(q, v.avail_tensor(avail_actions, q))
+
+
+def subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor) -> torch.Tensor:
+    """(..., n, K), (..., n) -> (..., n, K, n): utilities of joint action (k for agent a, greedy else)."""
+    q = v.agent_qs_tensor(agent_qs, "agent_qs")
+    return _subspace_utilities(q, check_greedy(greedy, q.shape[-1], tuple(q.shape[:-1])))
+
+
+def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = None, dedup: bool = False,
+                  n_actions: Optional[int] = None) -> torch.Tensor:
+    """Which entries (..., n, K) of the greedy subspace count; see `res_core.subspace_mask`."""
+    k = _mask_actions(avail_actions, n_actions)
+    g = check_greedy(greedy, k)
+    avail = _mask_avail(avail_actions, g, k)
+    return _subspace_mask(g, k, avail, bool(dedup))
+
+
+def _mask_actions(avail_actions, n_actions) -> int:
+    if avail_actions is not None:
+        if not isinstance(avail_actions, torch.Tensor) or avail_actions.dim() < 2:
+            raise ValueError("avail_actions: expected a tensor of shape (..., n, K)")
+        return int(avail_actions.shape[-1])
+    if n_actions is None:
+        raise ValueError("subspace_mask: pass avail_actions or n_actions to give K")
+    if int(n_actions) < 1:
+        raise ValueError(f"n_actions: expected K >= 1, got {n_actions}")
+    return int(n_actions)
+
+
+def _mask_avail(avail_actions, greedy, k):
+    if avail_actions is None:
+        return None
+    return v.avail_tensor(avail_actions, torch.empty(*greedy.shape, k, device=greedy.device))
+
+
+def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """sum_j softmax(beta·logits)_j·values_j over the last axis, masked, max-shifted: (..., M) -> (...)."""
+    lg, vs, b, mk = check_softmax_args(logits, values, beta, mask)
+    return _softmax_value(lg, vs, b, mk)
+
+
+def qmix_subspace_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, avail_actions=None, dedup=False):
+    """Eq. 19 for QMIX over the greedy subspace; see `res_core.qmix_subspace_target`."""
+    q, tq, m, tm, b, avail = check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions)
+    return _qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+
+
+def vdn_subspace_target(agent_qs, target_agent_qs, beta, *, avail_actions=None, dedup=False):
+    """Eq. 19 for VDN over the greedy subspace; see `res_core.vdn_subspace_target`."""
+    q, tq, _, _, b, avail = check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions)
+    return _vdn_subspace_target(q, tq, b, avail, bool(dedup))
+
+
+def check_joint_actions(agent_qs: torch.Tensor, max_joint_actions: int) -> None:
+    n, k = agent_qs.shape[-2:]
+    if k**n > max_joint_actions:
+        raise ValueError(
+            f"full_space_target: K**n = {k}**{n} = {k**n} joint actions exceeds max_joint_actions={max_joint_actions}; "
+            "use qmix_subspace_target or raise max_joint_actions")
+
+
+def full_space_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, max_joint_actions=65536):
+    """Softmax over all K**n joint actions; see `res_core.full_space_target`."""
+    q, tq, m, tm, b, _ = check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, None)
+    check_joint_actions(q, max_joint_actions)
+    return _full_space_target(q, tq, m, tm, b)
+
+
+def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
+    """R_t = sum_j gamma^j r_(t+j) up to the first masked step; (B, T[, 1]) -> same shape."""
+    r, m = v.time_major_pair(rewards, mask, ("rewards", "mask"))
+    return _discounted_returns(r, m, v.check_unit(gamma, "gamma")).reshape(rewards.shape)
+
+
+def td_lambda_targets(rewards, terminated, mask, target_qs, gamma, td_lambda):
+    """PyMARL's build_td_lambda_targets: (B, T-1, 1) x3, (B, T, A) -> (B, T-1, A)."""
+    r, d, m, q, g, lam = check_td_lambda_args(rewards, terminated, mask, target_qs, gamma, td_lambda)
+    out = _td_lambda_targets(*td_lambda_as_pymarl(r, d, m, q), g, lam)
+    return out if q.dim() == 3 else out.squeeze(-1)
+
+
+def lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
+    """Truncation-aware lambda-returns; all (B, T[, 1]) -> same shape."""
+    r, nv, d, m, g, lam = check_lambda_returns_args(rewards, next_values, terminated, mask, gamma, td_lambda)
+    return _lambda_returns(r, nv, d, m, g, lam).reshape(rewards.shape)

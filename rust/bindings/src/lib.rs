@@ -1,0 +1,466 @@
+//! `res_core._core`: pyo3 bindings of `res_core_kernels`.
+//!
+//! This layer only converts arrays, checks everything memory safety depends on (dtype, ndim,
+//! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
+//! and runs the kernels on res_core's rayon pool with the GIL released. Python callers reach it
+//! through `res_core.ops`, which flattens leading batch dimensions first, so every array here has
+//! a fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
+
+use std::sync::{Arc, RwLock};
+
+use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use rayon::{ThreadPool, ThreadPoolBuilder};
+use res_core_kernels as kernels;
+use res_core_kernels::{Dims, KernelError, Real};
+
+// ---------------------------------------------------------------------------------------------
+// Thread pool
+
+/// Environment variable read when the pool is first needed.
+const THREADS_ENV: &str = "RES_CORE_NUM_THREADS";
+
+static POOL: RwLock<Option<Arc<ThreadPool>>> = RwLock::new(None);
+
+fn build_pool(threads: usize) -> PyResult<Arc<ThreadPool>> {
+    ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("res_core-{i}"))
+        .build()
+        .map(Arc::new)
+        .map_err(|e| PyValueError::new_err(format!("could not start {threads} threads: {e}")))
+}
+
+fn default_threads() -> PyResult<usize> {
+    match std::env::var(THREADS_ENV) {
+        Ok(text) => match text.trim().parse::<usize>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(PyValueError::new_err(format!("{THREADS_ENV} must be a positive integer, got {text:?}"))),
+        },
+        Err(_) => Ok(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+    }
+}
+
+fn pool() -> PyResult<Arc<ThreadPool>> {
+    if let Some(p) = POOL.read().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?.as_ref() {
+        return Ok(p.clone());
+    }
+    let mut slot = POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?;
+    if slot.is_none() {
+        *slot = Some(build_pool(default_threads()?)?);
+    }
+    Ok(slot.as_ref().expect("just set").clone())
+}
+
+/// Sets the number of threads the kernels use (default: RES_CORE_NUM_THREADS, else all cores).
+#[pyfunction]
+fn set_num_threads(threads: usize) -> PyResult<()> {
+    if threads == 0 {
+        return Err(PyValueError::new_err("set_num_threads: threads must be >= 1, got 0"));
+    }
+    let new = build_pool(threads)?;
+    *POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))? = Some(new);
+    Ok(())
+}
+
+/// The number of threads the kernels use.
+#[pyfunction]
+fn get_num_threads() -> PyResult<usize> {
+    Ok(pool()?.current_num_threads())
+}
+
+/// Runs `work` on the res_core pool with the GIL released.
+fn run<R: Send>(py: Python<'_>, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
+    let pool = pool()?;
+    py.detach(|| pool.install(work)).map_err(|e| PyValueError::new_err(e.to_string()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Array checks
+
+/// A read-only, C-contiguous view of `obj` as an array of `T` with `ndim` dimensions.
+fn view<'py, T: Element>(obj: &Bound<'py, PyAny>, name: &str, ndim: usize) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+    let untyped = obj
+        .cast::<PyUntypedArray>()
+        .map_err(|_| PyTypeError::new_err(format!("{name}: expected a numpy array, got {}", type_name(obj))))?;
+    let array = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
+        let want = numpy::dtype::<T>(obj.py());
+        PyTypeError::new_err(format!("{name}: expected dtype {want}, got {}", untyped.dtype()))
+    })?;
+    if array.ndim() != ndim {
+        return Err(PyValueError::new_err(format!(
+            "{name}: expected {ndim} dimensions, got shape {:?}",
+            array.shape()
+        )));
+    }
+    if !array.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!("{name}: the array must be C-contiguous")));
+    }
+    array.try_readonly().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
+}
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
+}
+
+fn slice<'a, T: Element>(array: &'a PyReadonlyArrayDyn<'_, T>, name: &str) -> PyResult<&'a [T]> {
+    array.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
+}
+
+/// Fails unless `array`'s shape equals `expected`.
+fn expect_shape<T: Element>(array: &PyReadonlyArrayDyn<'_, T>, name: &str, expected: &[usize]) -> PyResult<()> {
+    if array.shape() != expected {
+        return Err(PyValueError::new_err(format!(
+            "{name}: expected shape {expected:?}, got {:?}",
+            array.shape()
+        )));
+    }
+    Ok(())
+}
+
+/// The float dtype of `obj` (float32 or float64), for dispatch.
+enum Float {
+    F32,
+    F64,
+}
+
+fn float_kind(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Float> {
+    if obj.cast::<PyArrayDyn<f32>>().is_ok() {
+        Ok(Float::F32)
+    } else if obj.cast::<PyArrayDyn<f64>>().is_ok() {
+        Ok(Float::F64)
+    } else {
+        let got = obj.cast::<PyUntypedArray>().map(|a| a.dtype().to_string()).unwrap_or_else(|_| type_name(obj));
+        Err(PyTypeError::new_err(format!("{name}: expected float32 or float64, got {got}")))
+    }
+}
+
+/// Calls `$f::<f32>` or `$f::<f64>` by the dtype of `$lead` (named `$name` in errors).
+macro_rules! by_dtype {
+    ($lead:expr, $name:expr, $f:ident($($arg:expr),*)) => {
+        match float_kind($lead, $name)? {
+            Float::F32 => $f::<f32>($($arg),*).map(AnyOut::any),
+            Float::F64 => $f::<f64>($($arg),*).map(AnyOut::any),
+        }
+    };
+}
+
+/// Erases the element type of returned arrays, so both dtype arms of `by_dtype!` agree.
+trait AnyOut<'py> {
+    type Out;
+    fn any(self) -> Self::Out;
+}
+
+impl<'py, T: Element> AnyOut<'py> for Bound<'py, PyArray1<T>> {
+    type Out = Bound<'py, PyAny>;
+    fn any(self) -> Self::Out {
+        self.into_any()
+    }
+}
+
+impl<'py, T: Element> AnyOut<'py> for Target<'py, T> {
+    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>);
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.into_any())
+    }
+}
+
+/// agent_qs (S, n, K) and its dims.
+fn agent_view<'py, T: Real + Element>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<(PyReadonlyArrayDyn<'py, T>, Dims)> {
+    let q = view::<T>(obj, name, 3)?;
+    let s = q.shape().to_vec();
+    let dims = Dims::new(s[0], s[1], s[2]).map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
+    Ok((q, dims))
+}
+
+fn avail_view<'py>(obj: Option<&Bound<'py, PyAny>>, dims: Dims) -> PyResult<Option<PyReadonlyArrayDyn<'py, u8>>> {
+    obj.map(|o| {
+        let a = view::<u8>(o, "avail_actions", 3)?;
+        expect_shape(&a, "avail_actions", &[dims.states, dims.agents, dims.actions])?;
+        Ok(a)
+    })
+    .transpose()
+}
+
+/// The four QMIX weight arrays of `mix` (a tuple (w1, b1, w2, b2)), checked against `dims`.
+struct MixViews<'py, T: Element> {
+    w1: PyReadonlyArrayDyn<'py, T>,
+    b1: PyReadonlyArrayDyn<'py, T>,
+    w2: PyReadonlyArrayDyn<'py, T>,
+    b2: PyReadonlyArrayDyn<'py, T>,
+    embed: usize,
+}
+
+impl<'py, T: Real + Element> MixViews<'py, T> {
+    fn new(mix: &Bound<'py, PyAny>, name: &str, dims: Dims) -> PyResult<Self> {
+        let part = |i: usize| mix.get_item(i).map_err(|_| PyTypeError::new_err(format!("{name}: expected a tuple (w1, b1, w2, b2)")));
+        let w1 = view::<T>(&part(0)?, &format!("{name}.w1"), 3)?;
+        let embed = w1.shape()[2];
+        expect_shape(&w1, &format!("{name}.w1"), &[dims.states, dims.agents, embed])?;
+        let b1 = view::<T>(&part(1)?, &format!("{name}.b1"), 2)?;
+        expect_shape(&b1, &format!("{name}.b1"), &[dims.states, embed])?;
+        let w2 = view::<T>(&part(2)?, &format!("{name}.w2"), 2)?;
+        expect_shape(&w2, &format!("{name}.w2"), &[dims.states, embed])?;
+        let b2 = view::<T>(&part(3)?, &format!("{name}.b2"), 1)?;
+        expect_shape(&b2, &format!("{name}.b2"), &[dims.states])?;
+        Ok(Self { w1, b1, w2, b2, embed })
+    }
+
+    fn weights(&self) -> PyResult<kernels::QMixWeights<'_, T>> {
+        Ok(kernels::QMixWeights {
+            w1: slice(&self.w1, "w1")?,
+            b1: slice(&self.b1, "b1")?,
+            w2: slice(&self.w2, "w2")?,
+            b2: slice(&self.b2, "b2")?,
+            embed: self.embed,
+        })
+    }
+}
+
+type Target<'py, T> = (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<i64>>);
+
+// ---------------------------------------------------------------------------------------------
+// Subspace
+
+fn greedy_actions_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, PyAny>, avail: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let (qv, dims) = agent_view::<T>(q, "agent_qs")?;
+    let av = avail_view(avail, dims)?;
+    let (qs, avs) = (slice(&qv, "agent_qs")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
+    let mut out = vec![0i64; dims.states * dims.agents];
+    run(py, || kernels::greedy_actions(qs, avs, dims, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Greedy actions, flat (S·n) int64. agent_qs (S, n, K) float; avail_actions (S, n, K) uint8 or None.
+#[pyfunction]
+#[pyo3(signature = (agent_qs, avail_actions=None))]
+fn greedy_actions<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, avail_actions: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(agent_qs, "agent_qs", greedy_actions_impl(py, agent_qs, avail_actions))
+}
+
+fn greedy_view<'py>(greedy: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArrayDyn<'py, i64>> {
+    view::<i64>(greedy, "greedy", 2)
+}
+
+/// Subspace mask, flat (S·n·K) bool. greedy (S, n) int64; avail_actions (S, n, K) uint8 or None.
+#[pyfunction]
+#[pyo3(signature = (greedy, n_actions, avail_actions=None, dedup=false))]
+fn subspace_mask<'py>(py: Python<'py>, greedy: &Bound<'py, PyAny>, n_actions: usize, avail_actions: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<Bound<'py, PyArray1<bool>>> {
+    let g = greedy_view(greedy)?;
+    let dims = Dims::new(g.shape()[0], g.shape()[1], n_actions).map_err(|e| PyValueError::new_err(format!("greedy: {e}")))?;
+    let av = avail_view(avail_actions, dims)?;
+    let (gs, avs) = (slice(&g, "greedy")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
+    let mut out = vec![false; dims.states * dims.per_state()];
+    run(py, || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+fn subspace_utilities_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, PyAny>, greedy: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let (qv, dims) = agent_view::<T>(q, "agent_qs")?;
+    let g = greedy_view(greedy)?;
+    expect_shape(&g, "greedy", &[dims.states, dims.agents])?;
+    let (qs, gs) = (slice(&qv, "agent_qs")?, slice(&g, "greedy")?);
+    let mut out = vec![T::zero(); dims.states * dims.per_state() * dims.agents];
+    run(py, || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Subspace utilities, flat (S·n·K·n). agent_qs (S, n, K); greedy (S, n) int64.
+#[pyfunction]
+fn subspace_utilities<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, greedy: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(agent_qs, "agent_qs", subspace_utilities_impl(py, agent_qs, greedy))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Softmax
+
+fn softmax_value_impl<'py, T: Real + Element>(py: Python<'py>, logits: &Bound<'py, PyAny>, values: &Bound<'py, PyAny>, beta: f64, mask: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let l = view::<T>(logits, "logits", 2)?;
+    let shape = l.shape().to_vec();
+    let v = view::<T>(values, "values", 2)?;
+    expect_shape(&v, "values", &shape)?;
+    let m = mask.map(|m| view::<u8>(m, "mask", 2)).transpose()?;
+    if let Some(m) = &m {
+        expect_shape(m, "mask", &shape)?;
+    }
+    let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
+    let mut out = vec![T::zero(); shape[0]];
+    run(py, || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Softmax-weighted values, (R). logits, values (R, M) float; mask (R, M) uint8 or None.
+#[pyfunction]
+#[pyo3(signature = (logits, values, beta, mask=None))]
+fn softmax_value<'py>(py: Python<'py>, logits: &Bound<'py, PyAny>, values: &Bound<'py, PyAny>, beta: f64, mask: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(logits, "logits", softmax_value_impl(py, logits, values, beta, mask))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fused targets
+
+#[allow(clippy::too_many_arguments)]
+fn qmix_subspace_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    avail: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<Target<'py, T>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+    let av = avail_view(avail, dims)?;
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let (mw, mtw) = (m.weights()?, mt.weights()?);
+    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+    let mut out = vec![T::zero(); dims.states];
+    let mut greedy = vec![0i64; dims.states * dims.agents];
+    run(py, || kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
+}
+
+/// Fused QMIX RES target: (values (S), greedy (S·n)). mix/target_mix are (w1, b1, w2, b2) tuples.
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions=None, dedup=false))]
+#[allow(clippy::too_many_arguments)]
+fn qmix_subspace_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    by_dtype!(agent_qs, "agent_qs", qmix_subspace_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, dedup))
+}
+
+fn vdn_subspace_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, beta: f64, avail: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<Target<'py, T>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let av = avail_view(avail, dims)?;
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+    let mut out = vec![T::zero(); dims.states];
+    let mut greedy = vec![0i64; dims.states * dims.agents];
+    run(py, || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
+}
+
+/// Fused VDN RES target: (values (S), greedy (S·n)).
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
+fn vdn_subspace_target<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, beta: f64, avail_actions: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    by_dtype!(agent_qs, "agent_qs", vdn_subspace_target_impl(py, agent_qs, target_agent_qs, beta, avail_actions, dedup))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn full_space_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, mix: &Bound<'py, PyAny>, target_mix: &Bound<'py, PyAny>, beta: f64, max_joint_actions: usize) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let (mw, mtw) = (m.weights()?, mt.weights()?);
+    let mut out = vec![T::zero(); dims.states];
+    run(py, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Softmax over all K^n joint actions: values (S).
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions=65536))]
+fn full_space_target<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, mix: &Bound<'py, PyAny>, target_mix: &Bound<'py, PyAny>, beta: f64, max_joint_actions: usize) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(agent_qs, "agent_qs", full_space_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Returns
+
+/// Views of equally shaped (B, T) arrays named by `names`.
+fn same_shape_views<'py, T: Real + Element>(arrays: &[(&Bound<'py, PyAny>, &str)]) -> PyResult<Vec<PyReadonlyArrayDyn<'py, T>>> {
+    let mut views: Vec<PyReadonlyArrayDyn<'py, T>> = Vec::with_capacity(arrays.len());
+    for (obj, name) in arrays {
+        let v = view::<T>(obj, name, 2)?;
+        if let Some(first) = views.first() {
+            expect_shape(&v, name, first.shape())?;
+        }
+        views.push(v);
+    }
+    Ok(views)
+}
+
+fn discounted_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
+    let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
+    let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
+    let mut out = vec![T::zero(); b * t];
+    run(py, || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Discounted returns, flat (B·T). rewards, mask (B, T).
+#[pyfunction]
+fn discounted_returns<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(rewards, "rewards", discounted_returns_impl(py, rewards, mask, gamma))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn td_lambda_targets_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, target_qs: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let v = same_shape_views::<T>(&[(rewards, "rewards"), (terminated, "terminated"), (mask, "mask")])?;
+    let (b, steps) = (v[0].shape()[0], v[0].shape()[1]);
+    let q = view::<T>(target_qs, "target_qs", 3)?;
+    let width = q.shape()[2];
+    expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
+    let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
+    let mut out = vec![T::zero(); b * steps * width];
+    run(py, || kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// PyMARL TD(lambda) targets, flat (B·(T-1)·A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
+#[pyfunction]
+fn td_lambda_targets<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, target_qs: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(rewards, "rewards", td_lambda_targets_impl(py, rewards, terminated, mask, target_qs, gamma, td_lambda))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn lambda_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, next_values: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let v = same_shape_views::<T>(&[(rewards, "rewards"), (next_values, "next_values"), (terminated, "terminated"), (mask, "mask")])?;
+    let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
+    let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
+    let mut out = vec![T::zero(); b * t];
+    run(py, || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Truncation-aware lambda-returns, flat (B·T). All inputs (B, T).
+#[pyfunction]
+fn lambda_returns<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, next_values: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(rewards, "rewards", lambda_returns_impl(py, rewards, next_values, terminated, mask, gamma, td_lambda))
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(greedy_actions, m)?)?;
+    m.add_function(wrap_pyfunction!(subspace_mask, m)?)?;
+    m.add_function(wrap_pyfunction!(subspace_utilities, m)?)?;
+    m.add_function(wrap_pyfunction!(softmax_value, m)?)?;
+    m.add_function(wrap_pyfunction!(qmix_subspace_target, m)?)?;
+    m.add_function(wrap_pyfunction!(vdn_subspace_target, m)?)?;
+    m.add_function(wrap_pyfunction!(full_space_target, m)?)?;
+    m.add_function(wrap_pyfunction!(discounted_returns, m)?)?;
+    m.add_function(wrap_pyfunction!(td_lambda_targets, m)?)?;
+    m.add_function(wrap_pyfunction!(lambda_returns, m)?)?;
+    Ok(())
+}
