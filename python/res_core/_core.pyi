@@ -1,0 +1,43 @@
+"""Type stubs of the native module `res_core._core` (rust/bindings).
+
+Arrays are numpy, C-contiguous, with the leading batch flattened to S states by
+`res_core.ops`; every result is flat and reshaped there. Float arrays are float32 or float64
+(one dtype per call), masks are uint8 0/1, actions int64. Errors raise ValueError/TypeError.
+"""
+
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.floating]
+Mix = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+def set_num_threads(threads: int) -> None: ...
+def get_num_threads() -> int: ...
+def greedy_actions(agent_qs: FloatArray, avail_actions: Optional[npt.NDArray[np.uint8]] = None) -> npt.NDArray[np.int64]:
+    """agent_qs (S, n, K), avail (S, n, K) -> (S·n,)."""
+def subspace_mask(greedy: npt.NDArray[np.int64], n_actions: int, avail_actions: Optional[npt.NDArray[np.uint8]] = None,
+                  dedup: bool = False) -> npt.NDArray[np.bool_]:
+    """greedy (S, n) -> (S·n·K,)."""
+def subspace_utilities(agent_qs: FloatArray, greedy: npt.NDArray[np.int64]) -> FloatArray:
+    """agent_qs (S, n, K), greedy (S, n) -> (S·n·K·n,)."""
+def softmax_value(logits: FloatArray, values: FloatArray, beta: float, mask: Optional[npt.NDArray[np.uint8]] = None) -> FloatArray:
+    """logits, values, mask (R, M) -> (R,)."""
+def qmix_subspace_target(agent_qs: FloatArray, target_agent_qs: FloatArray, mix: Mix, target_mix: Mix, beta: float,
+                         avail_actions: Optional[npt.NDArray[np.uint8]] = None,
+                         dedup: bool = False) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+    """agent_qs (S, n, K); mix (w1 (S, n, E), b1 (S, E), w2 (S, E), b2 (S,)) -> ((S,), (S·n,))."""
+def vdn_subspace_target(agent_qs: FloatArray, target_agent_qs: FloatArray, beta: float,
+                        avail_actions: Optional[npt.NDArray[np.uint8]] = None,
+                        dedup: bool = False) -> tuple[FloatArray, npt.NDArray[np.int64]]: ...
+def full_space_target(agent_qs: FloatArray, target_agent_qs: FloatArray, mix: Mix, target_mix: Mix, beta: float,
+                      max_joint_actions: int = 65536) -> FloatArray: ...
+def discounted_returns(rewards: FloatArray, mask: FloatArray, gamma: float) -> FloatArray:
+    """rewards, mask (B, T) -> (B·T,)."""
+def td_lambda_targets(rewards: FloatArray, terminated: FloatArray, mask: FloatArray, target_qs: FloatArray,
+                      gamma: float, td_lambda: float) -> FloatArray:
+    """rewards, terminated, mask (B, T-1); target_qs (B, T, A) -> (B·(T-1)·A,)."""
+def lambda_returns(rewards: FloatArray, next_values: FloatArray, terminated: FloatArray, mask: FloatArray,
+                   gamma: float, td_lambda: float) -> FloatArray:
+    """all (B, T) -> (B·T,)."""
