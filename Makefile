@@ -14,7 +14,7 @@ $(BIN)/maturin:
 
 # Builds the Rust extension (release) and installs the package with its extras into .venv.
 develop: $(BIN)/maturin
-	$(BIN)/maturin develop --release --extras test,train
+	$(BIN)/maturin develop --release --extras test,train,sweep
 
 test: develop
 	cargo test -q -p res_core_kernels
