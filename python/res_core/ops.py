@@ -252,12 +252,12 @@ def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix
         (...), the input dtype.
     """
     q, tq, m, tm, b, _ = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, None)
-    ref.check_joint_actions(q, max_joint_actions)
+    joint = ref.check_joint_actions(q, max_joint_actions)
     if v.backend_for(backend, q, tq, *m, *tm) == "torch":
         return ref._full_space_target(q, tq, m, tm, b)
     lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
     s = _states(lead)
-    out = _core.full_space_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, int(max_joint_actions))
+    out = _core.full_space_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, joint)
     return _from_np(out, lead)
 
 

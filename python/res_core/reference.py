@@ -96,9 +96,9 @@ def _softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask
 
 def _subspace_target(logits: torch.Tensor, values: torch.Tensor, greedy: torch.Tensor, beta: float,
                      avail: Optional[torch.Tensor], dedup: bool) -> torch.Tensor:
-    k = logits.shape[-1]
+    n, k = logits.shape[-2:]
     mask = _subspace_mask(greedy, k, avail, dedup)  # (..., n, K)
-    flat = (*logits.shape[:-2], -1)
+    flat = (*logits.shape[:-2], n * k)  # explicit size: -1 is ambiguous for an empty batch
     return _softmax_value(logits.reshape(flat), values.reshape(flat), beta, mask.reshape(flat))  # (...)
 
 
@@ -309,12 +309,16 @@ def vdn_subspace_target(agent_qs, target_agent_qs, beta, *, avail_actions=None, 
     return _vdn_subspace_target(q, tq, b, avail, bool(dedup))
 
 
-def check_joint_actions(agent_qs: torch.Tensor, max_joint_actions: int) -> None:
+def check_joint_actions(agent_qs: torch.Tensor, max_joint_actions: int) -> int:
+    """The number of joint actions K**n, refused above `max_joint_actions`."""
+    if isinstance(max_joint_actions, bool) or not isinstance(max_joint_actions, int) or max_joint_actions < 1:
+        raise ValueError(f"max_joint_actions: expected an integer >= 1, got {max_joint_actions!r}")
     n, k = agent_qs.shape[-2:]
     if k**n > max_joint_actions:
         raise ValueError(
             f"full_space_target: K**n = {k}**{n} = {k**n} joint actions exceeds max_joint_actions={max_joint_actions}; "
             "use qmix_subspace_target or raise max_joint_actions")
+    return k**n
 
 
 def full_space_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, max_joint_actions=65536):
