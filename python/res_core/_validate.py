@@ -9,6 +9,7 @@ backends.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple, Optional, Sequence
 
 import torch
@@ -113,22 +114,27 @@ def mix_weights(mix: object, name: str, agent_qs: torch.Tensor) -> QMixWeights:
     return QMixWeights(w1, *parts)
 
 
+def scalar(value: object, name: str) -> float:
+    """A real number given as a Python/numpy scalar or a one-element tensor."""
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_complex():
+        return float(value.item())
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
+    return float(value)
+
+
 def check_beta(beta: object) -> float:
-    if isinstance(beta, bool) or not isinstance(beta, (int, float)):
-        raise TypeError(f"beta: expected a number, got {type(beta).__name__}")
-    beta = float(beta)
-    if not math.isfinite(beta) or beta < 0:
-        raise ValueError(f"beta: expected a finite number >= 0, got {beta}")
-    return beta
+    value = scalar(beta, "beta")
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"beta: expected a finite number >= 0, got {value}")
+    return value
 
 
 def check_unit(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
-    value = float(value)
-    if not (0.0 <= value <= 1.0):
-        raise ValueError(f"{name}: expected a number in [0, 1], got {value}")
-    return value
+    x = scalar(value, name)
+    if not (0.0 <= x <= 1.0):
+        raise ValueError(f"{name}: expected a number in [0, 1], got {x}")
+    return x
 
 
 def time_major_pair(rewards: object, mask: object, names: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -39,13 +39,17 @@ __all__ = [
 ]
 
 
+MAX_THREADS = 1024
+"""Upper bound on the kernels' threads (also enforced for RES_CORE_NUM_THREADS)."""
+
+
 def set_num_threads(threads: int) -> None:
     """Sets the threads of the Rust kernels (default: env RES_CORE_NUM_THREADS, else all cores).
 
     Results are bitwise identical for every thread count.
     """
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads: expected an integer >= 1, got {threads!r}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= MAX_THREADS:
+        raise ValueError(f"threads: expected an integer in [1, {MAX_THREADS}], got {threads!r}")
     _core.set_num_threads(threads)
 
 

@@ -53,9 +53,16 @@ def mix_q_tot(utilities: torch.Tensor, mix: QMixWeights) -> torch.Tensor:
 
 
 def _greedy_actions(agent_qs: torch.Tensor, avail: Optional[torch.Tensor]) -> torch.Tensor:
-    if avail is not None:
-        agent_qs = agent_qs.masked_fill(~avail, float("-inf"))
-    return agent_qs.argmax(dim=-1)  # (..., n); first maximum, NaN counts as the maximum
+    # First available maximum; a NaN (available) counts as the maximum, as in torch.argmax.
+    # Not argmax of a -inf-filled copy: that could return an unavailable action when the
+    # available utilities are -inf too.
+    if avail is None:
+        avail = torch.ones_like(agent_qs, dtype=torch.bool)
+    best = agent_qs.masked_fill(~avail, float("-inf")).amax(dim=-1, keepdim=True)  # (..., n, 1)
+    candidates = avail & (agent_qs == best)  # (..., n, K)
+    nan = avail & agent_qs.isnan()
+    candidates = torch.where(nan.any(dim=-1, keepdim=True), nan, candidates)
+    return candidates.to(torch.uint8).argmax(dim=-1)  # (..., n); argmax returns the first True
 
 
 def _subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor) -> torch.Tensor:

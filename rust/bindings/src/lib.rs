@@ -20,6 +20,8 @@ use res_core_kernels::{Dims, KernelError, Real};
 
 /// Environment variable read when the pool is first needed.
 const THREADS_ENV: &str = "RES_CORE_NUM_THREADS";
+/// More threads than this is a typo, not a machine: refuse rather than spawn them.
+const MAX_THREADS: usize = 1024;
 
 static POOL: RwLock<Option<Arc<ThreadPool>>> = RwLock::new(None);
 
@@ -35,8 +37,8 @@ fn build_pool(threads: usize) -> PyResult<Arc<ThreadPool>> {
 fn default_threads() -> PyResult<usize> {
     match std::env::var(THREADS_ENV) {
         Ok(text) => match text.trim().parse::<usize>() {
-            Ok(n) if n > 0 => Ok(n),
-            _ => Err(PyValueError::new_err(format!("{THREADS_ENV} must be a positive integer, got {text:?}"))),
+            Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
+            _ => Err(PyValueError::new_err(format!("{THREADS_ENV} must be an integer in [1, {MAX_THREADS}], got {text:?}"))),
         },
         Err(_) => Ok(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
     }
@@ -56,8 +58,8 @@ fn pool() -> PyResult<Arc<ThreadPool>> {
 /// Sets the number of threads the kernels use (default: RES_CORE_NUM_THREADS, else all cores).
 #[pyfunction]
 fn set_num_threads(threads: usize) -> PyResult<()> {
-    if threads == 0 {
-        return Err(PyValueError::new_err("set_num_threads: threads must be >= 1, got 0"));
+    if !(1..=MAX_THREADS).contains(&threads) {
+        return Err(PyValueError::new_err(format!("set_num_threads: threads must be in [1, {MAX_THREADS}], got {threads}")));
     }
     let new = build_pool(threads)?;
     *POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))? = Some(new);
