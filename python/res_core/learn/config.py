@@ -1,0 +1,388 @@
+"""Training configuration: one typed dataclass, the presets of the paper's ablation, per-task defaults.
+
+Resolution order (later wins): dataclass defaults < preset < per-task defaults (appendix E.1)
+< JSON config file < command line. ``resolve`` fills every ``None`` ("from the preset / task /
+budget") with a concrete value, and ``validate`` refuses bad values with one message listing every
+problem, before anything is created. The resolved configuration is what ``config.json`` records,
+and what ``--resume`` reloads, so a resumed run uses exactly the settings it started with.
+
+Field names follow PyMARL where PyMARL has the setting. Each field's docstring (the string right
+after it) is its ``--help`` text.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import json
+import math
+import textwrap
+from dataclasses import dataclass
+from typing import Any, Optional
+
+MIXERS = ("qmix", "vdn")
+TARGETS = ("max", "subspace", "full", "agentwise")
+REGULARIZERS = ("none", "re", "re_plus")
+BACKENDS = ("auto", "rust", "torch")
+
+# The contract of res_core.envs; the real names are taken from the module when it is importable.
+_FALLBACK_ENV_NAMES = ("predator_prey", "physical_deception", "world", "covert_communication")
+_FALLBACK_OPPONENT_NAMES = ("scripted", "random")
+
+
+def env_names() -> tuple[str, ...]:
+    try:
+        from res_core.envs import ENV_NAMES
+    except ImportError:  # environment layer not installed / importable
+        return _FALLBACK_ENV_NAMES
+    return tuple(ENV_NAMES)
+
+
+def opponent_names() -> tuple[str, ...]:
+    try:
+        from res_core.envs import OPPONENT_NAMES
+    except ImportError:
+        return _FALLBACK_OPPONENT_NAMES
+    return tuple(OPPONENT_NAMES)
+
+
+class ConfigError(ValueError):
+    """An invalid configuration; the message lists every problem found."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    mixer: str
+    target: str
+    regularizer: str
+    double_q: bool
+    target_update_interval: int
+    description: str
+
+
+# Target update interval: 800 episodes for QMIX-based learners, 200 for VDN (appendix E.1).
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in [
+        Preset("qmix", "qmix", "max", "none", True, 800, "QMIX, double-Q max target"),
+        Preset("vdn", "vdn", "max", "none", True, 200, "VDN, double-Q max target"),
+        Preset("s_qmix", "qmix", "subspace", "none", True, 800, "QMIX + greedy-subspace softmax target (Eq. 19), no regularizer"),
+        Preset("re_qmix", "qmix", "max", "re", True, 800, "QMIX + regularizer lambda (Q_tot - R_t)^2, max target"),
+        Preset("res_qmix", "qmix", "subspace", "re", True, 800, "RES-QMIX: subspace softmax target + regularizer"),
+        Preset("res_vdn", "vdn", "subspace", "re", True, 200, "RES-VDN: subspace softmax target + regularizer"),
+        Preset("re_plus_qmix", "qmix", "max", "re_plus", True, 800, "RE+-QMIX (app. A.3): clipped regularizer, penalises only Q_tot > R_t"),
+        Preset("res_plus_qmix", "qmix", "subspace", "re_plus", True, 800, "RES-QMIX with the clipped regularizer RE+"),
+        Preset("re_qmix_agentwise", "qmix", "agentwise", "re", True, 800, "RE-QMIX (softmax on Q_a) (app. B.3): f_s(sm(Q_1), ..., sm(Q_n)) target + regularizer"),
+        Preset("res_qmix_single", "qmix", "subspace", "re", False, 800, "RES-QMIX (single) (app. E.9): subspace softmax without double estimators"),
+        Preset("qmix_single", "qmix", "max", "none", False, 800, "QMIX (single): max target without double estimators"),
+        Preset("res_qmix_full", "qmix", "full", "re", True, 800, "RES-QMIX with the softmax over the full joint action space (small tasks)"),
+    ]
+}
+
+# Appendix E.1, RES-QMIX in the multi-agent particle environments: beta fixed at 0.05; lambda from a
+# grid search over {0.01, 0.05, 0.1, 0.5}. The paper gives no separate MPE values for RES-VDN and the
+# other variants: they use the same numbers.
+TASK_DEFAULTS: dict[str, dict[str, float]] = {
+    "predator_prey": {"res_beta": 0.05, "res_lambda": 0.05},
+    "physical_deception": {"res_beta": 0.05, "res_lambda": 0.5},
+    "world": {"res_beta": 0.05, "res_lambda": 0.05},
+    "covert_communication": {"res_beta": 0.05, "res_lambda": 0.01},
+}
+_GENERIC_TASK_DEFAULTS = {"res_beta": 0.05, "res_lambda": 0.05}
+
+# Paper values that are long relative to a short run (see ``resolve``).
+PAPER_EPSILON_ANNEAL_TIME = 50_000
+EPISODE_LIMIT_GUESS = 25  # all four MPE tasks
+
+
+@dataclass
+class TrainConfig:
+    # ---- experiment ----
+    env: str = "predator_prey"
+    """Task: predator_prey, physical_deception, world or covert_communication (res-train --list)."""
+    algo: str = "res_qmix"
+    """Preset (res-train --list): mixer + target operator + regularizer."""
+    opponent: str = "scripted"
+    """Policy of the opponents that do not learn: scripted or random."""
+    sticky_prob: float = 0.0
+    """Sticky actions (appendix E.3): each agent repeats its previous action with this probability."""
+    seed: int = 0
+    """Run seed: network init, exploration, sampling and every episode's environment seed derive from it."""
+    t_max: int = 200_000
+    """Environment steps to train for (the team's steps; one episode is 25 steps)."""
+    threads: int = 1
+    """torch intra-op threads (results are reproducible for a given seed and thread count)."""
+    out: Optional[str] = None
+    """Run directory (default runs/<env>-<algo>-s<seed>)."""
+
+    # ---- learner (None = from the preset / task defaults) ----
+    mixer: Optional[str] = None
+    """Mixing network: qmix or vdn (default: the preset's)."""
+    target: Optional[str] = None
+    """Target operator at s': max (double-Q max), subspace (Eq. 19 greedy-subspace softmax), full (softmax over all K^n joint actions) or agentwise (softmax on each agent's utility, app. B.3). Default: the preset's."""
+    regularizer: Optional[str] = None
+    """none, re (lambda (Q_tot - R_t)^2) or re_plus (lambda max(Q_tot - R_t, 0)^2). Default: the preset's."""
+    double_q: Optional[bool] = None
+    """Double estimators: softmax weights / greedy actions from the current network, values from the target network (default: the preset's, on except the *_single presets)."""
+    res_beta: Optional[float] = None
+    """Inverse temperature beta of the softmax operator (default: per task, appendix E.1: 0.05)."""
+    res_lambda: Optional[float] = None
+    """Regularization coefficient lambda (default: per task, appendix E.1; 0 when regularizer is none)."""
+    full_space_max_joint_actions: int = 65_536
+    """Refuse the full-space softmax when K^n exceeds this."""
+    backend: str = "auto"
+    """res_core operator backend: auto (Rust kernels on CPU), rust or torch (the pure-PyTorch reference)."""
+
+    # ---- optimisation (PyMARL names) ----
+    gamma: float = 0.99
+    """Discount factor."""
+    buffer_size: int = 5000
+    """Replay buffer capacity, in episodes."""
+    batch_size: int = 32
+    """Episodes per training batch; training starts once the buffer holds this many (PyMARL's rule)."""
+    lr: float = 5e-4
+    """RMSprop learning rate."""
+    optim_alpha: float = 0.99
+    """RMSprop smoothing constant alpha."""
+    optim_eps: float = 1e-5
+    """RMSprop epsilon."""
+    grad_norm_clip: float = 10.0
+    """Gradient norm clipping threshold."""
+    epsilon_start: float = 1.0
+    """Initial exploration epsilon."""
+    epsilon_finish: float = 0.05
+    """Final exploration epsilon."""
+    epsilon_anneal_time: Optional[int] = None
+    """Steps of the linear epsilon anneal. Default: the paper's 50000, capped at t_max // 2 so that short runs also exploit (resolved once at the start and kept on resume)."""
+    target_update_interval: Optional[int] = None
+    """Episodes between hard target-network updates. Default: the preset's (800 QMIX, 200 VDN; appendix E.1), capped at a tenth of the run's episodes (t_max // 250) so that short runs update their targets (resolved once, kept on resume)."""
+
+    # ---- networks ----
+    rnn_hidden_dim: int = 64
+    """DRQN hidden size (fc and GRU)."""
+    mixing_embed_dim: int = 32
+    """QMIX mixing embedding size E."""
+    hypernet_embed: int = 64
+    """Hidden size of the QMIX two-layer hypernetworks."""
+
+    # ---- logging, testing, checkpoints ----
+    test_interval: int = 2000
+    """Env steps between greedy test rounds (which also measure q_estimate vs true_return)."""
+    test_nepisode: int = 16
+    """Greedy test episodes per test round (0 disables testing)."""
+    log_interval: int = 2000
+    """Env steps between metrics.jsonl lines."""
+    save_interval: int = 200
+    """Episodes between checkpoints (a checkpoint is also written at the end and on Ctrl-C/SIGTERM)."""
+    progress: bool = True
+    """Show the tqdm progress bar."""
+
+
+FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+# Settings that may change on --resume (they do not affect the results).
+RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval")
+
+
+def field_docs() -> dict[str, str]:
+    """The docstring written after each TrainConfig field (used as --help text)."""
+    try:
+        src = textwrap.dedent(inspect.getsource(TrainConfig))
+    except (OSError, TypeError):
+        return {}
+    docs: dict[str, str] = {}
+    body = ast.parse(src).body[0].body  # type: ignore[attr-defined]
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(getattr(nxt, "value", None), ast.Constant) and isinstance(nxt.value.value, str):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def field_type(name: str) -> tuple[type, bool]:
+    """(base type, optional) of a field, from its annotation string."""
+    ann = str(FIELDS[name].type).replace(" ", "")
+    optional = ann.startswith("Optional[")
+    base = ann[len("Optional["):-1] if optional else ann
+    return {"int": int, "float": float, "str": str, "bool": bool}[base], optional
+
+
+def coerce(name: str, value: Any) -> Any:
+    """Check the JSON/CLI type of one field's value (ints are accepted for floats)."""
+    if name not in FIELDS:
+        raise ConfigError(f"unknown setting {name!r}; valid settings: {', '.join(FIELDS)}")
+    typ, optional = field_type(name)
+    if value is None:
+        if optional:
+            return None
+        raise ConfigError(f"{name} cannot be null")
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+    elif typ is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+    elif typ is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif typ is str:
+        if isinstance(value, str):
+            return value
+    raise ConfigError(f"{name} must be {typ.__name__}{' or null' if optional else ''}, got {value!r}")
+
+
+def from_dict(d: dict[str, Any], base: Optional[TrainConfig] = None) -> TrainConfig:
+    """A config from ``base`` (default: the defaults) with the entries of ``d`` replaced."""
+    bad = [k for k in d if k not in FIELDS]
+    if bad:
+        raise ConfigError(f"unknown setting(s) {', '.join(map(repr, bad))}; valid settings: {', '.join(FIELDS)}")
+    values = dataclasses.asdict(base or TrainConfig())
+    for k, v in d.items():
+        values[k] = coerce(k, v)
+    return TrainConfig(**values)
+
+
+def load_json(path: str) -> dict[str, Any]:
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path!r} not found") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"config file {path!r} is not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"config file {path!r} must hold a JSON object of settings")
+    d.pop("_meta", None)  # config.json written by a run carries versions there
+    return d
+
+
+def _check_names(cfg: TrainConfig) -> list[str]:
+    errs = []
+    envs, opps = env_names(), opponent_names()
+    if cfg.env not in envs:
+        errs.append(f"unknown env {cfg.env!r}; valid envs: {', '.join(envs)}")
+    if cfg.algo not in PRESETS:
+        errs.append(f"unknown algo {cfg.algo!r}; valid presets: {', '.join(PRESETS)}")
+    if cfg.opponent not in opps:
+        errs.append(f"unknown opponent {cfg.opponent!r}; valid opponents: {', '.join(opps)}")
+    return errs
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """Fill every None from the preset, the task defaults and the budget; then validate.
+
+    Raises ConfigError listing every problem.
+    """
+    errs = _check_names(cfg)
+    if errs:
+        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+    p = PRESETS[cfg.algo]
+    task = TASK_DEFAULTS.get(cfg.env, _GENERIC_TASK_DEFAULTS)
+    r = dataclasses.replace(cfg)
+    r.mixer = p.mixer if cfg.mixer is None else cfg.mixer
+    r.target = p.target if cfg.target is None else cfg.target
+    r.regularizer = p.regularizer if cfg.regularizer is None else cfg.regularizer
+    r.double_q = p.double_q if cfg.double_q is None else cfg.double_q
+    r.res_beta = task["res_beta"] if cfg.res_beta is None else cfg.res_beta
+    if cfg.res_lambda is None:
+        r.res_lambda = 0.0 if r.regularizer == "none" else task["res_lambda"]
+    t_max = cfg.t_max if isinstance(cfg.t_max, int) and cfg.t_max > 0 else 1
+    if cfg.epsilon_anneal_time is None:
+        r.epsilon_anneal_time = min(PAPER_EPSILON_ANNEAL_TIME, t_max // 2)
+    if cfg.target_update_interval is None:
+        r.target_update_interval = max(1, min(p.target_update_interval, t_max // (10 * EPISODE_LIMIT_GUESS)))
+    if r.out is None:
+        r.out = f"runs/{r.env}-{r.algo}-s{r.seed}"
+    validate(r)
+    return r
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Check a resolved config; raise ConfigError listing every problem."""
+    errs = _check_names(cfg)
+
+    def num(name: str) -> Any:
+        v = getattr(cfg, name)
+        if isinstance(v, float) and not math.isfinite(v):
+            errs.append(f"{name} must be finite, got {v}")
+            return None
+        return v
+
+    def check(name: str, ok, why: str) -> None:
+        v = num(name)
+        if v is None:
+            if name in FIELDS and field_type(name)[1]:
+                errs.append(f"{name} is unresolved (None)")
+            return
+        if not ok(v):
+            errs.append(f"{name} {why}, got {v}")
+
+    for name in FIELDS:
+        v = getattr(cfg, name)
+        if v is None:
+            continue
+        try:
+            coerce(name, v)
+        except ConfigError as e:
+            errs.append(str(e))
+    if errs:
+        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+
+    if cfg.mixer not in MIXERS:
+        errs.append(f"unknown mixer {cfg.mixer!r}; valid mixers: {', '.join(MIXERS)}")
+    if cfg.target not in TARGETS:
+        errs.append(f"unknown target {cfg.target!r}; valid targets: {', '.join(TARGETS)}")
+    if cfg.regularizer not in REGULARIZERS:
+        errs.append(f"unknown regularizer {cfg.regularizer!r}; valid regularizers: {', '.join(REGULARIZERS)}")
+    if cfg.backend not in BACKENDS:
+        errs.append(f"unknown backend {cfg.backend!r}; valid backends: {', '.join(BACKENDS)}")
+    if cfg.mixer == "vdn" and cfg.target == "full":
+        errs.append("target 'full' needs the qmix mixer (use target 'subspace' with vdn)")
+    check("t_max", lambda v: v > 0, "must be > 0")
+    check("seed", lambda v: v >= 0, "must be >= 0")
+    check("threads", lambda v: v >= 1, "must be >= 1")
+    check("sticky_prob", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
+    check("gamma", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
+    check("lr", lambda v: v > 0, "must be > 0")
+    check("optim_alpha", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
+    check("optim_eps", lambda v: v > 0, "must be > 0")
+    check("grad_norm_clip", lambda v: v > 0, "must be > 0")
+    check("epsilon_start", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
+    check("epsilon_finish", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
+    check("epsilon_anneal_time", lambda v: v >= 0, "must be >= 0")
+    check("target_update_interval", lambda v: v >= 1, "must be >= 1 (episodes)")
+    check("res_beta", lambda v: v >= 0, "must be >= 0")
+    check("res_lambda", lambda v: v >= 0, "must be >= 0")
+    check("buffer_size", lambda v: v >= 1, "must be >= 1 (episodes)")
+    check("batch_size", lambda v: v >= 1, "must be >= 1 (episodes)")
+    check("full_space_max_joint_actions", lambda v: v >= 1, "must be >= 1")
+    for name in ("rnn_hidden_dim", "mixing_embed_dim", "hypernet_embed", "test_interval", "log_interval", "save_interval"):
+        check(name, lambda v: v >= 1, "must be >= 1")
+    check("test_nepisode", lambda v: v >= 0, "must be >= 0")
+    if isinstance(cfg.batch_size, int) and isinstance(cfg.buffer_size, int) and cfg.batch_size > cfg.buffer_size:
+        errs.append(f"batch_size ({cfg.batch_size}) must not exceed buffer_size ({cfg.buffer_size})")
+    if cfg.regularizer == "none" and isinstance(cfg.res_lambda, (int, float)) and cfg.res_lambda > 0:
+        errs.append(f"res_lambda={cfg.res_lambda} has no effect with regularizer 'none' (preset {cfg.algo!r}); pass --regularizer re or choose a re*/res* preset")
+    if not cfg.out:
+        errs.append("out must be a directory path")
+    if errs:
+        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def describe_presets() -> str:
+    lines = ["presets (--algo):"]
+    w = max(map(len, PRESETS))
+    for p in PRESETS.values():
+        dq = "double" if p.double_q else "single"
+        lines.append(f"  {p.name:<{w}}  mixer={p.mixer:<4} target={p.target:<9} reg={p.regularizer:<7} {dq:<6} tui={p.target_update_interval:<3}  {p.description}")
+    lines.append("")
+    lines.append("per-task defaults (appendix E.1, RES-QMIX): " + "; ".join(
+        f"{k}: beta={v['res_beta']}, lambda={v['res_lambda']}" for k, v in TASK_DEFAULTS.items()))
+    return "\n".join(lines)

@@ -1,0 +1,298 @@
+"""The training loop: smoke runs of every preset on every task, outputs, determinism, resume,
+signals, non-finite loss, and q_estimate / true_return on hand-built episodes."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import res_core
+from res_core.learn import PRESETS, Learner, TrainConfig, resolve
+from res_core.train import (
+    TIMING_KEYS, StopTraining, derive_seed, epsilon_at, run_episode, run_test_round, train,
+)
+
+ENVS = ("predator_prey", "physical_deception", "world", "covert_communication")
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeInfo:
+    n_agents: int
+    n_actions: int
+    obs_dim: int
+    state_dim: int
+    episode_limit: int
+
+
+class FakeEnv:
+    """A tiny deterministic team task: reward 1 when every agent picks action 0 (action 2 of
+    agent 0 is never available); observations are fresh noise from the reset seed at every step
+    (no time feature: with bootstrapping at the time limit, one makes QMIX extrapolate and diverge)."""
+
+    def __init__(self, seed: int = 0, limit: int = 5, rewards=None):
+        self.info = FakeInfo(n_agents=2, n_actions=3, obs_dim=4, state_dim=6, episode_limit=limit)
+        self.rewards = rewards
+        self.t, self.rng = 0, np.random.default_rng(seed)
+
+    def reset(self, seed: int) -> None:
+        self.t, self.rng = 0, np.random.default_rng(seed)
+        self._obs = self.rng.standard_normal((2, 4)).astype(np.float32)
+
+    def get_obs(self):
+        return self._obs.copy()
+
+    def get_state(self):
+        return self._obs.ravel()[:6].copy()
+
+    def get_avail_actions(self):
+        av = np.ones((2, 3), bool)
+        av[0, 2] = False
+        return av
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        assert actions.shape == (2,) and self.get_avail_actions()[np.arange(2), actions].all()
+        r = float(self.rewards[self.t]) if self.rewards is not None else float((actions == 0).all())
+        self.t += 1
+        self._obs = self.rng.standard_normal((2, 4)).astype(np.float32)
+        limit = self.t >= self.info.episode_limit
+        return r, False, {"episode_limit": limit}
+
+    def close(self) -> None:
+        pass
+
+
+def fake_make_env(cfg, seed):
+    return FakeEnv(seed)
+
+
+def tiny_cfg(tmp_path, name="run", **kw) -> TrainConfig:
+    base = dict(t_max=200, batch_size=4, buffer_size=16, test_interval=50, log_interval=50, test_nepisode=2,
+                save_interval=10, progress=False, rnn_hidden_dim=16, mixing_embed_dim=8, hypernet_embed=16,
+                target_update_interval=5, epsilon_anneal_time=100, out=str(tmp_path / name))
+    base.update(kw)
+    return resolve(TrainConfig(**base))
+
+
+def read_metrics(out) -> list[dict]:
+    return [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines()]
+
+
+def strip_timing(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
+
+
+# ----------------------------------------------------------------------------- smoke matrix
+@pytest.mark.parametrize("env", ENVS)
+def test_every_preset_trains_on_every_task(env, tmp_path):
+    """Every preset on the real mpe2 task: one episode, one update on it, one greedy test episode."""
+    for algo in PRESETS:
+        cfg = resolve(TrainConfig(env=env, algo=algo, t_max=25, batch_size=1, buffer_size=2, test_nepisode=1,
+                                  test_interval=25, log_interval=25, save_interval=100, progress=False,
+                                  out=str(tmp_path / algo)))
+        res = train(cfg, plots=False)
+        rows = read_metrics(cfg.out)
+        assert res.t_env == 25 and res.episode == 1 and res.reason == "t_max", algo
+        assert rows[-1]["n_updates"] == 1, algo
+        last = rows[-1]
+        for k in ("t_env", "episode", "return_mean", "test_return_mean", "q_estimate", "true_return", "bias",
+                  "normalized_bias", "loss", "td_error_abs", "epsilon", "steps_per_s", "update_ms"):
+            assert k in last, (algo, k)
+        assert last["loss"] is not None and np.isfinite(last["loss"]) and last["q_estimate"] is not None, algo
+
+
+# ----------------------------------------------------------------------------- outputs
+def test_outputs_config_checkpoint_plots(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    res = train(cfg, make_env=fake_make_env)
+    out = Path(cfg.out)
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["algo"] == "res_qmix" and conf["seed"] == 0 and conf["res_lambda"] == 0.05
+    assert conf["_meta"]["versions"]["torch"] == torch.__version__
+    rows = read_metrics(out)
+    assert [r["t_env"] for r in rows] == [50, 100, 150, 200]
+    assert not any(r["final"] for r in rows)  # t_max on a log boundary: no extra line
+    assert rows[-1]["n_updates"] == 40 - 3  # one per episode once 4 episodes are stored
+    assert rows[0]["epsilon"] == pytest.approx(1.0 - 0.95 * 0.5)
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["counters"]["t_env"] == 200 and ck["buffer"]["size"] == 16 and ck["metrics_lines"] == 4
+    assert set(ck["learner"]) >= {"agent", "mixer", "target_agent", "target_mixer", "optimiser"}
+    assert not list(out.glob("*.tmp"))
+    assert [p.name for p in res.plots] == ["returns.png", "value_estimates.png"]
+    assert all(p.stat().st_size > 1000 for p in res.plots)
+    with pytest.raises(StopTraining, match="already exists"):
+        train(cfg, make_env=fake_make_env)
+
+
+def test_res_plot_overlays_runs(tmp_path):
+    from res_core.cli import res_plot_main
+    a = tiny_cfg(tmp_path, "a", t_max=100)
+    b = tiny_cfg(tmp_path, "b", t_max=100, algo="qmix")
+    train(a, make_env=fake_make_env, plots=False)
+    train(b, make_env=fake_make_env, plots=False)
+    assert res_plot_main([a.out, b.out, "--out", str(tmp_path / "cmp"), "--log-scale"]) == 0
+    assert (tmp_path / "cmp" / "returns.png").exists() and (tmp_path / "cmp" / "value_estimates.png").exists()
+    assert res_plot_main([str(tmp_path / "nothing")]) == 1
+
+
+# ----------------------------------------------------------------------------- reproducibility
+def test_same_seed_same_metrics_and_seeds_differ(tmp_path):
+    a = train(tiny_cfg(tmp_path, "a"), make_env=fake_make_env, plots=False)
+    b = train(tiny_cfg(tmp_path, "b"), make_env=fake_make_env, plots=False)
+    c = train(tiny_cfg(tmp_path, "c", seed=1), make_env=fake_make_env, plots=False)
+    assert strip_timing(read_metrics(a.out)) == strip_timing(read_metrics(b.out))
+    assert strip_timing(read_metrics(a.out)) != strip_timing(read_metrics(c.out))
+    assert derive_seed(0, 0, 5) != derive_seed(0, 0, 6) != derive_seed(1, 0, 5)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    """Stopped (Ctrl-C) after 17 episodes, then resumed to t_max: same metrics as one run."""
+    full = train(tiny_cfg(tmp_path, "full", t_max=250), make_env=fake_make_env, plots=False)
+    cfg = tiny_cfg(tmp_path, "parts", t_max=250)
+    first = train(cfg, make_env=fake_make_env, plots=False, stop_after_episodes=17)
+    assert first.reason == "signal" and first.t_env == 85
+    assert read_metrics(cfg.out)[-1]["final"]  # the end-of-run line, dropped on resume
+    second = train(cfg, resume=True, make_env=fake_make_env, plots=False)
+    assert second.t_env == 250 and second.reason == "t_max"
+    assert strip_timing(read_metrics(cfg.out)) == strip_timing(read_metrics(full.out))
+    sd_a = torch.load(Path(full.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
+    sd_b = torch.load(Path(cfg.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+
+
+def test_resume_after_kill_drops_lines_after_checkpoint_and_extends_t_max(tmp_path):
+    """A run that finished at t_max=100 and then got lines appended by a killed process is
+    resumed to 250: lines after the checkpoint are dropped; metrics equal an uninterrupted run."""
+    full = train(tiny_cfg(tmp_path, "full", t_max=250), make_env=fake_make_env, plots=False)
+    cfg = tiny_cfg(tmp_path, "parts", t_max=100)
+    train(cfg, make_env=fake_make_env, plots=False)
+    with open(Path(cfg.out) / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"t_env": 999, "written": "after the checkpoint"}) + "\n")
+        f.write('{"t_env": 1000, "cut')  # a line cut by the kill
+    more = dataclasses.replace(cfg, t_max=250)
+    train(more, resume=True, make_env=fake_make_env, plots=False)
+    assert strip_timing(read_metrics(cfg.out)) == strip_timing(read_metrics(full.out))
+
+
+# ----------------------------------------------------------------------------- failures
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, save_interval=5)
+    calls = {"n": 0}
+    real_loss = Learner.loss
+
+    def loss(self, batch):
+        calls["n"] += 1
+        value, stats = real_loss(self, batch)
+        if calls["n"] >= 12:  # the update of episode 15 (updates start at episode 4); saved at 5 and 10
+            value = value * float("nan")
+            stats = {**stats, "loss": float("nan")}
+        return value, stats
+
+    monkeypatch.setattr(Learner, "loss", loss)
+    with pytest.raises(StopTraining, match=r"non-finite loss .* last good checkpoint .*t_env=50\)"):
+        train(cfg, make_env=fake_make_env, plots=False)
+    ck = torch.load(Path(cfg.out) / "checkpoint.pt", weights_only=True)
+    assert ck["counters"]["episode"] == 10
+    for v in ck["learner"]["agent"].values():
+        assert torch.isfinite(v).all()
+
+
+def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
+    out = tmp_path / "sig"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "res_core.cli", "--env", "predator_prey", "--algo", "res_qmix", "--t-max", "1000000",
+         "--batch-size", "2", "--log-interval", "25", "--test-interval", "100000", "--test-nepisode", "1", "--save-interval", "100000",
+         "--no-progress", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(tmp_path))
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not ((out / "metrics.jsonl").exists() and (out / "metrics.jsonl").read_text().count("\n") >= 1):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "interrupted; checkpoint saved" in stdout and "--resume" in stdout
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["counters"]["t_env"] >= 25
+    assert read_metrics(out)[-1]["t_env"] == ck["counters"]["t_env"]  # logged up to the stop
+
+
+def test_cli_errors_before_anything_starts(tmp_path, capsys):
+    from res_core.cli import res_train_main
+    assert res_train_main(["--env", "nope", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown env 'nope'" in err and "predator_prey" in err
+    assert res_train_main(["--lr", "-1", "--gamma", "2", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "lr must be > 0" in err and "gamma must be in [0, 1]" in err
+    assert not (tmp_path / "x").exists()
+    assert res_train_main(["--list"]) == 0
+    out = capsys.readouterr().out
+    assert "res_qmix" in out and "covert_communication" in out and "scripted" in out
+
+
+# ----------------------------------------------------------------------------- value estimates
+def test_q_estimate_and_true_return_on_hand_built_episodes(tmp_path):
+    """test_round: the mixer's Q_tot of the joint action actually taken at each step vs the
+    discounted return collected from that step, averaged over all steps of the test episodes."""
+    rewards = [1.0, 0.0, 2.0, 0.5]
+    cfg = tiny_cfg(tmp_path, gamma=0.9, test_nepisode=3)
+    torch.manual_seed(0)
+    env = FakeEnv(limit=4, rewards=rewards)
+    L = Learner(cfg, 2, 3, 4, 6)
+    got = run_test_round(cfg, env, L, test_round_index=0)
+    # by hand: replay each greedy episode step by step with the agent and the mixer
+    q_all, ret_all = [], []
+    disc = [sum(0.9 ** (k - t) * rewards[k] for k in range(t, 4)) for t in range(4)]
+    for i in range(3):
+        env.reset(derive_seed(cfg.seed, 1, 0, i))
+        h = L.agent.init_hidden(1)
+        last = torch.full((1, 2), -1)
+        with torch.no_grad():
+            for t in range(4):
+                obs, state, avail = env.get_obs(), env.get_state(), env.get_avail_actions()
+                qs, h = L.agent.step(L.agent.build_inputs(torch.from_numpy(obs)[None], last), h)
+                a = res_core.greedy_actions(qs[0], torch.from_numpy(avail))
+                q_all.append(float(L.mixer(qs[0, torch.arange(2), a][None], torch.from_numpy(state)[None])))
+                ret_all.append(disc[t])
+                env.step(a.numpy())
+                last = a[None]
+    assert got["q_estimate"] == pytest.approx(np.mean(q_all), rel=1e-5, abs=1e-6)
+    assert got["true_return"] == pytest.approx(np.mean(ret_all))
+    assert got["bias"] == pytest.approx(np.mean(q_all) - np.mean(ret_all), rel=1e-5, abs=1e-6)
+    assert got["test_return_mean"] == pytest.approx(sum(rewards))
+
+
+@pytest.mark.parametrize("algo", ["res_qmix", "qmix"])
+def test_learns_the_fake_coordination_task(algo, tmp_path):
+    """End to end: the greedy team learns to pick action 0 together (return 5 of 5)."""
+    cfg = tiny_cfg(tmp_path, algo=algo, t_max=1000, batch_size=8, buffer_size=200, test_interval=1000,
+                   log_interval=1000, test_nepisode=8, target_update_interval=10, epsilon_anneal_time=500)
+    train(cfg, make_env=fake_make_env, plots=False)
+    rows = read_metrics(cfg.out)
+    assert rows[-1]["test_return_mean"] >= 4.0, rows[-1]
+    assert rows[-1]["q_estimate"] > 0.5
+
+
+def test_epsilon_schedule_and_rollout_respects_avail(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    assert epsilon_at(cfg, 0) == 1.0 and epsilon_at(cfg, 100) == pytest.approx(0.05) and epsilon_at(cfg, 10**6) == pytest.approx(0.05)
+    L = Learner(cfg, 2, 3, 4, 6)
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        ep, _ = run_episode(FakeEnv(), L.agent, k, 1.0, rng)
+        assert not (ep.actions[0, :, 0] == 2).any()  # agent 0's action 2 is never available
