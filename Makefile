@@ -24,7 +24,7 @@ demo: develop
 	$(BIN)/python -m res_core.demo
 
 train: develop
-	$(BIN)/res-train --env predator_prey --algo res_qmix --t-max 20000 --seed 0 --out runs/quickstart
+	$(BIN)/res-train --env predator_prey --algo res_qmix --t-max 40000 --seed 0 --out runs/quickstart
 
 bench: develop
 	$(BIN)/python bench/ops.py

@@ -6,6 +6,7 @@ The operators take torch tensors and run in Rust on CPU (pure PyTorch on CUDA); 
 `res_core.compat` for PyMARL adapters.
 """
 
+from . import ops
 from .ops import (
     QMixWeights,
     discounted_returns,
@@ -24,18 +25,4 @@ from .ops import (
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "QMixWeights",
-    "greedy_actions",
-    "subspace_utilities",
-    "subspace_mask",
-    "softmax_value",
-    "qmix_subspace_target",
-    "vdn_subspace_target",
-    "full_space_target",
-    "discounted_returns",
-    "td_lambda_targets",
-    "lambda_returns",
-    "set_num_threads",
-    "get_num_threads",
-]
+__all__ = list(ops.__all__)  # the operators, QMixWeights and the thread controls
