@@ -162,8 +162,10 @@ def test_resume_equals_uninterrupted(tmp_path):
     first = train(cfg, make_env=fake_make_env, plots=False, stop_after_episodes=17)
     assert first.reason == "signal" and first.t_env == 85
     assert read_metrics(cfg.out)[-1]["final"]  # the end-of-run line, dropped on resume
+    assert not (Path(cfg.out) / "done.json").exists()  # interrupted, not finished
     second = train(cfg, resume=True, make_env=fake_make_env, plots=False)
     assert second.t_env == 250 and second.reason == "t_max"
+    assert json.loads((Path(cfg.out) / "done.json").read_text())["t_env"] == 250
     assert strip_timing(read_metrics(cfg.out)) == strip_timing(read_metrics(full.out))
     sd_a = torch.load(Path(full.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
     sd_b = torch.load(Path(cfg.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
@@ -179,8 +181,10 @@ def test_resume_after_kill_drops_lines_after_checkpoint_and_extends_t_max(tmp_pa
     with open(Path(cfg.out) / "metrics.jsonl", "a") as f:
         f.write(json.dumps({"t_env": 999, "written": "after the checkpoint"}) + "\n")
         f.write('{"t_env": 1000, "cut')  # a line cut by the kill
+    assert json.loads((Path(cfg.out) / "done.json").read_text())["t_env"] == 100
     more = dataclasses.replace(cfg, t_max=250)
     train(more, resume=True, make_env=fake_make_env, plots=False)
+    assert json.loads((Path(cfg.out) / "done.json").read_text())["t_env"] == 250
     assert strip_timing(read_metrics(cfg.out)) == strip_timing(read_metrics(full.out))
 
 

@@ -44,6 +44,7 @@ from res_core.learn.learner import Learner, NonFiniteLossError, value_estimates
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 CONFIG = "config.json"
+DONE = "done.json"  # written only when a run reaches t_max: how res-sweep tells finished from interrupted
 CHECKPOINT_FORMAT = 1
 
 # Purposes of the derived seeds / generators.
@@ -336,6 +337,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
         progress = tqdm(total=cfg.t_max, initial=min(c["t_env"], cfg.t_max), unit="step", dynamic_ncols=True,
                         desc=f"{cfg.algo} {cfg.env}", file=sys.stderr)
 
+    (out / DONE).unlink(missing_ok=True)  # a resumed run is unfinished until it reaches its new t_max
     reason, episodes_this_call, row = "t_max", 0, None
     try:
         while c["t_env"] < cfg.t_max:
@@ -411,4 +413,8 @@ def train(cfg: TrainConfig, *, resume: bool = False,
             plot_paths = plot_runs([out], out / "plots")
         except ImportError as e:  # matplotlib missing: training results are still complete
             print(f"res-train: no plots ({e}); install matplotlib and run res-plot {out}", file=sys.stderr)
+    if reason == "t_max":
+        tmp = out / (DONE + ".tmp")
+        tmp.write_text(json.dumps({"reason": reason, "t_env": c["t_env"], "episode": c["episode"], "time": time.time()}) + "\n")
+        os.replace(tmp, out / DONE)
     return TrainResult(out=out, t_env=c["t_env"], episode=c["episode"], reason=reason, plots=plot_paths, last_metrics=row)
