@@ -1,0 +1,584 @@
+"""``res-sweep``: a grid of ``res-train`` runs (tasks x methods x seeds) scheduled as Ray tasks.
+
+    res-sweep --envs predator_prey,physical_deception --algos qmix,res_qmix,re_qmix,s_qmix \\
+              --seeds 0-4 --t-max 300000 --out sweeps/NAME [--address RAY_ADDRESS] [--cpus-per-run 1] \\
+              [any other res-train option, passed through: --test-nepisode 32 --lr 1e-3 ...]
+
+Every combination is one ``res-train`` run, in its own directory ``OUT/<env>-<algo>-s<seed>``,
+executed as a *subprocess* of a Ray task, so that a crash, an out-of-memory kill or a ``kill -9`` of
+one run is isolated from the others and from the sweep. Locally Ray is started on this machine's
+cores (``--num-cpus`` to use fewer); ``--address`` joins an existing cluster (``ray start --head``
+on one node, ``ray start --address=HEAD:6379`` on the others, then ``--address HEAD:6379`` or
+``--address auto`` on the head). On a cluster ``--out`` must be on a filesystem every node sees.
+
+Re-running the same command is how a sweep is continued: a run is *finished* when its last
+metrics line has ``t_env >= t_max`` (and it has a checkpoint) and is skipped; a run with a
+checkpoint that is not finished is continued with ``res-train --resume RUN_DIR --t-max N``; a run
+directory without a checkpoint (killed before its first checkpoint) is started afresh. Raising
+``--t-max`` and re-running extends every run.
+
+While it runs, a summary of the runs done / running / queued / failed with their latest returns is
+printed every ``--refresh`` seconds and written to ``OUT/sweep_status.json``. A failed run is
+reported with the end of its log (``RUN_DIR/train.log``) and does not stop the others; the exit code
+is 0 when every run finished, 1 otherwise. Ctrl-C (or SIGTERM) stops the runs cleanly: each
+``res-train`` receives SIGTERM, writes its checkpoint and exits; re-run the command to continue.
+
+``OUT/sweep.json`` records the grid (merged over invocations), which ``res-report`` uses to list
+missing runs. Ray is optional: ``pip install res_core[sweep]``.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+INSTALL_HINT = "res-sweep needs Ray: pip install res_core[sweep]   (or: pip install 'ray>=2.9')"
+MANIFEST = "sweep.json"
+STATUS = "sweep_status.json"
+ATTEMPT = "sweep_attempt.json"  # written in each run directory by the task running it
+TRAIN_LOG = "train.log"
+METRICS = "metrics.jsonl"
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+DONE_MARKER = "done.json"  # honoured if res-train writes one (see is_finished)
+
+# res-train options the sweep sets itself (per run); they cannot be passed through.
+RESERVED = ("--env", "--algo", "--seed", "--seeds", "--out", "--t-max", "--resume", "--list", "--config")
+
+
+# ----------------------------------------------------------------------------- grid and run state
+def parse_list(s: str) -> list[str]:
+    items = [x.strip() for x in s.split(",") if x.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"empty list {s!r}")
+    return items
+
+
+def parse_seeds(s: str) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,2,5' -> [0, 2, 5]; '0-2,7' -> [0, 1, 2, 7]."""
+    seeds: list[int] = []
+    try:
+        for part in parse_list(s):
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad seeds {s!r}: use e.g. 0-4 or 0,1,2") from None
+    if any(x < 0 for x in seeds):
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {s!r}")
+    return sorted(dict.fromkeys(seeds))
+
+
+def run_name(env: str, algo: str, seed: int) -> str:
+    return f"{env}-{algo}-s{seed}"
+
+
+@dataclass
+class RunSpec:
+    env: str
+    algo: str
+    seed: int
+    dir: Path
+
+    @property
+    def name(self) -> str:
+        return self.dir.name
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+    """The parseable lines of RUN_DIR/metrics.jsonl (a torn last line of a killed run is ignored)."""
+    path = Path(run_dir) / METRICS
+    rows: list[dict[str, Any]] = []
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, OSError):
+        return rows
+    for line in text.splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
+def last_metrics(run_dir: Path) -> Optional[dict[str, Any]]:
+    rows = read_metrics(run_dir)
+    return rows[-1] if rows else None
+
+
+def is_finished(run_dir: Path, t_max: int) -> bool:
+    """A run is finished when it has a checkpoint and its last metrics line reached t_max.
+
+    res-train writes a final metrics line both at t_max and when stopped by a signal, and saves the
+    checkpoint before that line; so "last t_env >= t_max" is what tells a completed run from an
+    interrupted one. If res-train writes a done marker (done.json with t_env), it is used as well.
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / CHECKPOINT).exists():
+        return False
+    marker = run_dir / DONE_MARKER
+    if marker.exists():
+        try:
+            if int(json.loads(marker.read_text()).get("t_env", -1)) >= t_max:
+                return True
+        except (ValueError, json.JSONDecodeError, OSError, AttributeError):
+            pass
+    row = last_metrics(run_dir)
+    return row is not None and isinstance(row.get("t_env"), (int, float)) and row["t_env"] >= t_max
+
+
+def run_state(run_dir: Path, t_max: int) -> str:
+    """'finished', 'resume' (has a checkpoint) or 'new' (nothing usable yet)."""
+    if is_finished(run_dir, t_max):
+        return "finished"
+    if (Path(run_dir) / CHECKPOINT).exists():
+        return "resume"
+    return "new"
+
+
+def train_args(spec: RunSpec, t_max: int, extra: Sequence[str], state: str) -> list[str]:
+    """The res-train arguments for one run (without the program)."""
+    if state == "resume":
+        # Only t_max (and progress/save_interval) may change on resume; the rest comes from config.json.
+        keep = _resume_passthrough(extra)
+        return ["--resume", str(spec.dir), "--t-max", str(t_max), *keep]
+    return ["--env", spec.env, "--algo", spec.algo, "--seed", str(spec.seed), "--t-max", str(t_max),
+            "--out", str(spec.dir), *extra]
+
+
+def _resume_passthrough(extra: Sequence[str]) -> list[str]:
+    """From the pass-through options, those res-train accepts with --resume."""
+    keep: list[str] = []
+    i = 0
+    extra = list(extra)
+    while i < len(extra):
+        a = extra[i]
+        flag = a.split("=", 1)[0]
+        if flag in ("--progress", "--no-progress"):
+            keep.append(a)
+        elif flag == "--save-interval":
+            if "=" in a:
+                keep.append(a)
+            elif i + 1 < len(extra):
+                keep += [a, extra[i + 1]]
+                i += 1
+        i += 1
+    return keep
+
+
+def _now() -> str:
+    return _dt.datetime.now().isoformat(timespec="seconds")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _tail(path: Path, n: int = 25) -> str:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 64 * 1024))
+            text = f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    # tqdm writes carriage returns; keep the last state of each line.
+    lines = [ln.split("\r")[-1] for ln in text.splitlines()]
+    return "\n".join([ln for ln in lines if ln.strip()][-n:])
+
+
+# ----------------------------------------------------------------------------- one run (inside a Ray task)
+def _child_setup(niceness: Optional[int]):
+    """In the res-train child, before exec: (Linux) SIGTERM when the Ray worker that started it dies
+    (res-train then checkpoints), and the requested niceness (Ray runs its workers at niceness 15,
+    which would put the runs behind every other process on a shared machine)."""
+    def setup() -> None:
+        if niceness is not None:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, niceness)
+            except (OSError, AttributeError):  # not permitted (lowering needs privileges) or not POSIX
+                pass
+        if sys.platform.startswith("linux"):
+            try:
+                import ctypes
+                libc = ctypes.CDLL("libc.so.6", use_errno=True)
+                libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+            except Exception:  # noqa: BLE001 - best effort
+                pass
+    return setup
+
+
+def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[list[str]] = None,
+                niceness: Optional[int] = None) -> dict[str, Any]:
+    """Run ``res-train ARGS`` as a subprocess, its output appended to RUN_DIR/train.log.
+
+    Returns {"status": "done" | "failed" | "interrupted", "returncode", "error", ...}. Runs inside a
+    Ray task; usable directly too (no Ray needed).
+    """
+    rd = Path(run_dir)
+    rd.mkdir(parents=True, exist_ok=True)
+    cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "res_core.cli"]
+    cmd += args
+    attempt = {"host": socket.gethostname(), "started": time.time(), "started_iso": _now(), "cmd": cmd}
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    log_path = rd / TRAIN_LOG
+    with open(log_path, "ab") as log:
+        log.write(f"\n===== res-sweep {_now()} on {attempt['host']}: {shlex.join(cmd)}\n".encode())
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, preexec_fn=_child_setup(niceness) if os.name == "posix" else None)
+        attempt["pid"] = proc.pid
+        _write_json(rd / ATTEMPT, attempt)
+        try:
+            rc = proc.wait()
+        except BaseException:  # ray.cancel (KeyboardInterrupt) or the worker shutting down
+            proc.send_signal(signal.SIGTERM)  # res-train: finish the episode, checkpoint, exit
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            attempt.update(ended=time.time(), returncode=proc.returncode, status="interrupted")
+            _write_json(rd / ATTEMPT, attempt)
+            raise
+    finished = is_finished(rd, t_max)
+    if rc == 0 and finished:
+        status, error = "done", None
+    elif rc == 0:
+        status, error = "interrupted", "res-train stopped before t_max (a signal?); re-run the sweep to resume it"
+    else:
+        why = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+        status, error = "failed", f"res-train {why}:\n{_tail(log_path)}"
+    attempt.update(ended=time.time(), returncode=rc, status=status)
+    _write_json(rd / ATTEMPT, attempt)
+    return {"status": status, "returncode": rc, "error": error, "host": attempt["host"], "run_dir": str(rd)}
+
+
+# ----------------------------------------------------------------------------- the sweep
+@dataclass
+class RunRecord:
+    spec: RunSpec
+    state: str  # at submission: finished / resume / new
+    status: str = "queued"  # queued, running, done, skipped, failed, interrupted
+    error: Optional[str] = None
+    started: Optional[float] = None
+    ended: Optional[float] = None
+    extra: dict = field(default_factory=dict)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="res-sweep",
+        allow_abbrev=False,  # --seed/--env/--algo must not be taken for --seeds/--envs/--algos
+        description="Run a grid of res-train runs (tasks x methods x seeds) as Ray tasks; re-run to resume. "
+                    "Options not listed here are passed through to every res-train run.",
+    )
+    p.add_argument("--envs", type=parse_list, required=True, help="comma-separated tasks (res-train --list)")
+    p.add_argument("--algos", type=parse_list, required=True, help="comma-separated presets (res-train --list)")
+    p.add_argument("--seeds", type=parse_seeds, default=[0], help="seeds: 0-4, 0,1,2 or 0-2,7 (default 0)")
+    p.add_argument("--t-max", type=int, required=True, help="environment steps per run")
+    p.add_argument("--out", required=True, help="sweep directory; one run directory per combination inside")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster to join (HOST:PORT, ray://HOST:10001 or 'auto'); default: start Ray locally")
+    p.add_argument("--num-cpus", type=int, default=None, help="local Ray only: CPUs to use (default: all cores)")
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (default 1)")
+    p.add_argument("--refresh", type=float, default=30.0, help="seconds between summaries (default 30)")
+    p.add_argument("--nice", type=int, default=None,
+                   help="niceness of the res-train processes (default: that of res-sweep; Ray's workers run at 15)")
+    p.add_argument("--dry-run", action="store_true", help="print what each run would do, start nothing")
+    p.add_argument("--train-cmd", default=None,
+                   help="command that runs res-train (default: '<python> -m res_core.cli' of the Ray worker)")
+    return p
+
+
+def _check_passthrough(extra: list[str]) -> Optional[str]:
+    for a in extra:
+        flag = a.split("=", 1)[0]
+        if flag in RESERVED:
+            return f"{flag} is set by res-sweep per run; use --envs/--algos/--seeds/--t-max/--out"
+    return None
+
+
+def _validate_names(envs: list[str], algos: list[str]) -> Optional[str]:
+    try:
+        from res_core.learn.config import PRESETS, env_names
+    except Exception:  # noqa: BLE001 - the trainer is not importable here: let res-train judge
+        return None
+    errs = []
+    valid_envs = env_names()
+    bad_envs = [e for e in envs if e not in valid_envs]
+    if bad_envs:
+        errs.append(f"unknown env(s) {', '.join(bad_envs)}; valid: {', '.join(valid_envs)}")
+    bad_algos = [a for a in algos if a not in PRESETS]
+    if bad_algos:
+        errs.append(f"unknown algo(s) {', '.join(bad_algos)}; valid: {', '.join(PRESETS)}")
+    return "; ".join(errs) or None
+
+
+def _update_manifest(out: Path, args, extra: list[str], specs: list[RunSpec], argv: list[str]) -> None:
+    path = out / MANIFEST
+    old: dict[str, Any] = {}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (json.JSONDecodeError, OSError):
+            old = {}
+    runs = {r["dir"]: r for r in old.get("runs", []) if isinstance(r, dict) and "dir" in r}
+    for s in specs:
+        runs[s.name] = {"env": s.env, "algo": s.algo, "seed": s.seed, "dir": s.name, "t_max": args.t_max}
+    invocations = old.get("invocations", [])
+    invocations.append({"time": _now(), "argv": argv, "t_max": args.t_max,
+                        "envs": args.envs, "algos": args.algos, "seeds": args.seeds, "extra": extra})
+    manifest = {
+        "envs": list(dict.fromkeys(old.get("envs", []) + args.envs)),
+        "algos": list(dict.fromkeys(old.get("algos", []) + args.algos)),
+        "seeds": sorted(set(old.get("seeds", [])) | set(args.seeds)),
+        "t_max": args.t_max,
+        "extra": extra,
+        "runs": sorted(runs.values(), key=lambda r: (r["env"], r["algo"], r["seed"])),
+        "invocations": invocations[-50:],
+    }
+    _write_json(path, manifest)
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def _summary(records: list[RunRecord], t_max: int, out: Path, t0: float, final: bool = False) -> str:
+    counts: dict[str, int] = {}
+    for r in records:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    order = ("done", "skipped", "running", "queued", "failed", "interrupted")
+    head = ", ".join(f"{counts[k]} {k}" for k in order if counts.get(k))
+    elapsed = time.time() - t0
+    lines = [f"res-sweep [{_now()}, {elapsed / 60:.1f} min{' , final' if final else ''}] {len(records)} runs: {head}"]
+    w = max(len(r.spec.name) for r in records)
+    lines.append(f"  {'run':<{w}}  {'status':<11} {'t_env':>9} {'return':>8} {'test':>8} {'q_est':>8} {'true':>8} {'steps/s':>8}")
+    status_rows = []
+    for r in records:
+        row = last_metrics(r.spec.dir) or {}
+        t_env = row.get("t_env")
+        lines.append(
+            f"  {r.spec.name:<{w}}  {r.status:<11} {_fmt(t_env):>9} {_fmt(row.get('return_mean')):>8} "
+            f"{_fmt(row.get('test_return_mean')):>8} {_fmt(row.get('q_estimate')):>8} {_fmt(row.get('true_return')):>8} "
+            f"{_fmt(row.get('steps_per_s'), 0):>8}")
+        status_rows.append({"run": r.spec.name, "env": r.spec.env, "algo": r.spec.algo, "seed": r.spec.seed,
+                            "status": r.status, "t_env": t_env, "t_max": t_max,
+                            "return_mean": row.get("return_mean"), "test_return_mean": row.get("test_return_mean"),
+                            "q_estimate": row.get("q_estimate"), "true_return": row.get("true_return"),
+                            "error": r.error})
+    try:
+        _write_json(out / STATUS, {"time": _now(), "t_max": t_max, "counts": counts, "runs": status_rows})
+    except OSError:
+        pass
+    return "\n".join(lines)
+
+
+def _import_ray():
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return None
+    return ray
+
+
+def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = _parser()
+    argv_list = list(argv) if argv is not None else sys.argv[1:]
+    args, extra = parser.parse_known_args(argv_list)
+    if extra and extra[0] == "--":
+        extra = extra[1:]
+    err = _check_passthrough(extra)
+    if err:
+        parser.error(err)
+    if args.t_max <= 0:
+        parser.error(f"--t-max must be > 0, got {args.t_max}")
+    if args.cpus_per_run <= 0:
+        parser.error(f"--cpus-per-run must be > 0, got {args.cpus_per_run}")
+    err = _validate_names(args.envs, args.algos)
+    if err:
+        print(f"res-sweep: {err}", file=sys.stderr)
+        return 2
+
+    out = Path(args.out).resolve()
+    specs = [RunSpec(e, a, s, out / run_name(e, a, s)) for e in args.envs for a in args.algos for s in args.seeds]
+    records = [RunRecord(spec=s, state=run_state(s.dir, args.t_max)) for s in specs]
+    train_cmd = shlex.split(args.train_cmd) if args.train_cmd else None
+    niceness = args.nice
+    if niceness is None and hasattr(os, "getpriority"):
+        niceness = os.getpriority(os.PRIO_PROCESS, 0)
+
+    if args.dry_run:
+        for r in records:
+            what = "skip (finished)" if r.state == "finished" else \
+                "res-train " + shlex.join(train_args(r.spec, args.t_max, extra, r.state))
+            print(f"{r.spec.name}: {what}")
+        return 0
+
+    out.mkdir(parents=True, exist_ok=True)
+    if all(r.state == "finished" for r in records):
+        _update_manifest(out, args, extra, specs, argv_list)
+        for r in records:
+            r.status = "skipped"
+        print(_summary(records, args.t_max, out, time.time(), final=True))
+        print(f"res-sweep: all {len(records)} runs already finished (nothing to do); report: res-report {args.out}")
+        return 0
+
+    ray = _import_ray()
+    if ray is None:
+        print(INSTALL_HINT, file=sys.stderr)
+        return 3
+
+    out.mkdir(parents=True, exist_ok=True)
+    _update_manifest(out, args, extra, specs, argv_list)
+
+    started_ray = False
+    if not ray.is_initialized():
+        if args.address:
+            ray.init(address=args.address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=args.num_cpus or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
+        started_ray = True
+    res = ray.cluster_resources()
+    print(f"res-sweep: {len(specs)} runs ({len(args.envs)} envs x {len(args.algos)} algos x {len(args.seeds)} seeds), "
+          f"t_max {args.t_max}, {args.cpus_per_run:g} CPU per run, Ray with {res.get('CPU', 0):g} CPUs"
+          f"{' at ' + args.address if args.address else ' (local)'}; out {out}", flush=True)
+
+    remote_run = ray.remote(num_cpus=args.cpus_per_run, max_retries=0)(execute_run)
+    t0 = time.time()
+    futures: dict[Any, RunRecord] = {}
+    # Submit seed-major (every method's seed 0 first), so a sweep stopped early has comparable runs.
+    for r in sorted(records, key=lambda r: (r.spec.seed, args.envs.index(r.spec.env), args.algos.index(r.spec.algo))):
+        if r.state == "finished":
+            r.status = "skipped"
+            continue
+        if r.state == "new" and r.spec.dir.exists():
+            # Killed before its first checkpoint: nothing to resume; keep the log, start afresh.
+            for name in (METRICS, CONFIG, CHECKPOINT + ".tmp", METRICS + ".tmp"):
+                try:
+                    (r.spec.dir / name).unlink()
+                except FileNotFoundError:
+                    pass
+        futures[remote_run.remote(train_args(r.spec, args.t_max, extra, r.state), str(r.spec.dir), args.t_max,
+                                  train_cmd, niceness)] = r
+
+    stop = {"requested": False}
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        def on_signal(signum, frame):  # noqa: ARG001
+            stop["requested"] = True
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, on_signal)
+
+    def refresh_running() -> None:
+        for r in futures.values():
+            if r.status != "queued":
+                continue
+            try:
+                att = json.loads((r.spec.dir / ATTEMPT).read_text())
+            except (FileNotFoundError, json.JSONDecodeError, OSError):
+                continue
+            if att.get("started", 0) >= t0 - 1 and "ended" not in att:
+                r.status, r.started = "running", att["started"]
+
+    pending = list(futures)
+    last_print = 0.0
+    try:
+        while pending and not stop["requested"]:
+            ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            for f in ready:
+                r = futures[f]
+                try:
+                    result = ray.get(f)
+                    r.status, r.error = result["status"], result["error"]
+                except Exception as e:  # noqa: BLE001 - the task itself failed (worker died, ...)
+                    r.status, r.error = "failed", f"Ray task failed: {type(e).__name__}: {e}"
+                r.ended = time.time()
+                if r.status != "done":
+                    print(f"res-sweep: {r.spec.name} {r.status}: {r.error}", file=sys.stderr, flush=True)
+                else:
+                    print(f"res-sweep: {r.spec.name} done", flush=True)
+            refresh_running()
+            if time.time() - last_print >= args.refresh:
+                print(_summary(records, args.t_max, out, t0), flush=True)
+                last_print = time.time()
+        if stop["requested"] and pending:
+            print("res-sweep: stopping: each running res-train gets SIGTERM and checkpoints; "
+                  "re-run the same command to resume", file=sys.stderr, flush=True)
+            host = socket.gethostname()
+            for f in pending:
+                r = futures[f]
+                try:  # this machine's runs: SIGTERM straight to res-train (it checkpoints and exits)
+                    att = json.loads((r.spec.dir / ATTEMPT).read_text())
+                    if att.get("host") == host and "ended" not in att and att.get("started", 0) >= t0 - 1:
+                        os.kill(int(att["pid"]), signal.SIGTERM)
+                except (OSError, ValueError, KeyError, json.JSONDecodeError):
+                    pass
+            try:
+                ready, rest = ray.wait(pending, num_returns=len(pending), timeout=180)
+            except Exception:  # noqa: BLE001
+                ready, rest = [], pending
+            for f in rest:
+                ray.cancel(f)  # elsewhere on a cluster: KeyboardInterrupt in the task -> SIGTERM to res-train
+            for f in pending:
+                r = futures[f]
+                try:
+                    ray.get(f, timeout=60)
+                except Exception:  # noqa: BLE001 - cancelled
+                    pass
+                if is_finished(r.spec.dir, args.t_max):
+                    r.status, r.error = "done", None
+                else:
+                    r.status, r.error = "interrupted", "sweep stopped; re-run to resume"
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        print(_summary(records, args.t_max, out, t0, final=True), flush=True)
+        if started_ray:
+            ray.shutdown()
+
+    bad = [r for r in records if r.status not in ("done", "skipped")]
+    if bad:
+        print(f"res-sweep: {len(bad)} of {len(records)} runs did not finish: "
+              + ", ".join(f"{r.spec.name} ({r.status})" for r in bad), file=sys.stderr)
+        for r in bad:
+            if r.error:
+                print(f"--- {r.spec.name}: {r.error}", file=sys.stderr)
+        print("res-sweep: re-run the same command to retry / resume them", file=sys.stderr)
+        return 1
+    print(f"res-sweep: all {len(records)} runs finished; report: res-report {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(res_sweep_main())

@@ -1,0 +1,212 @@
+"""res-report on hand-made run directories whose means and confidence intervals are known in closed form.
+
+The metrics are linear in t_env and in the seed, so every expected number below is computed here by
+hand (Student-t quantiles are the tabulated constants, not res_core.report's own t_quantile).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import matplotlib  # noqa: F401  (required: part of the train extra)
+
+from res_core import report  # noqa: E402
+from res_core.report import collect, curve, final_table, normalized_return_curves, res_report_main, t_quantile  # noqa: E402
+
+T975 = {1: 12.706204736174698, 2: 4.302652729749464, 3: 3.182446305284263, 4: 2.7764451051977987}
+T_MAX = 4000
+BASE = {("predator_prey", "qmix"): 0.0, ("predator_prey", "res_qmix"): 10.0,
+        ("world", "qmix"): 5.0, ("world", "res_qmix"): 1.0}
+STEPS = [1000, 2000, 3000, 4000]
+# Exceptions to the regular grid: an incomplete run, a run logged at other steps, a missing run.
+SHORT = ("predator_prey", "qmix", 2)  # stops at 3000
+OFFGRID = ("predator_prey", "res_qmix", 1)  # logged at 1000, 2500, 4000
+MISSING = ("world", "res_qmix", 2)
+
+
+def ret(env, algo, seed, t):
+    """The hand-made test return of a run at step t."""
+    return BASE[(env, algo)] + seed + t / 1000.0
+
+
+def make_run(root: Path, env: str, algo: str, seed: int) -> Path:
+    d = root / f"{env}-{algo}-s{seed}"
+    d.mkdir(parents=True)
+    steps = STEPS
+    if (env, algo, seed) == SHORT:
+        steps = [1000, 2000, 3000]
+    if (env, algo, seed) == OFFGRID:
+        steps = [1000, 2500, 4000]
+    cfg = {"env": env, "algo": algo, "seed": seed, "t_max": T_MAX, "lr": 5e-4, "gamma": 0.99,
+           "res_lambda": 0.05 if algo.startswith("res") else 0.0, "out": str(d),
+           "_meta": {"versions": {"python": "3", "torch": "2"}, "torch_threads": 1}}
+    (d / "config.json").write_text(json.dumps(cfg))
+    rows = []
+    for t in steps:
+        q, true = 10.0 + 2 * seed, 4.0 + seed  # bias 6 + seed, normalized (6 + seed) / (4 + seed)
+        rows.append({"t_env": t, "episode": t // 25, "return_mean": 0.5 * t / 1000, "test_return_mean": ret(env, algo, seed, t),
+                     "q_estimate": q, "true_return": true, "bias": q - true, "normalized_bias": (q - true) / abs(true),
+                     "test_t_env": t, "loss": 1.0, "td_error_abs": 0.5, "epsilon": 0.05, "steps_per_s": 100.0,
+                     "update_ms": 5.0, "final": False})
+    if (env, algo, seed) == ("world", "qmix", 0):
+        # A final line repeating the last test round (same test_t_env): must not count twice.
+        rows.append({**rows[-1], "t_env": 4000, "final": True})
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    if (env, algo, seed) == ("world", "qmix", 1):
+        text += '{"t_env": 41'  # a torn last line of a killed run: ignored
+    (d / "metrics.jsonl").write_text(text)
+    return d
+
+
+@pytest.fixture()
+def sweep_dir(tmp_path) -> Path:
+    root = tmp_path / "sweep"
+    root.mkdir()
+    runs = []
+    for env in ("predator_prey", "world"):
+        for algo in ("qmix", "res_qmix"):
+            for seed in (0, 1, 2):
+                runs.append({"env": env, "algo": algo, "seed": seed, "dir": f"{env}-{algo}-s{seed}", "t_max": T_MAX})
+                if (env, algo, seed) != MISSING:
+                    make_run(root, env, algo, seed)
+    (root / "sweep.json").write_text(json.dumps({"envs": ["predator_prey", "world"], "algos": ["qmix", "res_qmix"],
+                                                 "seeds": [0, 1, 2], "t_max": T_MAX, "runs": runs}))
+    return root
+
+
+def ci(values):
+    v = np.asarray(values, float)
+    n = v.size
+    return v.mean(), T975[n - 1] * v.std(ddof=1) / math.sqrt(n)
+
+
+def test_t_quantile_matches_tables():
+    for df, q in T975.items():
+        assert t_quantile(0.975, df) == pytest.approx(q, rel=1e-10)
+    assert t_quantile(0.995, 10) == pytest.approx(3.169272672616, rel=1e-9)
+    assert t_quantile(0.025, 3) == pytest.approx(-T975[3], rel=1e-10)
+
+
+def test_collect_lists_missing_and_incomplete(sweep_dir):
+    col = collect([sweep_dir])
+    assert len(col.runs) == 11
+    assert [(m["env"], m["algo"], m["seed"]) for m in col.missing] == [MISSING]
+    incomplete = [(r.env, r.algo, r.seed) for r in col.runs if not r.finished]
+    assert incomplete == [SHORT]
+    w = next(r for r in col.runs if (r.env, r.algo, r.seed) == ("world", "qmix", 0))
+    x, y = w.series("test_return_mean")
+    assert list(x) == STEPS  # the repeated final test round is counted once
+
+
+def test_curves_aligned_on_t_env_with_known_means_and_intervals(sweep_dir):
+    col = collect([sweep_dir])
+    g = report.groups(col.runs)
+    # predator_prey / qmix: seed 2 stops at 3000, so 4000 has two seeds.
+    c = curve(g["predator_prey"]["qmix"], "test_return_mean")
+    assert list(c.x) == [1000, 2000, 3000, 4000]
+    for j, t in enumerate([1000, 2000, 3000]):
+        m, h = ci([ret("predator_prey", "qmix", s, t) for s in (0, 1, 2)])
+        assert c.n[j] == 3 and c.mean[j] == pytest.approx(m) and c.half[j] == pytest.approx(h)
+    m, h = ci([ret("predator_prey", "qmix", s, 4000) for s in (0, 1)])
+    assert c.n[3] == 2 and c.mean[3] == pytest.approx(4.5) and c.half[3] == pytest.approx(h)
+    assert h == pytest.approx(12.706204736174698 * math.sqrt(0.5) / math.sqrt(2))
+    # predator_prey / res_qmix: seed 1 logged at 1000, 2500, 4000. The grid is the union; the others
+    # are interpolated at 2500 and seed 1 at 2000 and 3000 (exact here: the metric is linear in t).
+    c = curve(g["predator_prey"]["res_qmix"], "test_return_mean")
+    assert list(c.x) == [1000, 2000, 2500, 3000, 4000]
+    for j, t in enumerate(c.x):
+        m, h = ci([ret("predator_prey", "res_qmix", s, t) for s in (0, 1, 2)])
+        assert c.n[j] == 3 and c.mean[j] == pytest.approx(m) and c.half[j] == pytest.approx(h)
+    assert c.mean[2] == pytest.approx(13.5) and c.half[2] == pytest.approx(T975[2] / math.sqrt(3))
+    # bias: 6 + seed at every step -> 7 +- t(0.975, 2) / sqrt(3)
+    c = curve(g["world"]["qmix"], "bias")
+    assert np.allclose(c.mean, 7.0) and np.allclose(c.half, T975[2] / math.sqrt(3))
+
+
+def test_final_table(sweep_dir):
+    rows = {(r["env"], r["algo"]): r for r in final_table(collect([sweep_dir]), 0.95)}
+    m, h, n = rows[("predator_prey", "qmix")]["test_return_mean"]
+    em, eh = ci([4.0, 5.0, 5.0])  # last test rounds: seed 0 at 4000, seed 1 at 4000, seed 2 at 3000
+    assert (n, m, h) == (3, pytest.approx(em), pytest.approx(eh))
+    m, h, n = rows[("world", "res_qmix")]["test_return_mean"]
+    em, eh = ci([5.0, 6.0])  # seeds 0 and 1 only (seed 2 missing)
+    assert (n, m, h) == (2, pytest.approx(em), pytest.approx(eh))
+    for key in rows:
+        m, h, n = rows[key]["bias"]
+        assert m == pytest.approx(7.0 if n == 3 else 6.5)
+    # second half of training (t_env >= 2000): mean per run, then the interval over seeds
+    m, h, n = rows[("predator_prey", "qmix")]["test_return_mean_2nd_half"]
+    em, eh = ci([np.mean([2, 3, 4]), np.mean([3, 4, 5]), np.mean([4, 5])])
+    assert m == pytest.approx(em) and h == pytest.approx(eh)
+    # normalized bias over the second half: per run (mean estimate - mean true) / |mean true|
+    m, h, n = rows[("world", "qmix")]["normalized_bias_2nd_half"]
+    em, eh = ci([(6 + s) / (4 + s) for s in (0, 1, 2)])
+    assert m == pytest.approx(em) and h == pytest.approx(eh)
+
+
+def test_normalized_return_across_tasks(sweep_dir):
+    grid, curves, bounds = normalized_return_curves(collect([sweep_dir]).runs)
+    # predator_prey: min of the methods' mean curves = QMIX at 1000 (1 + 1), max = RES-QMIX at 4000 (11 + 4)
+    assert bounds["predator_prey"] == pytest.approx((2.0, 15.0))
+    # world: min = RES-QMIX (seeds 0, 1) at 1000 = 1 + 0.5 + 1, max = QMIX at 4000 = 5 + 1 + 4
+    assert bounds["world"] == pytest.approx((2.5, 10.0))
+    j = list(grid).index(2000)
+    pp = [(ret("predator_prey", "qmix", s, 2000) - 2.0) / 13.0 for s in (0, 1, 2)]
+    wo = [(ret("world", "qmix", s, 2000) - 2.5) / 7.5 for s in (0, 1, 2)]
+    mean = (np.mean(pp) + np.mean(wo)) / 2
+    half = T975[2] * math.sqrt(np.var(pp, ddof=1) / 3 + np.var(wo, ddof=1) / 3) / 2
+    assert curves["qmix"].mean[j] == pytest.approx(mean)
+    assert curves["qmix"].half[j] == pytest.approx(half)
+    # RES-QMIX in world has 2 seeds: df = min(n_k) - 1 = 1
+    pp = [(ret("predator_prey", "res_qmix", s, 2000) - 2.0) / 13.0 for s in (0, 1, 2)]
+    wo = [(ret("world", "res_qmix", s, 2000) - 2.5) / 7.5 for s in (0, 1)]
+    half = T975[1] * math.sqrt(np.var(pp, ddof=1) / 3 + np.var(wo, ddof=1) / 2) / 2
+    assert curves["res_qmix"].mean[j] == pytest.approx((np.mean(pp) + np.mean(wo)) / 2)
+    assert curves["res_qmix"].half[j] == pytest.approx(half)
+
+
+def test_res_report_writes_report_and_figures(sweep_dir, capsys):
+    assert res_report_main([str(sweep_dir), "--log-scale"]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert "Missing runs (1)" in text and "world / res_qmix / seed 2" in text
+    assert "Incomplete runs (1)" in text and "predator_prey / qmix / seed 2: t_env 3000 of 4000" in text
+    m, h = ci([4.0, 5.0, 5.0])
+    assert f"| predator-prey | QMIX | 3 | 3000-4000 | {m:.2f} ± {h:.2f} |" in text
+    assert f"| world | RES-QMIX | 2 | 4000 | {5.5:.2f} ± {ci([5.0, 6.0])[1]:.2f} |" in text
+    for name in ("learning_curves", "value_estimates", "value_estimates_log", "normalized_bias",
+                 "normalized_returns", "ablation"):
+        png = sweep_dir / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"(figures/{name}.png)" in text
+    assert "The paper's claims" in text
+    # predator_prey: RES-QMIX returns 10 above QMIX's with small spread; equal biases
+    claims = text.split("The paper's claims")[1].split("## Figures")[0]
+    pp = claims.split("**world**")[0]
+    assert "RES-QMIX test return minus QMIX test return: final" in pp
+    assert pp.count("(RES-QMIX higher, interval excludes 0)") == 2
+    assert "RES-QMIX bias minus QMIX bias (2nd half): " in pp and "not distinguishable" in pp.split("bias minus")[1].split("\n")[0]
+    assert "QMIX (3 seeds): bias (estimate - true return) over the 2nd half of training 7.00 ± 2.48, overestimation" in pp
+
+
+def test_smoothing_is_a_centred_moving_average():
+    y = np.array([0.0, 3.0, 6.0, 0.0, 9.0])
+    assert np.allclose(report.smooth_series(y, 3), [1.5, 3.0, 3.0, 5.0, 4.5])
+    assert np.allclose(report.smooth_series(y, 1), y)
+
+
+def test_res_report_on_run_dirs_with_notes(sweep_dir, tmp_path):
+    notes = tmp_path / "notes.md"
+    notes.write_text("## What it shows\n\nHand-written findings.\n")
+    runs = [str(sweep_dir / "predator_prey-qmix-s0"), str(sweep_dir / "predator_prey-res_qmix-s0")]
+    out = tmp_path / "rep"
+    assert res_report_main(runs + ["--out", str(out), "--notes", str(notes), "--title", "Two runs", "--smooth", "3"]) == 0
+    text = (out / "REPORT.md").read_text()
+    assert text.startswith("# Two runs") and "Hand-written findings." in text
+    assert "Missing runs" not in text and "All expected runs are present and finished." in text
+    assert "moving average over 3 logged points" in text
+    assert (out / "figures" / "ablation.png").exists()
+    assert res_report_main([str(tmp_path / "nope")]) == 2

@@ -1,0 +1,155 @@
+"""res-sweep: a tiny real sweep through a local Ray (2 methods x 2 seeds x a few hundred steps), a run
+killed mid-way (the others finish, the sweep reports it), and the re-run that resumes it without
+recomputing the others.
+
+Ray is required (CI installs the ``sweep`` extra): if it is missing or cannot start, these tests fail.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+try:
+    import ray
+except ImportError as e:  # fail loudly, never skip: CI must have the sweep extra
+    raise ImportError("tests/test_sweep.py needs Ray: pip install res_core[sweep]") from e
+
+from res_core import sweep
+from res_core.sweep import parse_seeds, res_sweep_main
+
+ENVS = "predator_prey"
+ALGOS = ["qmix", "res_qmix"]
+SEEDS = [0, 1]
+T_MAX = 400
+# Tiny budget: 16 episodes of 25 steps; training starts after 4 episodes; a checkpoint every 2.
+TRAIN_OPTS = ["--batch-size", "4", "--buffer-size", "64", "--test-nepisode", "2", "--test-interval", "100",
+              "--log-interval", "100", "--save-interval", "2", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the module (startup is slow); res-sweep reuses an initialized Ray."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    assert ray.cluster_resources().get("CPU") == 2
+    yield ray
+    ray.shutdown()
+
+
+def sweep_argv(out: Path, t_max: int = T_MAX) -> list[str]:
+    return ["--envs", ENVS, "--algos", ",".join(ALGOS), "--seeds", "0-1", "--t-max", str(t_max), "--out", str(out),
+            "--refresh", "5", *TRAIN_OPTS]
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def check_finished_run(run_dir: Path, algo: str, seed: int, t_max: int) -> None:
+    assert (run_dir / "checkpoint.pt").exists(), run_dir
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert (cfg["env"], cfg["algo"], cfg["seed"], cfg["t_max"]) == (ENVS, algo, seed, t_max)
+    assert cfg["batch_size"] == 4 and cfg["test_nepisode"] == 2  # pass-through options reached res-train
+    rows = metrics(run_dir)
+    t = [r["t_env"] for r in rows]
+    assert t == sorted(t) and len(set(t)) == len(t), f"t_env not strictly increasing (counted twice?): {t}"
+    assert t[-1] >= t_max
+    for key in ("t_env", "episode", "return_mean", "test_return_mean", "q_estimate", "true_return", "bias",
+                "loss", "epsilon", "steps_per_s"):
+        assert key in rows[-1], key
+    assert rows[-1]["test_return_mean"] is not None
+    assert (run_dir / "train.log").exists()
+    att = json.loads((run_dir / sweep.ATTEMPT).read_text())
+    assert att["status"] == "done" and att["returncode"] == 0
+
+
+def test_parse_seeds_and_passthrough_errors(capsys):
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert parse_seeds("3,1,1") == [1, 3]
+    assert parse_seeds("0-1,5") == [0, 1, 5]
+    with pytest.raises(SystemExit):
+        res_sweep_main(["--envs", ENVS, "--algos", "qmix", "--t-max", "10", "--out", "/tmp/x", "--seed", "3"])
+    assert "--seed is set by res-sweep" in capsys.readouterr().err
+    assert res_sweep_main(["--envs", ENVS, "--algos", "nope", "--t-max", "10", "--out", "/tmp/x"]) == 2
+    assert "unknown algo" in capsys.readouterr().err
+
+
+def test_without_ray_says_how_to_install(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(sweep, "_import_ray", lambda: None)
+    rc = res_sweep_main(["--envs", ENVS, "--algos", "qmix", "--t-max", "50", "--out", str(tmp_path / "s")])
+    assert rc == 3
+    assert "pip install res_core[sweep]" in capsys.readouterr().err
+
+
+def test_dry_run_lists_the_commands(tmp_path, capsys):
+    assert res_sweep_main(sweep_argv(tmp_path / "s") + ["--dry-run"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == len(ALGOS) * len(SEEDS)
+    assert any("--algo res_qmix --seed 1 --t-max 400" in line and "--batch-size 4" in line for line in out)
+
+
+def test_sweep_kill_one_then_resume(local_ray, tmp_path):
+    out = tmp_path / "sweep"
+    dirs = {(a, s): out / f"{ENVS}-{a}-s{s}" for a in ALGOS for s in SEEDS}
+    victim = dirs[("res_qmix", 1)]
+    # A run directory left by a run killed before its first checkpoint: started afresh, not resumed.
+    stale = dirs[("qmix", 1)]
+    stale.mkdir(parents=True)
+    (stale / "metrics.jsonl").write_text('{"t_env": 25, "episode": 1}\n{"t_env": 5')
+
+    result: dict = {}
+    th = threading.Thread(target=lambda: result.setdefault("rc", res_sweep_main(sweep_argv(out))), daemon=True)
+    th.start()
+    # Kill the victim's res-train (SIGKILL: no chance to checkpoint) once it has a checkpoint, mid-way.
+    deadline = time.time() + 150
+    killed_at = None
+    while time.time() < deadline and th.is_alive():
+        att_path = victim / sweep.ATTEMPT
+        if att_path.exists() and (victim / "checkpoint.pt").exists():
+            try:
+                att = json.loads(att_path.read_text())
+            except json.JSONDecodeError:
+                continue
+            os.kill(att["pid"], signal.SIGKILL)
+            killed_at = time.time()
+            break
+        time.sleep(0.01)
+    assert killed_at is not None, "the victim run never wrote a checkpoint"
+    th.join(timeout=240)
+    assert not th.is_alive(), "the sweep did not finish"
+    assert result["rc"] == 1, "a killed run must make the sweep report failure"
+
+    victim_rows = metrics(victim) if (victim / "metrics.jsonl").exists() else []
+    assert not victim_rows or victim_rows[-1]["t_env"] < T_MAX, "the victim was not killed mid-way"
+    status = json.loads((out / sweep.STATUS).read_text())
+    by_run = {r["run"]: r for r in status["runs"]}
+    assert by_run[victim.name]["status"] == "failed"
+    assert "signal 9" in by_run[victim.name]["error"]
+    # The kill did not stop the others: all finished, every run directory complete.
+    for (a, s), d in dirs.items():
+        if d != victim:
+            assert by_run[d.name]["status"] == "done", by_run[d.name]
+            check_finished_run(d, a, s, T_MAX)
+    assert metrics(stale)[0]["t_env"] >= 100  # the stale lines are gone: started afresh
+    manifest = json.loads((out / sweep.MANIFEST).read_text())
+    assert len(manifest["runs"]) == 4 and manifest["t_max"] == T_MAX
+
+    others = [d for d in dirs.values() if d != victim]
+    before = {d: ((d / "metrics.jsonl").stat().st_mtime_ns, (d / "checkpoint.pt").stat().st_mtime_ns,
+                  len(metrics(d))) for d in others}
+
+    # Re-run the same command: the finished runs are skipped, the killed one resumes from its checkpoint.
+    assert res_sweep_main(sweep_argv(out)) == 0
+    for d in others:
+        after = ((d / "metrics.jsonl").stat().st_mtime_ns, (d / "checkpoint.pt").stat().st_mtime_ns, len(metrics(d)))
+        assert after == before[d], f"{d.name} was recomputed"
+    check_finished_run(victim, "res_qmix", 1, T_MAX)
+    log = (victim / "train.log").read_text()
+    assert "--resume" in log and "[resume]" in log
+    status = json.loads((out / sweep.STATUS).read_text())
+    assert sorted(r["status"] for r in status["runs"]) == ["done", "skipped", "skipped", "skipped"]
