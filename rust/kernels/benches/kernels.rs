@@ -1,1 +1,185 @@
-fn main(){}
+//! Criterion benchmarks of the kernels (no Python in the loop), and the single-core exp limit.
+//!
+//!     cargo bench -p res_core_kernels --bench kernels            # everything
+//!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
+//!
+//! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
+//! K=16, E=32); each on a 1-thread rayon pool and on one with all cores.
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use res_core_kernels::{
+    discounted_returns, qmix_subspace_target, softmax_value, td_lambda_targets, vdn_subspace_target, Dims, QMixWeights,
+    Real,
+};
+
+/// xorshift64*: deterministic inputs without a rand dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn normal(&mut self) -> f64 {
+        let (u, v) = (self.uniform().max(1e-300), self.uniform());
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+    fn vec<T: Real>(&mut self, len: usize, scale: f64, offset: f64) -> Vec<T> {
+        (0..len).map(|_| T::of(offset + scale * self.normal())).collect()
+    }
+}
+
+struct Problem<T> {
+    dims: Dims,
+    e: usize,
+    q: Vec<T>,
+    tq: Vec<T>,
+    w: [Vec<T>; 4],
+    tw: [Vec<T>; 4],
+}
+
+fn problem<T: Real>(states: usize, n: usize, k: usize, e: usize) -> Problem<T> {
+    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let weights = |rng: &mut Rng| {
+        let w1: Vec<T> = rng.vec::<T>(states * n * e, 0.3, 0.0).into_iter().map(|x| x.abs()).collect();
+        let w2: Vec<T> = rng.vec::<T>(states * e, 0.3, 0.0).into_iter().map(|x| x.abs()).collect();
+        [w1, rng.vec(states * e, 0.3, 0.0), w2, rng.vec(states, 0.3, 0.0)]
+    };
+    let w = weights(&mut rng);
+    let tw = weights(&mut rng);
+    Problem { dims: Dims::new(states, n, k).unwrap(), e, q: rng.vec(states * n * k, 1.0, 0.0), tq: rng.vec(states * n * k, 1.0, 0.0), w, tw }
+}
+
+fn mix<'a, T>(w: &'a [Vec<T>; 4], e: usize) -> QMixWeights<'a, T> {
+    QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e }
+}
+
+fn pools() -> Vec<(String, rayon::ThreadPool)> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mut counts = vec![1];
+    if cores > 1 {
+        counts.push(cores);
+    }
+    counts.into_iter().map(|t| (format!("t{t}"), rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap())).collect()
+}
+
+fn bench_qmix<T: Real>(c: &mut Criterion, dtype: &str) {
+    let mut g = c.benchmark_group(format!("qmix_subspace_target_{dtype}"));
+    g.measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500)).sample_size(30);
+    for (name, states, n, k) in [("mpe", 800, 3, 5), ("smac", 3840, 10, 16)] {
+        let p = problem::<T>(states, n, k, 32);
+        // elu evaluations the kernel must do: 2 networks x (n(K-1) + 1) joint actions x E
+        g.throughput(Throughput::Elements((2 * (n * (k - 1) + 1) * 32 * states) as u64));
+        let (mut out, mut greedy) = (vec![T::zero(); states], vec![0i64; states * n]);
+        for (pname, pool) in pools() {
+            g.bench_function(BenchmarkId::new(name, &pname), |b| {
+                b.iter(|| {
+                    pool.install(|| {
+                        qmix_subspace_target(&p.q, &p.tq, mix(&p.w, p.e), mix(&p.tw, p.e), None, p.dims, 0.05, false, &mut out, &mut greedy)
+                            .unwrap()
+                    })
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+fn bench_small_ops(c: &mut Criterion) {
+    let mut g = c.benchmark_group("ops_f32_smac");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    let (states, n, k) = (3840, 10, 16);
+    let p = problem::<f32>(states, n, k, 32);
+    let (mut out, mut greedy) = (vec![0f32; states], vec![0i64; states * n]);
+    let mut rng = Rng(7);
+    let (b, t) = (32, 120);
+    let rewards: Vec<f32> = rng.vec(b * t, 1.0, 0.0);
+    let mask = vec![1f32; b * t];
+    let qs: Vec<f32> = rng.vec(b * (t + 1), 1.0, 0.0);
+    let mut ret = vec![0f32; b * t];
+    for (pname, pool) in pools() {
+        g.bench_function(BenchmarkId::new("vdn_subspace_target", &pname), |bch| {
+            bch.iter(|| pool.install(|| vdn_subspace_target(&p.q, &p.tq, None, p.dims, 0.05, false, &mut out, &mut greedy).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("softmax_value", &pname), |bch| {
+            bch.iter(|| pool.install(|| softmax_value(&p.q, &p.tq, None, states, n * k, 0.05, &mut out).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("discounted_returns_32x120", &pname), |bch| {
+            bch.iter(|| pool.install(|| discounted_returns(&rewards, &mask, b, t, 0.99, &mut ret).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("td_lambda_targets_32x120", &pname), |bch| {
+            bch.iter(|| pool.install(|| td_lambda_targets(&rewards, &mask, &mask, &qs, b, t + 1, 1, 0.99, 0.8, &mut ret).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+/// The exp limit: exp over a cache-resident contiguous array of 16384 values in [-10, 0], one
+/// thread: libm's scalar exp, and res_core's branch-free exp in a loop compiled for AVX-512
+/// (AVX2 when absent). Elements/s is the throughput the fused kernel's elu is compared against.
+fn bench_exp(c: &mut Criterion) {
+    let mut g = c.benchmark_group("exp_16k");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(30);
+    const N: usize = 1 << 14;
+    g.throughput(Throughput::Elements(N as u64));
+    let mut rng = Rng(3);
+    let x32: Vec<f32> = (0..N).map(|_| -10.0 * rng.uniform() as f32).collect();
+    let x64: Vec<f64> = (0..N).map(|_| -10.0 * rng.uniform()).collect();
+    let (mut y32, mut y64) = (vec![0f32; N], vec![0f64; N]);
+    g.bench_function("libm_f32", |b| b.iter(|| y32.iter_mut().zip(&x32).for_each(|(y, &x)| *y = black_box(x).exp())));
+    g.bench_function("libm_f64", |b| b.iter(|| y64.iter_mut().zip(&x64).for_each(|(y, &x)| *y = black_box(x).exp())));
+    g.bench_function("res_core_f32", |b| b.iter(|| simd::exp_array(black_box(&x32), &mut y32)));
+    g.bench_function("res_core_f64", |b| b.iter(|| simd::exp_array(black_box(&x64), &mut y64)));
+    g.finish();
+}
+
+mod simd {
+    use res_core_kernels::Real;
+
+    #[inline(always)]
+    fn body<T: Real>(x: &[T], y: &mut [T]) {
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = T::exp_nonpositive(x);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2")]
+    unsafe fn avx512<T: Real>(x: &[T], y: &mut [T]) {
+        body(x, y)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn avx2<T: Real>(x: &[T], y: &mut [T]) {
+        body(x, y)
+    }
+
+    pub fn exp_array<T: Real>(x: &[T], y: &mut [T]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") {
+                return unsafe { avx512(x, y) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return unsafe { avx2(x, y) };
+            }
+        }
+        body(x, y)
+    }
+}
+
+fn all(c: &mut Criterion) {
+    bench_exp(c);
+    bench_qmix::<f32>(c, "f32");
+    bench_qmix::<f64>(c, "f64");
+    bench_small_ops(c);
+}
+
+criterion_group!(benches, all);
+criterion_main!(benches);

@@ -3,8 +3,40 @@
 use rayon::prelude::*;
 
 use crate::error::{check_beta, check_len, KernelError, Result};
-use crate::real::{OnlineSoftmax, Real};
+use crate::real::{simd_dispatch, softmax_mean, Real};
 use crate::subspace::STATES_PER_TASK;
+
+/// The inputs every task of `softmax_value` reads.
+struct SoftmaxArgs<'a, T> {
+    logits: &'a [T],
+    values: &'a [T],
+    mask: Option<&'a [u8]>,
+    width: usize,
+    beta: T,
+}
+
+/// Rows `first..first + out.len()`: beta·logits of a row into scratch, then the two-pass
+/// max-shifted softmax (vectorized exps). Scratch is allocated once per task.
+#[inline(always)]
+fn softmax_task_body<T: Real>(args: &SoftmaxArgs<'_, T>, first: usize, out: &mut [T]) {
+    let m = args.width;
+    let (mut z, mut w, mut keep) = (vec![T::zero(); m], vec![T::zero(); m], vec![true; m]);
+    for (i, o) in out.iter_mut().enumerate() {
+        let r = first + i;
+        let (lg, vs) = (&args.logits[r * m..(r + 1) * m], &args.values[r * m..(r + 1) * m]);
+        for (zj, &l) in z.iter_mut().zip(lg) {
+            *zj = args.beta * l;
+        }
+        if let Some(mask) = args.mask {
+            for (kj, &b) in keep.iter_mut().zip(&mask[r * m..(r + 1) * m]) {
+                *kj = b != 0;
+            }
+        }
+        *o = softmax_mean(&z, vs, &keep, &mut w);
+    }
+}
+
+simd_dispatch!(fn softmax_task<T>(args: &SoftmaxArgs<'_, T>, first: usize, out: &mut [T]) => softmax_task_body);
 
 /// `out[r] = sum_j softmax(beta·logits[r, :])_j · values[r, j]` over the entries with `mask[r, j] != 0`.
 ///
@@ -34,17 +66,8 @@ pub fn softmax_value<T: Real>(
     if width == 0 && rows > 0 {
         return Err(KernelError::Shape("logits: the last axis is empty, its softmax is undefined".into()));
     }
-    let beta = T::of(beta);
-    out.par_iter_mut().enumerate().with_min_len(STATES_PER_TASK).for_each(|(r, o)| {
-        let mut acc = OnlineSoftmax::new();
-        for j in 0..width {
-            let i = r * width + j;
-            if mask.is_none_or(|m| m[i] != 0) {
-                acc.push(beta * logits[i], values[i]);
-            }
-        }
-        *o = acc.value();
-    });
+    let args = SoftmaxArgs { logits, values, mask, width, beta: T::of(beta) };
+    out.par_chunks_mut(STATES_PER_TASK).enumerate().for_each(|(chunk, out)| softmax_task(&args, chunk * STATES_PER_TASK, out));
     Ok(())
 }
 

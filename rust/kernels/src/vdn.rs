@@ -3,8 +3,53 @@
 use rayon::prelude::*;
 
 use crate::error::{check_beta, check_len, Result};
-use crate::real::{OnlineSoftmax, Real};
+use crate::real::{simd_dispatch, softmax_mean, Real};
 use crate::subspace::{counts, greedy_of_state, validate_avail, Dims, STATES_PER_TASK};
+
+/// The inputs every task of the VDN target reads.
+struct VdnArgs<'a, T> {
+    agent_qs: &'a [T],
+    target_agent_qs: &'a [T],
+    avail: Option<&'a [u8]>,
+    dims: Dims,
+    beta: T,
+    dedup: bool,
+}
+
+/// The states `first..first + out.len()` of one rayon task, one after the other; scratch is
+/// allocated once per task. Logits and values of all n·K entries first, then one two-pass
+/// softmax whose exps vectorize.
+#[inline(always)]
+fn vdn_task_body<T: Real>(args: &VdnArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
+    let (n, k, per) = (args.dims.agents, args.dims.actions, args.dims.per_state());
+    let mut g = vec![0usize; n];
+    let (mut z, mut v, mut w) = (vec![T::zero(); per], vec![T::zero(); per], vec![T::zero(); per]);
+    let mut keep = vec![false; per];
+    for (i, o) in out.iter_mut().enumerate() {
+        let s = first + i;
+        let q = &args.agent_qs[s * per..(s + 1) * per];
+        let qt = &args.target_agent_qs[s * per..(s + 1) * per];
+        let av = args.avail.map(|av| &av[s * per..(s + 1) * per]);
+        greedy_of_state(q, av, k, &mut g);
+        let greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + q[a * k + g[a]]);
+        let target_greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + qt[a * k + g[a]]);
+        for a in 0..n {
+            let (qg, qtg) = (q[a * k + g[a]], qt[a * k + g[a]]);
+            for kk in 0..k {
+                let j = a * k + kk;
+                keep[j] = counts(av, &g, a, kk, k, args.dedup);
+                z[j] = args.beta * (greedy_sum + (q[j] - qg));
+                v[j] = target_greedy_sum + (qt[j] - qtg);
+            }
+        }
+        *o = softmax_mean(&z, &v, &keep, &mut w);
+        for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
+            *dst = src as i64;
+        }
+    }
+}
+
+simd_dispatch!(fn vdn_task<T>(args: &VdnArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) => vdn_task_body);
 
 /// Eq. 19 for VDN: logit of entry (a, k) = sum_b q[b, g_b] + q[a, k] - q[a, g_a], value the same
 /// on `target_agent_qs` (at the greedy actions g of `agent_qs`).
@@ -28,37 +73,12 @@ pub fn vdn_subspace_target<T: Real>(
     validate_avail(avail, dims)?;
     check_len("out", out.len(), dims.states)?;
     check_len("greedy_out", greedy_out.len(), dims.states * dims.agents)?;
-    let (n, k) = (dims.agents, dims.actions);
-    let beta = T::of(beta);
+    let args = VdnArgs { agent_qs, target_agent_qs, avail, dims, beta: T::of(beta), dedup };
+    let n = dims.agents;
     out.par_chunks_mut(STATES_PER_TASK)
         .zip(greedy_out.par_chunks_mut(STATES_PER_TASK * n))
         .enumerate()
-        .for_each(|(chunk, (out, greedy_out))| {
-            let mut g = vec![0usize; n];
-            for (i, o) in out.iter_mut().enumerate() {
-                let s = chunk * STATES_PER_TASK + i;
-                let q = &agent_qs[s * per..(s + 1) * per];
-                let qt = &target_agent_qs[s * per..(s + 1) * per];
-                let av = avail.map(|av| &av[s * per..(s + 1) * per]);
-                greedy_of_state(q, av, k, &mut g);
-                let greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + q[a * k + g[a]]);
-                let target_greedy_sum = (0..n).fold(T::zero(), |acc, a| acc + qt[a * k + g[a]]);
-                let mut acc = OnlineSoftmax::new();
-                for a in 0..n {
-                    for kk in 0..k {
-                        if counts(av, &g, a, kk, k, dedup) {
-                            let logit = greedy_sum + (q[a * k + kk] - q[a * k + g[a]]);
-                            let value = target_greedy_sum + (qt[a * k + kk] - qt[a * k + g[a]]);
-                            acc.push(beta * logit, value);
-                        }
-                    }
-                }
-                *o = acc.value();
-                for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
-                    *dst = src as i64;
-                }
-            }
-        });
+        .for_each(|(chunk, (out, greedy_out))| vdn_task(&args, chunk * STATES_PER_TASK, out, greedy_out));
     Ok(())
 }
 
