@@ -44,6 +44,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from res_core.sweep import read_metrics
+
 MANIFEST = "sweep.json"
 REPORT = "REPORT.md"
 FIG_DIR = "figures"
@@ -214,11 +216,8 @@ class Run:
 
 
 def _read_rows(path: Path) -> list[dict]:
-    rows = []
-    try:
-        text = path.read_text()
-    except OSError:
-        return rows
+    """The metrics rows of `path` that carry a t_env (torn or foreign lines are skipped)."""
+    return [r for r in read_metrics(path.parent) if isinstance(r.get("t_env"), (int, float))]
     for line in text.splitlines():
         line = line.strip()
         if not line:
