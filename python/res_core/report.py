@@ -218,17 +218,6 @@ class Run:
 def _read_rows(path: Path) -> list[dict]:
     """The metrics rows of `path` that carry a t_env (torn or foreign lines are skipped)."""
     return [r for r in read_metrics(path.parent) if isinstance(r.get("t_env"), (int, float))]
-    for line in text.splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and isinstance(row.get("t_env"), (int, float)):
-            rows.append(row)
-    return rows
 
 
 def load_run(run_dir: Path, expected_t_max: Optional[int] = None) -> Optional[Run]:
