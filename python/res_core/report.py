@@ -485,6 +485,14 @@ def _seeds_note(runs_by_algo: dict[str, list[Run]]) -> str:
     return f"{'/'.join(map(str, ns))} seeds"
 
 
+def _save(plt, fig, path: Path) -> Path:
+    """Lays out, writes (110 dpi) and closes a figure; returns its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str = "test_return_mean",
                         ylabel: str = "test return", smooth: int = 1) -> Path:
     plt = _plt()
@@ -499,10 +507,7 @@ def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
@@ -539,10 +544,7 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
             hi = max(ax.get_ylim()[1] for ax in row)
             for ax in row:
                 ax.set_ylim(lo, hi)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
@@ -561,10 +563,7 @@ def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scal
             ax.set_yscale("symlog", linthresh=1.0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def fig_normalized_returns(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Path:
@@ -579,10 +578,7 @@ def fig_normalized_returns(col: Collection, path: Path, confidence: float, smoot
     ax.set_ylabel("normalized return")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Optional[Path]:
@@ -613,10 +609,7 @@ def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1
             ax.set_xlabel("environment steps")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 # ----------------------------------------------------------------------------- the report

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use crate::error::{check_beta, check_len, KernelError, Result};
 use crate::real::{elu, elu_fast, reduce_lanes, simd_dispatch, softmax_mean, OnlineSoftmax, Real, LANES};
-use crate::subspace::{counts, validate_avail, Dims, STATES_PER_TASK};
+use crate::subspace::{counts, validate_subspace_buffers, Dims, STATES_PER_TASK};
 
 /// Per-state QMIX mixing weights of a batch, row-major: w1 (S, n, E), b1 (S, E), w2 (S, E), b2 (S).
 #[derive(Clone, Copy, Debug)]
@@ -389,14 +389,9 @@ pub fn qmix_subspace_target<T: Real>(
     greedy_out: &mut [i64],
 ) -> Result<()> {
     check_beta(beta)?;
-    let per = dims.per_state();
-    check_len("agent_qs", agent_qs.len(), dims.states * per)?;
-    check_len("target_agent_qs", target_agent_qs.len(), dims.states * per)?;
+    validate_subspace_buffers(agent_qs, target_agent_qs, avail, dims, out, greedy_out)?;
     mix.validate("mix", dims)?;
     target_mix.validate("target_mix", dims)?;
-    validate_avail(avail, dims)?;
-    check_len("out", out.len(), dims.states)?;
-    check_len("greedy_out", greedy_out.len(), dims.states * dims.agents)?;
     if target_mix.embed != mix.embed {
         // Allowed in principle, but the scratch layout below assumes one E; say so clearly.
         return Err(KernelError::Shape(format!(

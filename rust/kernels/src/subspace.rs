@@ -53,6 +53,24 @@ pub fn validate_avail(avail: Option<&[u8]>, dims: Dims) -> Result<()> {
     Ok(())
 }
 
+/// Checks the buffers every subspace target shares: agent_qs and target_agent_qs (S, n, K),
+/// avail (S, n, K) with an action per agent, out (S) and greedy_out (S, n).
+pub(crate) fn validate_subspace_buffers<T>(
+    agent_qs: &[T],
+    target_agent_qs: &[T],
+    avail: Option<&[u8]>,
+    dims: Dims,
+    out: &[T],
+    greedy_out: &[i64],
+) -> Result<()> {
+    let per = dims.per_state();
+    check_len("agent_qs", agent_qs.len(), dims.states * per)?;
+    check_len("target_agent_qs", target_agent_qs.len(), dims.states * per)?;
+    validate_avail(avail, dims)?;
+    check_len("out", out.len(), dims.states)?;
+    check_len("greedy_out", greedy_out.len(), dims.states * dims.agents)
+}
+
 /// Index of the largest available entry of `q` (length K); ties go to the lowest index and a
 /// NaN wins over any number (as `torch.argmax`), so NaN utilities poison the state's target.
 #[inline(always)]

@@ -2,9 +2,9 @@
 
 use rayon::prelude::*;
 
-use crate::error::{check_beta, check_len, Result};
+use crate::error::{check_beta, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
-use crate::subspace::{counts, greedy_of_state, validate_avail, Dims, STATES_PER_TASK};
+use crate::subspace::{counts, greedy_of_state, validate_subspace_buffers, Dims, STATES_PER_TASK};
 
 /// The inputs every task of the VDN target reads.
 struct VdnArgs<'a, T> {
@@ -67,12 +67,7 @@ pub fn vdn_subspace_target<T: Real>(
     greedy_out: &mut [i64],
 ) -> Result<()> {
     check_beta(beta)?;
-    let per = dims.per_state();
-    check_len("agent_qs", agent_qs.len(), dims.states * per)?;
-    check_len("target_agent_qs", target_agent_qs.len(), dims.states * per)?;
-    validate_avail(avail, dims)?;
-    check_len("out", out.len(), dims.states)?;
-    check_len("greedy_out", greedy_out.len(), dims.states * dims.agents)?;
+    validate_subspace_buffers(agent_qs, target_agent_qs, avail, dims, out, greedy_out)?;
     let args = VdnArgs { agent_qs, target_agent_qs, avail, dims, beta: T::of(beta), dedup };
     let n = dims.agents;
     out.par_chunks_mut(STATES_PER_TASK)
