@@ -48,7 +48,8 @@ def float_tensor(t: object, name: str, dtype: Optional[torch.dtype] = None) -> t
         raise TypeError(f"{name}: expected dtype float32 or float64, got {t.dtype} (shape {shape_str(t)})")
     if dtype is not None and t.dtype != dtype:
         raise TypeError(f"{name}: dtype {t.dtype} differs from the leading argument's {dtype}")
-    return t.detach()
+    # detach() costs a new tensor object (~0.7 µs) and is only needed when autograd tracks `t`.
+    return t.detach() if t.requires_grad else t
 
 
 def flag_tensor(t: object, name: str, like: torch.Tensor) -> torch.Tensor:
@@ -99,23 +100,23 @@ def mix_weights(mix: object, name: str, agent_qs: torch.Tensor) -> QMixWeights:
     """Checks `mix` against agent_qs (..., n, K): w1 (..., n, E), b1 (..., E), w2 (..., E), b2 (...)."""
     if not (isinstance(mix, tuple) and len(mix) == 4):
         raise TypeError(f"{name}: expected QMixWeights(w1, b1, w2, b2), got {type(mix).__name__}")
-    lead, n = tuple(agent_qs.shape[:-2]), agent_qs.shape[-2]
-    w1 = float_tensor(mix[0], f"{name}.w1", agent_qs.dtype)
-    if w1.dim() != len(lead) + 2 or tuple(w1.shape[:-1]) != lead + (n,) or w1.shape[-1] == 0:
-        raise ValueError(f"{name}.w1: expected shape {lead + (n,)} + (E,) with E >= 1 to match agent_qs {shape_str(agent_qs)}, got {shape_str(w1)}")
-    e = w1.shape[-1]
-    expected = {"b1": lead + (e,), "w2": lead + (e,), "b2": lead}
-    parts = []
-    for field, value in zip(("b1", "w2", "b2"), mix[1:]):
-        t = float_tensor(value, f"{name}.{field}", agent_qs.dtype)
-        if tuple(t.shape) != expected[field]:
-            raise ValueError(f"{name}.{field}: expected shape {expected[field]} (agent_qs {shape_str(agent_qs)}, E={e}), got {shape_str(t)}")
-        parts.append(t)
-    return QMixWeights(w1, *parts)
+    # Shapes as plain tuples: torch.Size slicing costs ~0.4 µs a time, and this runs every call.
+    q_shape = tuple(agent_qs.shape)
+    w1, b1, w2, b2 = (float_tensor(t, f"{name}.{field}", agent_qs.dtype) for t, field in zip(mix, QMixWeights._fields))
+    w1_shape = tuple(w1.shape)
+    if len(w1_shape) != len(q_shape) or w1_shape[:-1] != q_shape[:-1] or w1_shape[-1] == 0:
+        raise ValueError(f"{name}.w1: expected shape {q_shape[:-1]} + (E,) with E >= 1 to match agent_qs {q_shape}, got {w1_shape}")
+    e, lead = w1_shape[-1], q_shape[:-2]
+    for field, t, want in (("b1", b1, lead + (e,)), ("w2", w2, lead + (e,)), ("b2", b2, lead)):
+        if tuple(t.shape) != want:
+            raise ValueError(f"{name}.{field}: expected shape {want} (agent_qs {q_shape}, E={e}), got {shape_str(t)}")
+    return QMixWeights(w1, b1, w2, b2)
 
 
 def scalar(value: object, name: str) -> float:
     """A real number given as a Python/numpy scalar or a one-element tensor."""
+    if type(value) is float:  # the common case, before the slower ABC check below
+        return value
     if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_complex():
         return float(value.item())
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
@@ -151,6 +152,8 @@ def backend_for(backend: object, *tensors: torch.Tensor) -> str:
     """Resolves `backend` to "rust" or "torch" from the tensors' device."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend != "torch" and all(t.is_cpu for t in tensors):
+        return "rust"
     devices = {t.device for t in tensors}
     if len(devices) > 1:
         raise ValueError(f"all tensors must be on one device, got {sorted(str(d) for d in devices)}")

@@ -63,8 +63,16 @@ def get_num_threads() -> int:
 
 
 def _np(t: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
-    """`t` reshaped to `shape` as a C-contiguous numpy array (a view when already contiguous)."""
-    return t.reshape(shape).contiguous().numpy()
+    """`t` reshaped to `shape` as a C-contiguous numpy array (a view when already contiguous).
+
+    Reshaped on the numpy side: a numpy reshape costs about a tenth of a torch one, and these
+    conversions are most of the call overhead on small batches.
+    """
+    try:
+        a = t.numpy()
+    except RuntimeError:  # a lazily negated/conjugated view: materialize it first
+        a = t.resolve_neg().resolve_conj().numpy()
+    return np.ascontiguousarray(a.reshape(shape))
 
 
 def _np_flags(t: Optional[torch.Tensor], shape: tuple[int, ...]) -> Optional[np.ndarray]:
@@ -80,11 +88,18 @@ def _mix_np(mix: QMixWeights, states: int, n: int) -> tuple[np.ndarray, ...]:
 
 
 def _from_np(a: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
-    return torch.from_numpy(a).reshape(shape)
+    return torch.from_numpy(a.reshape(shape))
 
 
 def _states(lead: tuple[int, ...]) -> int:
     return math.prod(lead)
+
+
+def _agent_dims(q: torch.Tensor) -> tuple[tuple[int, ...], int, int, int]:
+    """(lead, S, n, K) of agent utilities (*lead, n, K), S = prod(lead) states."""
+    shape = tuple(q.shape)
+    lead = shape[:-2]
+    return lead, math.prod(lead), shape[-2], shape[-1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -104,8 +119,7 @@ def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor]
     avail = v.avail_tensor(avail_actions, q)
     if v.backend_for(backend, *[t for t in (q, avail) if t is not None]) == "torch":
         return ref._greedy_actions(q, avail)
-    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
-    s = _states(lead)
+    lead, s, n, k = _agent_dims(q)
     out = _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k)))
     return _from_np(out, lead + (n,))
 
@@ -125,8 +139,7 @@ def subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor, *, backend:
     g = ref.check_greedy(greedy, q.shape[-1], tuple(q.shape[:-1]))
     if v.backend_for(backend, q, g) == "torch":
         return ref._subspace_utilities(q, g)
-    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
-    s = _states(lead)
+    lead, s, n, k = _agent_dims(q)
     out = _core.subspace_utilities(_np(q, (s, n, k)), _np(g, (s, n)))
     return _from_np(out, lead + (n, k, n))
 
@@ -215,8 +228,7 @@ def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, 
     tensors = [q, tq, *m, *tm] + ([avail] if avail is not None else [])
     if v.backend_for(backend, *tensors) == "torch":
         return ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
-    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
-    s = _states(lead)
+    lead, s, n, k = _agent_dims(q)
     values, greedy = _core.qmix_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
@@ -236,8 +248,7 @@ def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, b
     q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions)
     if v.backend_for(backend, *[t for t in (q, tq, avail) if t is not None]) == "torch":
         return ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
-    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
-    s = _states(lead)
+    lead, s, n, k = _agent_dims(q)
     values, greedy = _core.vdn_subspace_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
 
@@ -259,8 +270,7 @@ def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix
     joint = ref.check_joint_actions(q, max_joint_actions)
     if v.backend_for(backend, q, tq, *m, *tm) == "torch":
         return ref._full_space_target(q, tq, m, tm, b)
-    lead, (n, k) = tuple(q.shape[:-2]), q.shape[-2:]
-    s = _states(lead)
+    lead, s, n, k = _agent_dims(q)
     out = _core.full_space_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, joint)
     return _from_np(out, lead)
 

@@ -2,9 +2,10 @@
 //!
 //! This layer only converts arrays, checks everything memory safety depends on (dtype, ndim,
 //! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
-//! and runs the kernels on res_core's rayon pool with the GIL released. Python callers reach it
-//! through `res_core.ops`, which flattens leading batch dimensions first, so every array here has
-//! a fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
+//! and runs the kernels with the GIL released, on res_core's rayon pool or, for one-task jobs,
+//! on the calling thread (see `run`). Python callers reach it through `res_core.ops`, which
+//! flattens leading batch dimensions first, so every array here has a fixed number of
+//! dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
 
 use std::sync::{Arc, RwLock};
 
@@ -13,6 +14,7 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::{ThreadPool, ThreadPoolBuilder};
 use res_core_kernels as kernels;
+use res_core_kernels::tasks::{STATES_PER_TASK, STEPS_PER_TASK};
 use res_core_kernels::{Dims, KernelError, Real};
 
 // ---------------------------------------------------------------------------------------------
@@ -72,10 +74,27 @@ fn get_num_threads() -> PyResult<usize> {
     Ok(pool()?.current_num_threads())
 }
 
-/// Runs `work` on the res_core pool with the GIL released.
-fn run<R: Send>(py: Python<'_>, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
+/// Runs `work` with the GIL released: on the calling thread when it is a single kernel task
+/// (`one_task`) or the pool has one thread, on res_core's pool otherwise. Handing a job to a pool
+/// worker costs 7 µs when that vCPU is busy and 50–100 µs when it is idle, more than a small job.
+fn run<R: Send>(py: Python<'_>, one_task: bool, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
     let pool = pool()?;
-    py.detach(|| pool.install(work)).map_err(|e| PyValueError::new_err(e.to_string()))
+    let result = if one_task || pool.current_num_threads() == 1 {
+        py.detach(|| kernels::on_calling_thread(work))
+    } else {
+        py.detach(|| pool.install(work))
+    };
+    result.map_err(|e| PyValueError::new_err(e.to_string()))
+}
+
+/// Whether `states` states (or rows) are one task of the per-state kernels.
+fn one_task_of_states(states: usize) -> bool {
+    states <= STATES_PER_TASK
+}
+
+/// Whether `steps` time steps (B·T) are one task of the return kernels.
+fn one_task_of_steps(steps: usize) -> bool {
+    steps <= STEPS_PER_TASK
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -230,7 +249,7 @@ fn greedy_actions_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, P
     let av = avail_view(avail, dims)?;
     let (qs, avs) = (slice(&qv, "agent_qs")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
     let mut out = vec![0i64; dims.states * dims.agents];
-    run(py, || kernels::greedy_actions(qs, avs, dims, &mut out))?;
+    run(py, one_task_of_states(dims.states), || kernels::greedy_actions(qs, avs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -254,7 +273,7 @@ fn subspace_mask<'py>(py: Python<'py>, greedy: &Bound<'py, PyAny>, n_actions: us
     let av = avail_view(avail_actions, dims)?;
     let (gs, avs) = (slice(&g, "greedy")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
     let mut out = vec![false; dims.states * dims.per_state()];
-    run(py, || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
+    run(py, one_task_of_states(dims.states), || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -264,7 +283,7 @@ fn subspace_utilities_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'p
     expect_shape(&g, "greedy", &[dims.states, dims.agents])?;
     let (qs, gs) = (slice(&qv, "agent_qs")?, slice(&g, "greedy")?);
     let mut out = vec![T::zero(); dims.states * dims.per_state() * dims.agents];
-    run(py, || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
+    run(py, one_task_of_states(dims.states), || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -288,7 +307,7 @@ fn softmax_value_impl<'py, T: Real + Element>(py: Python<'py>, logits: &Bound<'p
     }
     let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
     let mut out = vec![T::zero(); shape[0]];
-    run(py, || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
+    run(py, one_task_of_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -323,7 +342,7 @@ fn qmix_subspace_target_impl<'py, T: Real + Element>(
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
     let mut out = vec![T::zero(); dims.states];
     let mut greedy = vec![0i64; dims.states * dims.agents];
-    run(py, || kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    run(py, one_task_of_states(dims.states), || kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy))?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
 }
 
@@ -353,7 +372,7 @@ fn vdn_subspace_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
     let mut out = vec![T::zero(); dims.states];
     let mut greedy = vec![0i64; dims.states * dims.agents];
-    run(py, || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    run(py, one_task_of_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
 }
 
@@ -373,7 +392,7 @@ fn full_space_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bo
     let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
     let (mw, mtw) = (m.weights()?, mt.weights()?);
     let mut out = vec![T::zero(); dims.states];
-    run(py, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
+    run(py, dims.states <= 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -405,7 +424,7 @@ fn discounted_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bo
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
     let mut out = vec![T::zero(); b * t];
-    run(py, || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
+    run(py, one_task_of_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -424,7 +443,7 @@ fn td_lambda_targets_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bou
     expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
     let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
     let mut out = vec![T::zero(); b * steps * width];
-    run(py, || kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out))?;
+    run(py, one_task_of_steps(b * steps * width), || kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -440,7 +459,7 @@ fn lambda_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
     let mut out = vec![T::zero(); b * t];
-    run(py, || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
+    run(py, one_task_of_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 

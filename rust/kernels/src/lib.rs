@@ -3,8 +3,9 @@
 //!
 //! No pyo3 here: the bindings crate converts arrays, maps [`KernelError`] to Python exceptions and
 //! picks the rayon pool. Every kernel validates its buffers first and never panics on user input;
-//! work is split over states with rayon, one state per sequential loop, so results are bitwise
-//! independent of the thread count.
+//! work is split over tasks of consecutive states (rayon's current pool, or the calling thread:
+//! see [`tasks`]), one state per sequential loop, so results are bitwise independent of the
+//! thread count.
 
 pub mod error;
 pub mod qmix;
@@ -12,6 +13,7 @@ pub mod real;
 pub mod returns;
 pub mod softmax;
 pub mod subspace;
+pub mod tasks;
 pub mod vdn;
 
 pub use error::{KernelError, Result};
@@ -20,4 +22,5 @@ pub use real::Real;
 pub use returns::{discounted_returns, lambda_returns, td_lambda_targets};
 pub use softmax::softmax_value;
 pub use subspace::{greedy_actions, subspace_mask, subspace_utilities, validate_avail, Dims};
+pub use tasks::on_calling_thread;
 pub use vdn::vdn_subspace_target;

@@ -6,11 +6,11 @@
 //! (k for agent a, greedy for the others) is h_greedy + (q[a, k] - q[a, g_a])·w1[a, :].
 
 use faer::{Accum, MatMut, MatRef, Par};
-use rayon::prelude::*;
 
 use crate::error::{check_beta, check_len, KernelError, Result};
 use crate::real::{elu, elu_fast, reduce_lanes, simd_dispatch, softmax_mean, OnlineSoftmax, Real, LANES};
-use crate::subspace::{counts, validate_subspace_buffers, Dims, STATES_PER_TASK};
+use crate::subspace::{counts, validate_subspace_buffers, Dims};
+use crate::tasks::{self, STATES_PER_TASK};
 
 /// Per-state QMIX mixing weights of a batch, row-major: w1 (S, n, E), b1 (S, E), w2 (S, E), b2 (S).
 #[derive(Clone, Copy, Debug)]
@@ -278,7 +278,7 @@ fn greedy_lanes<T: Real, const W: usize>(q: &[T], avail: Option<&[u8]>, k: usize
     }
 }
 
-/// Per-task scratch of the fused target, allocated once per rayon task (not per state).
+/// Per-task scratch of the fused target, allocated once per task (not per state).
 struct Scratch<T> {
     g: Vec<usize>,
     h: Vec<T>,
@@ -313,7 +313,7 @@ struct FusedArgs<'a, T> {
     dedup: bool,
 }
 
-/// The states `first..first + out.len()`, one after the other (the body of one rayon task).
+/// The states `first..first + out.len()`, one after the other (the body of one task).
 /// `EF` is the embedding size when it is known at compile time (32, QMIX's default), else 0.
 #[inline(always)]
 fn fused_task_body<T: Real, const EF: usize>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
@@ -356,7 +356,7 @@ fn fused_task_any<T: Real>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T],
 simd_dispatch!(fn fused_task_fixed<T>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) => fused_task_e32);
 simd_dispatch!(fn fused_task_dyn<T>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) => fused_task_any);
 
-/// One rayon task: the constant-size path for E = 32, the general one otherwise.
+/// One task: the constant-size path for E = 32, the general one otherwise.
 fn fused_task<T: Real>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
     if args.mix.embed == 32 {
         fused_task_fixed(args, first, out, greedy_out)
@@ -374,7 +374,7 @@ fn fused_task<T: Real>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], gre
 ///
 /// Shapes: agent_qs, target_agent_qs (S, n, K); avail (S, n, K) 0/1 bytes or None; out (S);
 /// greedy_out (S, n). Results do not depend on the thread count: each state is one sequential
-/// loop; rayon splits the batch into tasks of `STATES_PER_TASK` states.
+/// loop; the batch is split into tasks of `STATES_PER_TASK` states (see `tasks`).
 #[allow(clippy::too_many_arguments)]
 pub fn qmix_subspace_target<T: Real>(
     agent_qs: &[T],
@@ -401,17 +401,9 @@ pub fn qmix_subspace_target<T: Real>(
     }
     let args = FusedArgs { agent_qs, target_agent_qs, mix, target_mix, avail, dims, beta: T::of(beta), dedup };
     let n = dims.agents;
-    if dims.states <= STATES_PER_TASK {
-        // one task: no rayon round trip (the tiny-batch call overhead)
-        fused_task(&args, 0, out, greedy_out);
-        return Ok(());
-    }
-    out.par_chunks_mut(STATES_PER_TASK)
-        .zip(greedy_out.par_chunks_mut(STATES_PER_TASK * n))
-        .enumerate()
-        .for_each(|(chunk, (out, greedy_out))| {
-            fused_task(&args, chunk * STATES_PER_TASK, out, greedy_out);
-        });
+    tasks::for_each_task_pair(out, STATES_PER_TASK, greedy_out, STATES_PER_TASK * n, |task, out, greedy_out| {
+        fused_task(&args, task * STATES_PER_TASK, out, greedy_out);
+    });
     Ok(())
 }
 
@@ -474,7 +466,9 @@ pub fn full_space_target<T: Real>(
     check_len("out", out.len(), dims.states)?;
     let (n, k) = (dims.agents, dims.actions);
     let beta = T::of(beta);
-    out.par_iter_mut().enumerate().for_each(|(s, o)| {
+    // One task per state: a state is K**n joint actions, enough work to schedule on its own.
+    tasks::for_each_item(out, 1, 1, |s, o| {
+        let o = &mut o[0];
         let q = &agent_qs[s * per..(s + 1) * per];
         let qt = &target_agent_qs[s * per..(s + 1) * per];
         let (m, mt) = (mix.state(s, n), target_mix.state(s, n));
@@ -644,7 +638,7 @@ mod tests {
         // K = 5 (one entry at a time), K = 16 and K = 20 (entries in lanes, one partial block);
         // E = 32 (the constant-size path), E = 20 and E = 7 (the general path, partial lanes)
         for &(n, k, e) in &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)] {
-            let s = 70; // more than one rayon task
+            let s = 70; // more than one task
             let q: Vec<f64> = noise(1, s * n * k).iter().map(|x| 3.0 * x).collect();
             let tq: Vec<f64> = noise(2, s * n * k).iter().map(|x| 3.0 * x).collect();
             let (w, tw) = (weights(10, s, n, e), weights(20, s, n, e));

@@ -1,9 +1,8 @@
 //! Returns over batch-major episode tensors: time is axis 1 of (B, T) or (B, T, A), batch axis 0.
 
-use rayon::prelude::*;
-
 use crate::error::{check_len, check_range, KernelError, Result};
 use crate::real::Real;
+use crate::tasks::{episodes_per_task, for_each_item};
 
 /// Discounted Monte-Carlo return of the RES regularizer: R_t = sum_{j>=0} gamma^j r_{t+j}, summed
 /// over the steps following t up to (excluding) the first step whose mask is 0; R_t = 0 where
@@ -19,7 +18,7 @@ pub fn discounted_returns<T: Real>(rewards: &[T], mask: &[T], batch: usize, time
         return Ok(());
     }
     let gamma = T::of(gamma);
-    out.par_chunks_mut(time).enumerate().for_each(|(b, o)| {
+    for_each_item(out, time, episodes_per_task(time), |b, o| {
         let (r, m) = (&rewards[b * time..(b + 1) * time], &mask[b * time..(b + 1) * time]);
         let mut ret = T::zero();
         for t in (0..time).rev() {
@@ -67,7 +66,7 @@ pub fn td_lambda_targets<T: Real>(
     }
     // PyMARL multiplies the Python floats first: td_lambda * gamma and (1 - td_lambda) * gamma.
     let (lam_gamma, bootstrap) = (T::of(td_lambda * gamma), T::of((1.0 - td_lambda) * gamma));
-    out.par_chunks_mut(steps * width).enumerate().for_each(|(b, o)| {
+    for_each_item(out, steps * width, episodes_per_task(steps * width), |b, o| {
         let r = &rewards[b * steps..(b + 1) * steps];
         let d = &terminated[b * steps..(b + 1) * steps];
         let m = &mask[b * steps..(b + 1) * steps];
@@ -114,7 +113,7 @@ pub fn lambda_returns<T: Real>(
         return Ok(());
     }
     let (gamma, lam) = (T::of(gamma), T::of(td_lambda));
-    out.par_chunks_mut(time).enumerate().for_each(|(b, o)| {
+    for_each_item(out, time, episodes_per_task(time), |b, o| {
         let row = b * time..(b + 1) * time;
         let (r, v, d, m) = (&rewards[row.clone()], &next_values[row.clone()], &terminated[row.clone()], &mask[row]);
         let mut next_return = T::zero();

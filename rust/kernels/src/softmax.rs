@@ -1,10 +1,8 @@
 //! Max-shifted softmax-weighted sums over the last axis (Eq. 19 with precomputed Q_tot values).
 
-use rayon::prelude::*;
-
 use crate::error::{check_beta, check_len, KernelError, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
-use crate::subspace::STATES_PER_TASK;
+use crate::tasks::{self, STATES_PER_TASK};
 
 /// The inputs every task of `softmax_value` reads.
 struct SoftmaxArgs<'a, T> {
@@ -67,7 +65,7 @@ pub fn softmax_value<T: Real>(
         return Err(KernelError::Shape("logits: the last axis is empty, its softmax is undefined".into()));
     }
     let args = SoftmaxArgs { logits, values, mask, width, beta: T::of(beta) };
-    out.par_chunks_mut(STATES_PER_TASK).enumerate().for_each(|(chunk, out)| softmax_task(&args, chunk * STATES_PER_TASK, out));
+    tasks::for_each_task(out, STATES_PER_TASK, |task, out| softmax_task(&args, task * STATES_PER_TASK, out));
     Ok(())
 }
 

@@ -3,13 +3,10 @@
 //!
 //! Layout: `agent_qs` is a row-major (S, n, K) buffer, `avail` a (S, n, K) buffer of 0/1 bytes.
 
-use rayon::prelude::*;
-
 use crate::error::{check_len, KernelError, Result};
 use crate::real::Real;
 
-/// States handled by one rayon task: large enough to amortize scheduling, small enough to balance.
-pub(crate) const STATES_PER_TASK: usize = 64;
+use crate::tasks::{for_each_item, STATES_PER_TASK};
 
 /// Sizes of a batch of per-state agent utilities: S states, n agents, K actions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,7 +104,7 @@ pub fn greedy_actions<T: Real>(q: &[T], avail: Option<&[u8]>, dims: Dims, out: &
     check_len("out", out.len(), dims.states * dims.agents)?;
     validate_avail(avail, dims)?;
     let k = dims.actions;
-    out.par_chunks_mut(dims.agents).enumerate().with_min_len(STATES_PER_TASK).for_each(|(s, o)| {
+    for_each_item(out, dims.agents, STATES_PER_TASK, |s, o| {
         let block = s * dims.per_state()..(s + 1) * dims.per_state();
         let av = avail.map(|av| &av[block.clone()]);
         for (a, g) in o.iter_mut().enumerate() {
@@ -157,7 +154,7 @@ pub fn subspace_mask(greedy: &[i64], avail: Option<&[u8]>, dims: Dims, dedup: bo
         check_len("avail_actions", av.len(), dims.states * dims.per_state())?;
     }
     let (n, k) = (dims.agents, dims.actions);
-    out.par_chunks_mut(dims.per_state()).enumerate().with_min_len(STATES_PER_TASK).for_each(|(s, o)| {
+    for_each_item(out, dims.per_state(), STATES_PER_TASK, |s, o| {
         let g: Vec<usize> = greedy[s * n..(s + 1) * n].iter().map(|&x| x as usize).collect();
         let av = avail.map(|av| &av[s * n * k..(s + 1) * n * k]);
         for a in 0..n {
@@ -178,7 +175,7 @@ pub fn subspace_utilities<T: Real>(q: &[T], greedy: &[i64], dims: Dims, out: &mu
     checked_greedy(greedy, dims)?;
     let (n, k) = (dims.agents, dims.actions);
     check_len("out", out.len(), dims.states * n * k * n)?;
-    out.par_chunks_mut(n * k * n).enumerate().with_min_len(STATES_PER_TASK).for_each(|(s, o)| {
+    for_each_item(out, n * k * n, STATES_PER_TASK, |s, o| {
         let qs = &q[s * n * k..(s + 1) * n * k];
         let g = &greedy[s * n..(s + 1) * n];
         for a in 0..n {

@@ -1,10 +1,9 @@
 //! The RES target for VDN (Q_tot = sum of utilities) over the greedy subspace.
 
-use rayon::prelude::*;
-
 use crate::error::{check_beta, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
-use crate::subspace::{counts, greedy_of_state, validate_subspace_buffers, Dims, STATES_PER_TASK};
+use crate::subspace::{counts, greedy_of_state, validate_subspace_buffers, Dims};
+use crate::tasks::{self, STATES_PER_TASK};
 
 /// The inputs every task of the VDN target reads.
 struct VdnArgs<'a, T> {
@@ -16,7 +15,7 @@ struct VdnArgs<'a, T> {
     dedup: bool,
 }
 
-/// The states `first..first + out.len()` of one rayon task, one after the other; scratch is
+/// The states `first..first + out.len()` of one task, one after the other; scratch is
 /// allocated once per task. Logits and values of all n·K entries first, then one two-pass
 /// softmax whose exps vectorize.
 #[inline(always)]
@@ -70,10 +69,9 @@ pub fn vdn_subspace_target<T: Real>(
     validate_subspace_buffers(agent_qs, target_agent_qs, avail, dims, out, greedy_out)?;
     let args = VdnArgs { agent_qs, target_agent_qs, avail, dims, beta: T::of(beta), dedup };
     let n = dims.agents;
-    out.par_chunks_mut(STATES_PER_TASK)
-        .zip(greedy_out.par_chunks_mut(STATES_PER_TASK * n))
-        .enumerate()
-        .for_each(|(chunk, (out, greedy_out))| vdn_task(&args, chunk * STATES_PER_TASK, out, greedy_out));
+    tasks::for_each_task_pair(out, STATES_PER_TASK, greedy_out, STATES_PER_TASK * n, |task, out, greedy_out| {
+        vdn_task(&args, task * STATES_PER_TASK, out, greedy_out)
+    });
     Ok(())
 }
 

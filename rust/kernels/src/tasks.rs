@@ -1,0 +1,141 @@
+//! How a kernel spreads its work: contiguous tasks of the output, run on rayon's current pool or
+//! one after the other on the calling thread.
+//!
+//! Every task is one sequential loop over its items, so the split never changes a result bit;
+//! it only decides which threads do the work. A job of one task never touches rayon, and
+//! [`on_calling_thread`] keeps a whole job off the pool: handing a job to a rayon worker and
+//! waiting for it costs 7 µs when the worker's vCPU is busy and 50–100 µs when it is idle (woken
+//! by the hypervisor), more than a small kernel call itself.
+
+use std::cell::Cell;
+
+use rayon::prelude::*;
+
+/// States handled by one task: large enough to amortize scheduling, small enough to balance.
+pub const STATES_PER_TASK: usize = 64;
+
+/// Time steps (episodes × T) handled by one task of the return kernels: a few µs of work.
+pub const STEPS_PER_TASK: usize = 8192;
+
+thread_local! {
+    static ON_CALLING_THREAD: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `work` so that every kernel it calls does its tasks one after the other on this thread,
+/// without entering any rayon pool (the results are the same bits). Nests, and is restored on
+/// unwind.
+pub fn on_calling_thread<R>(work: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            ON_CALLING_THREAD.with(|flag| flag.set(self.0));
+        }
+    }
+    let _restore = Restore(ON_CALLING_THREAD.with(|flag| flag.replace(true)));
+    work()
+}
+
+/// Whether a job of `tasks` tasks runs on the calling thread.
+fn sequential(tasks: usize) -> bool {
+    tasks <= 1 || ON_CALLING_THREAD.with(Cell::get)
+}
+
+/// Calls `body(task, chunk)` for the consecutive chunks of `out` of `task_len` elements (the last
+/// may be shorter), in parallel unless there is one chunk or [`on_calling_thread`] is in effect.
+pub(crate) fn for_each_task<A: Send>(out: &mut [A], task_len: usize, body: impl Fn(usize, &mut [A]) + Sync + Send) {
+    let task_len = task_len.max(1);
+    if sequential(out.len().div_ceil(task_len)) {
+        out.chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk));
+    } else {
+        out.par_chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk));
+    }
+}
+
+/// As [`for_each_task`] over two outputs split alike: task i gets `a`'s i-th chunk of `a_len`
+/// and `b`'s i-th chunk of `b_len` elements (e.g. per-state values and per-state greedy actions).
+pub(crate) fn for_each_task_pair<A: Send, B: Send>(
+    a: &mut [A],
+    a_len: usize,
+    b: &mut [B],
+    b_len: usize,
+    body: impl Fn(usize, &mut [A], &mut [B]) + Sync + Send,
+) {
+    let (a_len, b_len) = (a_len.max(1), b_len.max(1));
+    if sequential(a.len().div_ceil(a_len)) {
+        a.chunks_mut(a_len).zip(b.chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y));
+    } else {
+        a.par_chunks_mut(a_len).zip(b.par_chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y));
+    }
+}
+
+/// Calls `body(item, item_out)` for every item of `out` (`item_len` elements each), in tasks of
+/// `items_per_task` consecutive items.
+pub(crate) fn for_each_item<A: Send>(
+    out: &mut [A],
+    item_len: usize,
+    items_per_task: usize,
+    body: impl Fn(usize, &mut [A]) + Sync + Send,
+) {
+    let item_len = item_len.max(1);
+    let items_per_task = items_per_task.max(1);
+    for_each_task(out, item_len * items_per_task, |task, chunk| {
+        for (i, item) in chunk.chunks_mut(item_len).enumerate() {
+            body(task * items_per_task + i, item);
+        }
+    });
+}
+
+/// Episodes per task of a return kernel whose episodes have `time` elements each.
+pub(crate) fn episodes_per_task(time: usize) -> usize {
+    (STEPS_PER_TASK / time.max(1)).max(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_item_once_in_order_within_tasks() {
+        for calling_thread in [false, true] {
+            let mut out = vec![0usize; 1000];
+            let run = |out: &mut [usize]| for_each_item(out, 3, 7, |item, o| o.iter_mut().for_each(|x| *x = item + 1));
+            if calling_thread {
+                on_calling_thread(|| run(&mut out));
+            } else {
+                run(&mut out);
+            }
+            let expected: Vec<usize> = (0..1000).map(|i| i / 3 + 1).collect();
+            assert_eq!(out, expected);
+        }
+    }
+
+    #[test]
+    fn calling_thread_mode_stays_on_this_thread_and_is_restored() {
+        let me = std::thread::current().id();
+        on_calling_thread(|| {
+            let mut out = vec![0u8; 10 * STATES_PER_TASK];
+            for_each_task(&mut out, STATES_PER_TASK, |_, _| assert_eq!(std::thread::current().id(), me));
+            on_calling_thread(|| ());
+            assert!(ON_CALLING_THREAD.with(Cell::get), "an inner call must not clear the outer one");
+        });
+        assert!(!ON_CALLING_THREAD.with(Cell::get));
+        let caught = std::panic::catch_unwind(|| on_calling_thread(|| panic!("inside")));
+        assert!(caught.is_err());
+        assert!(!ON_CALLING_THREAD.with(Cell::get), "restored on unwind");
+    }
+
+    #[test]
+    fn pair_splits_both_outputs_alike() {
+        let (mut a, mut b) = (vec![0usize; 130], vec![0usize; 260]);
+        for_each_task_pair(&mut a, 64, &mut b, 128, |task, x, y| {
+            x.iter_mut().for_each(|v| *v = task);
+            y.iter_mut().for_each(|v| *v = task);
+        });
+        assert_eq!(a[63], 0);
+        assert_eq!(a[64], 1);
+        assert_eq!(a[129], 2);
+        assert_eq!(b[127], 0);
+        assert_eq!(b[128], 1);
+        assert_eq!(b[259], 2);
+    }
+}
