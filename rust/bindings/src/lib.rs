@@ -110,10 +110,7 @@ fn view<'py, T: Element>(obj: &Bound<'py, PyAny>, name: &str, ndim: usize) -> Py
         PyTypeError::new_err(format!("{name}: expected dtype {want}, got {}", untyped.dtype()))
     })?;
     if array.ndim() != ndim {
-        return Err(PyValueError::new_err(format!(
-            "{name}: expected {ndim} dimensions, got shape {:?}",
-            array.shape()
-        )));
+        return Err(PyValueError::new_err(format!("{name}: expected {ndim} dimensions, got shape {:?}", array.shape())));
     }
     if !array.is_c_contiguous() {
         return Err(PyValueError::new_err(format!("{name}: the array must be C-contiguous")));
@@ -132,10 +129,7 @@ fn slice<'a, T: Element>(array: &'a PyReadonlyArrayDyn<'_, T>, name: &str) -> Py
 /// Fails unless `array`'s shape equals `expected`.
 fn expect_shape<T: Element>(array: &PyReadonlyArrayDyn<'_, T>, name: &str, expected: &[usize]) -> PyResult<()> {
     if array.shape() != expected {
-        return Err(PyValueError::new_err(format!(
-            "{name}: expected shape {expected:?}, got {:?}",
-            array.shape()
-        )));
+        return Err(PyValueError::new_err(format!("{name}: expected shape {expected:?}, got {:?}", array.shape())));
     }
     Ok(())
 }
@@ -244,7 +238,11 @@ type Target<'py, T> = (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<i64>>);
 // ---------------------------------------------------------------------------------------------
 // Subspace
 
-fn greedy_actions_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, PyAny>, avail: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<i64>>> {
+fn greedy_actions_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    q: &Bound<'py, PyAny>,
+    avail: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
     let (qv, dims) = agent_view::<T>(q, "agent_qs")?;
     let av = avail_view(avail, dims)?;
     let (qs, avs) = (slice(&qv, "agent_qs")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
@@ -256,7 +254,11 @@ fn greedy_actions_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, P
 /// Greedy actions, flat (S·n) int64. agent_qs (S, n, K) float; avail_actions (S, n, K) uint8 or None.
 #[pyfunction]
 #[pyo3(signature = (agent_qs, avail_actions=None))]
-fn greedy_actions<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, avail_actions: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyAny>> {
+fn greedy_actions<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(agent_qs, "agent_qs", greedy_actions_impl(py, agent_qs, avail_actions))
 }
 
@@ -267,7 +269,13 @@ fn greedy_view<'py>(greedy: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArrayDyn<'
 /// Subspace mask, flat (S·n·K) bool. greedy (S, n) int64; avail_actions (S, n, K) uint8 or None.
 #[pyfunction]
 #[pyo3(signature = (greedy, n_actions, avail_actions=None, dedup=false))]
-fn subspace_mask<'py>(py: Python<'py>, greedy: &Bound<'py, PyAny>, n_actions: usize, avail_actions: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<Bound<'py, PyArray1<bool>>> {
+fn subspace_mask<'py>(
+    py: Python<'py>,
+    greedy: &Bound<'py, PyAny>,
+    n_actions: usize,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<Bound<'py, PyArray1<bool>>> {
     let g = greedy_view(greedy)?;
     let dims = Dims::new(g.shape()[0], g.shape()[1], n_actions).map_err(|e| PyValueError::new_err(format!("greedy: {e}")))?;
     let av = avail_view(avail_actions, dims)?;
@@ -277,7 +285,11 @@ fn subspace_mask<'py>(py: Python<'py>, greedy: &Bound<'py, PyAny>, n_actions: us
     Ok(PyArray1::from_vec(py, out))
 }
 
-fn subspace_utilities_impl<'py, T: Real + Element>(py: Python<'py>, q: &Bound<'py, PyAny>, greedy: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn subspace_utilities_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    q: &Bound<'py, PyAny>,
+    greedy: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let (qv, dims) = agent_view::<T>(q, "agent_qs")?;
     let g = greedy_view(greedy)?;
     expect_shape(&g, "greedy", &[dims.states, dims.agents])?;
@@ -296,7 +308,13 @@ fn subspace_utilities<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, greedy
 // ---------------------------------------------------------------------------------------------
 // Softmax
 
-fn softmax_value_impl<'py, T: Real + Element>(py: Python<'py>, logits: &Bound<'py, PyAny>, values: &Bound<'py, PyAny>, beta: f64, mask: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn softmax_value_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    logits: &Bound<'py, PyAny>,
+    values: &Bound<'py, PyAny>,
+    beta: f64,
+    mask: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let l = view::<T>(logits, "logits", 2)?;
     let shape = l.shape().to_vec();
     let v = view::<T>(values, "values", 2)?;
@@ -314,7 +332,13 @@ fn softmax_value_impl<'py, T: Real + Element>(py: Python<'py>, logits: &Bound<'p
 /// Softmax-weighted values, (R). logits, values (R, M) float; mask (R, M) uint8 or None.
 #[pyfunction]
 #[pyo3(signature = (logits, values, beta, mask=None))]
-fn softmax_value<'py>(py: Python<'py>, logits: &Bound<'py, PyAny>, values: &Bound<'py, PyAny>, beta: f64, mask: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyAny>> {
+fn softmax_value<'py>(
+    py: Python<'py>,
+    logits: &Bound<'py, PyAny>,
+    values: &Bound<'py, PyAny>,
+    beta: f64,
+    mask: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(logits, "logits", softmax_value_impl(py, logits, values, beta, mask))
 }
 
@@ -342,7 +366,9 @@ fn qmix_subspace_target_impl<'py, T: Real + Element>(
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
     let mut out = vec![T::zero(); dims.states];
     let mut greedy = vec![0i64; dims.states * dims.agents];
-    run(py, one_task_of_states(dims.states), || kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    run(py, one_task_of_states(dims.states), || {
+        kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
+    })?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
 }
 
@@ -363,7 +389,14 @@ fn qmix_subspace_target<'py>(
     by_dtype!(agent_qs, "agent_qs", qmix_subspace_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, dedup))
 }
 
-fn vdn_subspace_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, beta: f64, avail: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<Target<'py, T>> {
+fn vdn_subspace_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    beta: f64,
+    avail: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<Target<'py, T>> {
     let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
     let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
     expect_shape(&tq, "target_agent_qs", qv.shape())?;
@@ -379,12 +412,27 @@ fn vdn_subspace_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &
 /// Fused VDN RES target: (values (S), greedy (S·n)).
 #[pyfunction]
 #[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
-fn vdn_subspace_target<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, beta: f64, avail_actions: Option<&Bound<'py, PyAny>>, dedup: bool) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+fn vdn_subspace_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    beta: f64,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     by_dtype!(agent_qs, "agent_qs", vdn_subspace_target_impl(py, agent_qs, target_agent_qs, beta, avail_actions, dedup))
 }
 
 #[allow(clippy::too_many_arguments)]
-fn full_space_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, mix: &Bound<'py, PyAny>, target_mix: &Bound<'py, PyAny>, beta: f64, max_joint_actions: usize) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn full_space_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    max_joint_actions: usize,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
     let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
     expect_shape(&tq, "target_agent_qs", qv.shape())?;
@@ -399,7 +447,15 @@ fn full_space_target_impl<'py, T: Real + Element>(py: Python<'py>, agent_qs: &Bo
 /// Softmax over all K^n joint actions: values (S).
 #[pyfunction]
 #[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions=65536))]
-fn full_space_target<'py>(py: Python<'py>, agent_qs: &Bound<'py, PyAny>, target_agent_qs: &Bound<'py, PyAny>, mix: &Bound<'py, PyAny>, target_mix: &Bound<'py, PyAny>, beta: f64, max_joint_actions: usize) -> PyResult<Bound<'py, PyAny>> {
+fn full_space_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    max_joint_actions: usize,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(agent_qs, "agent_qs", full_space_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions))
 }
 
@@ -419,7 +475,12 @@ fn same_shape_views<'py, T: Real + Element>(arrays: &[(&Bound<'py, PyAny>, &str)
     Ok(views)
 }
 
-fn discounted_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn discounted_returns_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    gamma: f64,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
@@ -430,12 +491,25 @@ fn discounted_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bo
 
 /// Discounted returns, flat (B·T). rewards, mask (B, T).
 #[pyfunction]
-fn discounted_returns<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64) -> PyResult<Bound<'py, PyAny>> {
+fn discounted_returns<'py>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    gamma: f64,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(rewards, "rewards", discounted_returns_impl(py, rewards, mask, gamma))
 }
 
 #[allow(clippy::too_many_arguments)]
-fn td_lambda_targets_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, target_qs: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn td_lambda_targets_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    terminated: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    target_qs: &Bound<'py, PyAny>,
+    gamma: f64,
+    td_lambda: f64,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let v = same_shape_views::<T>(&[(rewards, "rewards"), (terminated, "terminated"), (mask, "mask")])?;
     let (b, steps) = (v[0].shape()[0], v[0].shape()[1]);
     let q = view::<T>(target_qs, "target_qs", 3)?;
@@ -443,18 +517,36 @@ fn td_lambda_targets_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bou
     expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
     let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
     let mut out = vec![T::zero(); b * steps * width];
-    run(py, one_task_of_steps(b * steps * width), || kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out))?;
+    run(py, one_task_of_steps(b * steps * width), || {
+        kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
+    })?;
     Ok(PyArray1::from_vec(py, out))
 }
 
 /// PyMARL TD(lambda) targets, flat (B·(T-1)·A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
 #[pyfunction]
-fn td_lambda_targets<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, target_qs: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyAny>> {
+fn td_lambda_targets<'py>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    terminated: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    target_qs: &Bound<'py, PyAny>,
+    gamma: f64,
+    td_lambda: f64,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(rewards, "rewards", td_lambda_targets_impl(py, rewards, terminated, mask, target_qs, gamma, td_lambda))
 }
 
 #[allow(clippy::too_many_arguments)]
-fn lambda_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<'py, PyAny>, next_values: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyArray1<T>>> {
+fn lambda_returns_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    next_values: &Bound<'py, PyAny>,
+    terminated: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    gamma: f64,
+    td_lambda: f64,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
     let v = same_shape_views::<T>(&[(rewards, "rewards"), (next_values, "next_values"), (terminated, "terminated"), (mask, "mask")])?;
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
@@ -465,7 +557,15 @@ fn lambda_returns_impl<'py, T: Real + Element>(py: Python<'py>, rewards: &Bound<
 
 /// Truncation-aware lambda-returns, flat (B·T). All inputs (B, T).
 #[pyfunction]
-fn lambda_returns<'py>(py: Python<'py>, rewards: &Bound<'py, PyAny>, next_values: &Bound<'py, PyAny>, terminated: &Bound<'py, PyAny>, mask: &Bound<'py, PyAny>, gamma: f64, td_lambda: f64) -> PyResult<Bound<'py, PyAny>> {
+fn lambda_returns<'py>(
+    py: Python<'py>,
+    rewards: &Bound<'py, PyAny>,
+    next_values: &Bound<'py, PyAny>,
+    terminated: &Bound<'py, PyAny>,
+    mask: &Bound<'py, PyAny>,
+    gamma: f64,
+    td_lambda: f64,
+) -> PyResult<Bound<'py, PyAny>> {
     by_dtype!(rewards, "rewards", lambda_returns_impl(py, rewards, next_values, terminated, mask, gamma, td_lambda))
 }
 

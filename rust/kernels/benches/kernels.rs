@@ -11,8 +11,7 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
-    discounted_returns, qmix_subspace_target, softmax_value, td_lambda_targets, vdn_subspace_target, Dims, QMixWeights,
-    Real,
+    discounted_returns, qmix_subspace_target, softmax_value, td_lambda_targets, vdn_subspace_target, Dims, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -52,7 +51,14 @@ fn problem<T: Real>(states: usize, n: usize, k: usize, e: usize) -> Problem<T> {
     };
     let w = weights(&mut rng);
     let tw = weights(&mut rng);
-    Problem { dims: Dims::new(states, n, k).unwrap(), e, q: rng.vec(states * n * k, 1.0, 0.0), tq: rng.vec(states * n * k, 1.0, 0.0), w, tw }
+    Problem {
+        dims: Dims::new(states, n, k).unwrap(),
+        e,
+        q: rng.vec(states * n * k, 1.0, 0.0),
+        tq: rng.vec(states * n * k, 1.0, 0.0),
+        w,
+        tw,
+    }
 }
 
 fn mix<'a, T>(w: &'a [Vec<T>; 4], e: usize) -> QMixWeights<'a, T> {

@@ -24,9 +24,7 @@ pub type Result<T> = std::result::Result<T, KernelError>;
 /// Checks that `buf` holds exactly `expected` elements.
 pub(crate) fn check_len(name: &str, len: usize, expected: usize) -> Result<()> {
     if len != expected {
-        return Err(KernelError::Shape(format!(
-            "{name}: expected {expected} elements, got {len}"
-        )));
+        return Err(KernelError::Shape(format!("{name}: expected {expected} elements, got {len}")));
     }
     Ok(())
 }
@@ -34,9 +32,7 @@ pub(crate) fn check_len(name: &str, len: usize, expected: usize) -> Result<()> {
 /// Checks that a scalar is finite and inside [lo, hi].
 pub(crate) fn check_range(name: &str, value: f64, lo: f64, hi: f64) -> Result<()> {
     if !value.is_finite() || value < lo || value > hi {
-        return Err(KernelError::Value(format!(
-            "{name} must be a finite number in [{lo}, {hi}], got {value}"
-        )));
+        return Err(KernelError::Value(format!("{name} must be a finite number in [{lo}, {hi}], got {value}")));
     }
     Ok(())
 }
@@ -44,9 +40,7 @@ pub(crate) fn check_range(name: &str, value: f64, lo: f64, hi: f64) -> Result<()
 /// Checks that beta (the inverse temperature) is finite and non-negative.
 pub(crate) fn check_beta(beta: f64) -> Result<()> {
     if !beta.is_finite() || beta < 0.0 {
-        return Err(KernelError::Value(format!(
-            "beta must be finite and >= 0, got {beta}"
-        )));
+        return Err(KernelError::Value(format!("beta must be finite and >= 0, got {beta}")));
     }
     Ok(())
 }

@@ -394,10 +394,7 @@ pub fn qmix_subspace_target<T: Real>(
     target_mix.validate("target_mix", dims)?;
     if target_mix.embed != mix.embed {
         // Allowed in principle, but the scratch layout below assumes one E; say so clearly.
-        return Err(KernelError::Shape(format!(
-            "target_mix.w1: embedding size {} differs from mix.w1's {}",
-            target_mix.embed, mix.embed
-        )));
+        return Err(KernelError::Shape(format!("target_mix.w1: embedding size {} differs from mix.w1's {}", target_mix.embed, mix.embed)));
     }
     let args = FusedArgs { agent_qs, target_agent_qs, mix, target_mix, avail, dims, beta: T::of(beta), dedup };
     let n = dims.agents;
@@ -579,7 +576,19 @@ mod tests {
     /// The target computed the plain way: every counted entry's Q_tot from its full utility
     /// vector (libm's expm1), then the softmax with libm's exp.
     #[allow(clippy::too_many_arguments)]
-    fn naive(q: &[f64], tq: &[f64], w: &[Vec<f64>; 4], tw: &[Vec<f64>; 4], av: Option<&[u8]>, s: usize, n: usize, k: usize, e: usize, beta: f64, dedup: bool) -> Vec<f64> {
+    fn naive(
+        q: &[f64],
+        tq: &[f64],
+        w: &[Vec<f64>; 4],
+        tw: &[Vec<f64>; 4],
+        av: Option<&[u8]>,
+        s: usize,
+        n: usize,
+        k: usize,
+        e: usize,
+        beta: f64,
+        dedup: bool,
+    ) -> Vec<f64> {
         let q_tot = |u: &[f64], w: &[Vec<f64>; 4], st: usize| {
             let mut y = w[3][st];
             for j in 0..e {

@@ -49,8 +49,8 @@ impl Real for f32 {
         let t = xc.mul_add(LOG2E, SHIFT);
         let k = t - SHIFT; // round(x·log2 e)
         let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, xc)); // x - k·ln2, |r| <= ln2/2
-        // 1 + r·P(r), P of degree 4 fitted for the least maximal relative error on
-        // [-ln2/2, ln2/2] (9.2e-8, 0.8 ulp; with the f32 rounding of the evaluation < 2 ulp)
+                                                                // 1 + r·P(r), P of degree 4 fitted for the least maximal relative error on
+                                                                // [-ln2/2, ln2/2] (9.2e-8, 0.8 ulp; with the f32 rounding of the evaluation < 2 ulp)
         const C: [f32; 5] = [0.999_999_7, 0.499_991_5, 0.166_676_36, 0.041_897_93, 0.008_290_315];
         let mut p = C[4];
         for &c in C[..4].iter().rev() {
@@ -137,8 +137,8 @@ pub fn elu<T: Real>(x: T) -> T {
 pub fn elu_fast<T: Real>(x: T) -> T {
     let neg = if x > T::zero() { T::zero() } else { x }; // NaN stays NaN
     let e = T::exp_clamped(neg) - T::one(); // below the clamp, e - 1 rounds to -1 exactly
-    // x > 0: e = 0 < x. x <= 0: exp(x) - 1 >= x, and where rounding makes the computed e - 1
-    // smaller than x (|x| below an ulp of 1), x is the closer one to expm1(x). NaN: e (NaN).
+                                            // x > 0: e = 0 < x. x <= 0: exp(x) - 1 >= x, and where rounding makes the computed e - 1
+                                            // smaller than x (|x| below an ulp of 1), x is the closer one to expm1(x). NaN: e (NaN).
     if x > e {
         x
     } else {
@@ -212,9 +212,7 @@ pub(crate) fn has_avx512() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[inline]
 pub(crate) fn has_avx2() -> bool {
-    std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma")
-        && std::arch::is_x86_feature_detected!("bmi2")
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("bmi2")
 }
 
 /// Online max-shifted accumulation of sum_i exp(z_i) v_i / sum_i exp(z_i).

@@ -19,9 +19,7 @@ pub struct Dims {
 impl Dims {
     pub fn new(states: usize, agents: usize, actions: usize) -> Result<Self> {
         if agents == 0 || actions == 0 {
-            return Err(KernelError::Shape(format!(
-                "agent_qs: need at least one agent and one action, got n={agents}, K={actions}"
-            )));
+            return Err(KernelError::Shape(format!("agent_qs: need at least one agent and one action, got n={agents}, K={actions}")));
         }
         Ok(Self { states, agents, actions })
     }
@@ -41,10 +39,7 @@ pub fn validate_avail(avail: Option<&[u8]>, dims: Dims) -> Result<()> {
     check_len("avail_actions", avail.len(), dims.states * dims.per_state())?;
     for (row, actions) in avail.chunks_exact(dims.actions).enumerate() {
         if actions.iter().all(|&x| x == 0) {
-            return Err(KernelError::NoAvailableAction {
-                state: row / dims.agents,
-                agent: row % dims.agents,
-            });
+            return Err(KernelError::NoAvailableAction { state: row / dims.agents, agent: row % dims.agents });
         }
     }
     Ok(())

@@ -70,12 +70,7 @@ pub(crate) fn for_each_task_pair<A: Send, B: Send>(
 
 /// Calls `body(item, item_out)` for every item of `out` (`item_len` elements each), in tasks of
 /// `items_per_task` consecutive items.
-pub(crate) fn for_each_item<A: Send>(
-    out: &mut [A],
-    item_len: usize,
-    items_per_task: usize,
-    body: impl Fn(usize, &mut [A]) + Sync + Send,
-) {
+pub(crate) fn for_each_item<A: Send>(out: &mut [A], item_len: usize, items_per_task: usize, body: impl Fn(usize, &mut [A]) + Sync + Send) {
     let item_len = item_len.max(1);
     let items_per_task = items_per_task.max(1);
     for_each_task(out, item_len * items_per_task, |task, chunk| {
