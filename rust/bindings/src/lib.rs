@@ -2,10 +2,10 @@
 //!
 //! This layer only converts arrays, checks everything memory safety depends on (dtype, ndim,
 //! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
-//! and runs the kernels with the GIL released, on res_core's rayon pool or, for one-task jobs,
-//! on the calling thread (see `run`). Python callers reach it through `res_core.ops`, which
-//! flattens leading batch dimensions first, so every array here has a fixed number of
-//! dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
+//! and runs the kernels with the GIL released on the calling thread, joined by res_core's rayon
+//! pool for jobs of more than one task (see `run`). Python callers reach it through
+//! `res_core.ops`, which flattens leading batch dimensions first, so every array here has a
+//! fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
 
 use std::sync::{Arc, RwLock};
 
@@ -74,15 +74,16 @@ fn get_num_threads() -> PyResult<usize> {
     Ok(pool()?.current_num_threads())
 }
 
-/// Runs `work` with the GIL released: on the calling thread when it is a single kernel task
-/// (`one_task`) or the pool has one thread, on res_core's pool otherwise. Handing a job to a pool
-/// worker costs 7 µs when that vCPU is busy and 50–100 µs when it is idle, more than a small job.
+/// Runs `work` with the GIL released, on the calling thread, joined by res_core's pool workers
+/// when the job has more than one task (`!one_task`) and the pool more than one thread.
+/// The caller never waits for a worker to wake (`pool.install` would: 7 µs when that vCPU is
+/// busy, 50–100 µs when it is idle, more than a small job takes).
 fn run<R: Send>(py: Python<'_>, one_task: bool, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
     let pool = pool()?;
     let result = if one_task || pool.current_num_threads() == 1 {
         py.detach(|| kernels::on_calling_thread(work))
     } else {
-        py.detach(|| pool.install(work))
+        py.detach(|| kernels::tasks::sharing_with(&pool, work))
     };
     result.map_err(|e| PyValueError::new_err(e.to_string()))
 }

@@ -8,6 +8,7 @@
 //! thread count.
 
 pub mod error;
+mod packed;
 pub mod qmix;
 pub mod real;
 pub mod returns;

@@ -8,8 +8,10 @@
 use faer::{Accum, MatMut, MatRef, Par};
 
 use crate::error::{check_beta, check_len, KernelError, Result};
+#[cfg(target_arch = "x86_64")]
+use crate::packed;
 use crate::real::{elu, elu_fast, reduce_lanes, simd_dispatch, softmax_mean, OnlineSoftmax, Real, LANES};
-use crate::subspace::{counts, validate_subspace_buffers, Dims};
+use crate::subspace::{validate_subspace_buffers, Dims};
 use crate::tasks::{self, STATES_PER_TASK};
 
 /// Per-state QMIX mixing weights of a batch, row-major: w1 (S, n, E), b1 (S, E), w2 (S, E), b2 (S).
@@ -95,56 +97,46 @@ fn greedy_hidden<T: Real, const EF: usize>(q: &[T], g: &[usize], k: usize, mix: 
     }
 }
 
-/// sum_j elu(h_j + delta·w1a_j)·w2_j: the second layer of QMIX (without b2) for the joint action
-/// whose hidden pre-activation is h + delta·w1a (delta = 0 and w1a = h: the greedy one).
-/// Fixed-width lane accumulators, E contiguous, LANES hidden units per step, so the loop
-/// vectorizes, elu included; a last partial step (E % LANES) is a masked full step.
+/// sum_j elu(h_j)·w2_j: the second layer of QMIX (without b2) at the greedy joint action, whose
+/// hidden pre-activation is h. Fixed-width lane accumulators, E contiguous, LANES hidden units
+/// per step, so the loop vectorizes, elu included; a last partial step (E % LANES) is a masked
+/// full step. Once per state and network, so the horizontal sum at the end costs little.
 #[inline(always)]
-fn rank_one_value<T: Real, const EF: usize, const GREEDY: bool>(h: &[T], delta: T, w1a: &[T], w2: &[T]) -> T {
-    let (h, w1a, w2) = (fixed::<T, EF>(h), fixed::<T, EF>(w1a), fixed::<T, EF>(w2));
+fn greedy_value<T: Real, const EF: usize>(h: &[T], w2: &[T]) -> T {
+    let (h, w2) = (fixed::<T, EF>(h), fixed::<T, EF>(w2));
     let mut acc = [T::zero(); LANES];
-    let (hc, wc, vc) = (h.chunks_exact(LANES), w1a.chunks_exact(LANES), w2.chunks_exact(LANES));
-    let (hr, wr, vr) = (hc.remainder(), wc.remainder(), vc.remainder());
-    for ((hh, ww), vv) in hc.zip(wc).zip(vc) {
+    let (hc, vc) = (h.chunks_exact(LANES), w2.chunks_exact(LANES));
+    let (hr, vr) = (hc.remainder(), vc.remainder());
+    for (hh, vv) in hc.zip(vc) {
         let hh: &[T; LANES] = hh.try_into().expect("chunks_exact");
-        let ww: &[T; LANES] = ww.try_into().expect("chunks_exact");
         let vv: &[T; LANES] = vv.try_into().expect("chunks_exact");
         for l in 0..LANES {
-            let x = if GREEDY { hh[l] } else { delta.mul_add(ww[l], hh[l]) };
-            acc[l] = elu_fast(x).mul_add(vv[l], acc[l]);
+            acc[l] = elu_fast(hh[l]).mul_add(vv[l], acc[l]);
         }
     }
-    let rem = hr.len().min(wr.len()).min(vr.len());
+    let rem = hr.len().min(vr.len());
     if rem > 0 {
-        let (mut th, mut tw, mut tv) = ([T::zero(); LANES], [T::zero(); LANES], [T::zero(); LANES]);
+        let (mut th, mut tv) = ([T::zero(); LANES], [T::zero(); LANES]);
         th[..rem].copy_from_slice(&hr[..rem]);
-        tw[..rem].copy_from_slice(&wr[..rem]);
         tv[..rem].copy_from_slice(&vr[..rem]);
         for l in 0..LANES {
-            let x = if GREEDY { th[l] } else { delta.mul_add(tw[l], th[l]) };
-            let next = elu_fast(x).mul_add(tv[l], acc[l]);
-            acc[l] = if l < rem { next } else { acc[l] }; // padding never touches acc (delta may be inf)
+            let next = elu_fast(th[l]).mul_add(tv[l], acc[l]);
+            acc[l] = if l < rem { next } else { acc[l] };
         }
     }
     reduce_lanes(&acc)
 }
 
-/// From this many actions on, the entries of one agent are computed side by side, one SIMD lane
-/// per action (`agent_values_by_lanes`), instead of one entry at a time with the hidden units in
-/// the lanes (`rank_one_value`): no horizontal sum per entry, and h, w1[a] and w2 are
-/// broadcast once per hidden unit for `ENTRY_LANES` entries. Below it too many lanes would idle.
-const LANES_FROM_ACTIONS: usize = 12;
-
-/// Actions of one agent computed together in the lane layout.
-const ENTRY_LANES: usize = 16;
-
 /// Q_tot of the joint actions (k for agent a, greedy for the others) for the actions k of
-/// `row` (at most `ENTRY_LANES` of agent a's utilities), one lane each:
-/// out_k = sum_j elu(h_j + (q[a, k] - q[a, g_a])·w1a_j)·w2_j + b2, j in order; the greedy
-/// action's entry (index `greedy_at` of `row`, if there) gets `greedy`.
+/// `row` (at most W of agent a's utilities), one SIMD lane each:
+/// out_k = sum_j elu(fma(q[a, k] - q[a, g_a], w1a_j, h_j))·w2_j + b2, j in order, one fused
+/// multiply-add per term (the arithmetic of every non-greedy entry, on every path: see
+/// `packed`); the greedy action's entry (index `greedy_at` of `row`, if there) gets `greedy`.
+/// h, w1[a] and w2 are broadcast once per hidden unit for W entries, and no entry needs a
+/// horizontal sum.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn agent_values_by_lanes<T: Real, const EF: usize>(
+fn agent_values_by_lanes<T: Real, const EF: usize, const W: usize>(
     h: &[T],
     row: &[T],
     qg: T,
@@ -156,14 +148,14 @@ fn agent_values_by_lanes<T: Real, const EF: usize>(
     out: &mut [T],
 ) {
     let (h, w1a, w2) = (fixed::<T, EF>(h), fixed::<T, EF>(w1a), fixed::<T, EF>(w2));
-    let m = row.len().min(out.len()).min(ENTRY_LANES);
-    let mut d = [T::zero(); ENTRY_LANES]; // idle lanes: delta 0 (the greedy joint action), dropped
+    let m = row.len().min(out.len()).min(W);
+    let mut d = [T::zero(); W]; // idle lanes: delta 0 (the greedy joint action), dropped
     for l in 0..m {
         d[l] = row[l] - qg;
     }
-    let mut acc = [T::zero(); ENTRY_LANES];
+    let mut acc = [T::zero(); W];
     for ((&hj, &wj), &vj) in h.iter().zip(w1a).zip(w2) {
-        for l in 0..ENTRY_LANES {
+        for l in 0..W {
             acc[l] = elu_fast(d[l].mul_add(wj, hj)).mul_add(vj, acc[l]);
         }
     }
@@ -172,44 +164,30 @@ fn agent_values_by_lanes<T: Real, const EF: usize>(
     }
 }
 
-/// Q_tot of one network at every kept entry (a, k) of one state's subspace, into `out` (n·K;
-/// entries not kept are left as they were, or hold numbers never read). The greedy joint action
-/// is computed once and copied to its n entries; every other entry is a rank-one update of the
-/// greedy hidden layer.
+/// Q_tot of one network at every entry (a, k) of one state's subspace, into `out` (n·K), and
+/// returned at the greedy joint action, which is computed once and copied to its n entries;
+/// every other entry is a rank-one update of the greedy hidden layer, the K actions of one agent
+/// side by side in the lanes (8 lanes for K <= 8, else 16).
 #[inline(always)]
-fn subspace_q_tot<T: Real, const EF: usize>(
-    q: &[T],
-    g: &[usize],
-    k: usize,
-    mix: &StateMix<'_, T>,
-    keep: &[bool],
-    h: &mut [T],
-    out: &mut [T],
-) {
+fn subspace_q_tot<T: Real, const EF: usize>(q: &[T], g: &[usize], k: usize, mix: &StateMix<'_, T>, h: &mut [T], out: &mut [T]) -> T {
     let e = h.len();
     greedy_hidden::<T, EF>(q, g, k, mix, h);
     let h: &[T] = h;
-    let greedy = rank_one_value::<T, EF, true>(h, T::zero(), h, mix.w2) + mix.b2;
-    let by_lanes = k >= LANES_FROM_ACTIONS;
+    let greedy = greedy_value::<T, EF>(h, mix.w2) + mix.b2;
     for (a, &ga) in g.iter().enumerate() {
         let w1a = &mix.w1[a * e..(a + 1) * e];
         let row = &q[a * k..(a + 1) * k];
-        let qg = row[ga];
-        let (out, keep) = (&mut out[a * k..(a + 1) * k], &keep[a * k..(a + 1) * k]);
-        if by_lanes {
-            for (c, (rc, oc)) in row.chunks(ENTRY_LANES).zip(out.chunks_mut(ENTRY_LANES)).enumerate() {
-                let at = ga.wrapping_sub(c * ENTRY_LANES); // >= ENTRY_LANES (no lane) unless here
-                agent_values_by_lanes::<T, EF>(h, rc, qg, w1a, mix.w2, mix.b2, greedy, at, oc);
-            }
-        } else {
-            for (kk, (o, &kp)) in out.iter_mut().zip(keep).enumerate() {
-                if !kp {
-                    continue;
-                }
-                *o = if kk == ga { greedy } else { rank_one_value::<T, EF, false>(h, row[kk] - qg, w1a, mix.w2) + mix.b2 };
-            }
+        let (qg, out) = (row[ga], &mut out[a * k..(a + 1) * k]);
+        if k <= 8 {
+            agent_values_by_lanes::<T, EF, 8>(h, row, qg, w1a, mix.w2, mix.b2, greedy, ga, out);
+            continue;
+        }
+        for (c, (rc, oc)) in row.chunks(16).zip(out.chunks_mut(16)).enumerate() {
+            let at = ga.wrapping_sub(c * 16); // >= 16 (no lane) unless the greedy action is here
+            agent_values_by_lanes::<T, EF, 16>(h, rc, qg, w1a, mix.w2, mix.b2, greedy, at, oc);
         }
     }
+    greedy
 }
 
 /// The greedy action of every agent of one state, as `subspace::greedy_of_state` (the first
@@ -225,25 +203,30 @@ fn greedy_branch_free<T: Real>(q: &[T], avail: Option<&[u8]>, k: usize, g: &mut 
     }
 }
 
+/// Actions `c·W..(c + 1)·W` of one agent's `row` and whether each is available, padded with
+/// -inf / unavailable. A function, not a closure, so it inlines with the SIMD features of its
+/// caller.
+#[inline(always)]
+fn action_lanes<T: Real, const W: usize>(row: &[T], avail: Option<&[u8]>, c: usize) -> ([T; W], [bool; W]) {
+    let (mut v, mut ok) = ([T::neg_infinity(); W], [false; W]);
+    let chunk = &row[c * W..((c + 1) * W).min(row.len())];
+    for l in 0..chunk.len() {
+        v[l] = chunk[l];
+        ok[l] = avail.is_none_or(|av| av[c * W + l] != 0);
+    }
+    (v, ok)
+}
+
 /// [`greedy_branch_free`] over lanes of W actions.
 #[inline(always)]
 fn greedy_lanes<T: Real, const W: usize>(q: &[T], avail: Option<&[u8]>, k: usize, g: &mut [usize]) {
     for (a, ga) in g.iter_mut().enumerate() {
         let row = &q[a * k..(a + 1) * k];
         let av = avail.map(|av| &av[a * k..(a + 1) * k]);
-        let lanes = |c: usize| {
-            let (mut v, mut ok) = ([T::neg_infinity(); W], [false; W]);
-            let chunk = &row[c * W..((c + 1) * W).min(k)];
-            for l in 0..chunk.len() {
-                v[l] = chunk[l];
-                ok[l] = av.is_none_or(|av| av[c * W + l] != 0);
-            }
-            (v, ok)
-        };
         let chunks = k.div_ceil(W);
         let (mut mx, mut nan) = ([T::neg_infinity(); W], [false; W]);
         for c in 0..chunks {
-            let (v, ok) = lanes(c);
+            let (v, ok) = action_lanes::<T, W>(row, av, c);
             for l in 0..W {
                 nan[l] |= ok[l] & v[l].is_nan();
                 mx[l] = if ok[l] && v[l] > mx[l] { v[l] } else { mx[l] };
@@ -262,7 +245,7 @@ fn greedy_lanes<T: Real, const W: usize>(q: &[T], avail: Option<&[u8]>, k: usize
         m = if mx[0] > m { mx[0] } else { m };
         let mut best = usize::MAX;
         for c in 0..chunks {
-            let (v, ok) = lanes(c);
+            let (v, ok) = action_lanes::<T, W>(row, av, c);
             let mut first = W;
             for l in (0..W).rev() {
                 let hit = ok[l] && (if any_nan { v[l].is_nan() } else { v[l] == m });
@@ -278,29 +261,6 @@ fn greedy_lanes<T: Real, const W: usize>(q: &[T], avail: Option<&[u8]>, k: usize
     }
 }
 
-/// Per-task scratch of the fused target, allocated once per task (not per state).
-struct Scratch<T> {
-    g: Vec<usize>,
-    h: Vec<T>,
-    logits: Vec<T>,
-    values: Vec<T>,
-    weights: Vec<T>,
-    keep: Vec<bool>,
-}
-
-impl<T: Real> Scratch<T> {
-    fn new(n: usize, k: usize, e: usize) -> Self {
-        Self {
-            g: vec![0; n],
-            h: vec![T::zero(); e],
-            logits: vec![T::zero(); n * k],
-            values: vec![T::zero(); n * k],
-            weights: vec![T::zero(); n * k],
-            keep: vec![false; n * k],
-        }
-    }
-}
-
 /// The inputs of the fused target that every task reads.
 struct FusedArgs<'a, T> {
     agent_qs: &'a [T],
@@ -313,34 +273,160 @@ struct FusedArgs<'a, T> {
     dedup: bool,
 }
 
-/// The states `first..first + out.len()`, one after the other (the body of one task).
-/// `EF` is the embedding size when it is known at compile time (32, QMIX's default), else 0.
+impl<'a, T: Real> FusedArgs<'a, T> {
+    /// The same arguments typed as f32, when T is f32 (for the f32-only AVX-512 path).
+    #[cfg(target_arch = "x86_64")]
+    fn as_f32(&self) -> Option<FusedArgs<'a, f32>> {
+        let mix = |m: &QMixWeights<'a, T>| -> Option<QMixWeights<'a, f32>> {
+            Some(QMixWeights { w1: T::as_f32(m.w1)?, b1: T::as_f32(m.b1)?, w2: T::as_f32(m.w2)?, b2: T::as_f32(m.b2)?, embed: m.embed })
+        };
+        Some(FusedArgs {
+            agent_qs: T::as_f32(self.agent_qs)?,
+            target_agent_qs: T::as_f32(self.target_agent_qs)?,
+            mix: mix(&self.mix)?,
+            target_mix: mix(&self.target_mix)?,
+            avail: self.avail,
+            dims: self.dims,
+            beta: T::as_f32(std::slice::from_ref(&self.beta))?[0],
+            dedup: self.dedup,
+        })
+    }
+}
+
+/// The counted entries of one state's subspace, in the order the softmax sums them: the
+/// entries (a, k) with k != g_a in row-major order, then the greedy joint action once per counted
+/// copy (n copies, or 1 with dedup). One order for every code path, so all give the same bits.
+///
+/// Entry (a, k) with k != g_a counts iff action k is available (`subspace::counts`); the greedy
+/// action is always available, so its n copies count, or only agent 0's with dedup.
+struct Entries {
+    /// whether entry a·K + k counts (k != g_a); false in the padding to a multiple of 16
+    counted: Vec<bool>,
+    /// a·K + k of each counted entry, in order (one spare slot for the branch-free build);
+    /// filled only if `list`
+    flat: Vec<usize>,
+    list: bool,
+    /// how many entries count, greedy copies excluded
+    len: usize,
+    /// how many copies of the greedy joint action count
+    greedy_copies: usize,
+}
+
+impl Entries {
+    fn new(n: usize, k: usize, list: bool) -> Self {
+        let padded = (n * k).div_ceil(16) * 16;
+        Self { counted: vec![false; padded], flat: vec![0; n * k + 1], list, len: 0, greedy_copies: 0 }
+    }
+
+    /// Fills the entries of a state with greedy actions `g` and availability `avail` (n·K).
+    #[inline(always)]
+    fn fill(&mut self, g: &[usize], k: usize, avail: Option<&[u8]>, dedup: bool) {
+        let per = g.len() * k;
+        match avail {
+            Some(av) => self.counted[..per].iter_mut().zip(av).for_each(|(c, &x)| *c = x != 0),
+            None => self.counted[..per].fill(true),
+        }
+        for (a, &ga) in g.iter().enumerate() {
+            self.counted[a * k + ga] = false;
+        }
+        self.len = self.counted[..per].iter().map(|&c| usize::from(c)).sum();
+        self.greedy_copies = if dedup { 1 } else { g.len() };
+        if self.list {
+            // branch-free: each entry is written at the next slot, which advances only if it
+            // counts (random availability makes that branch unpredictable)
+            let mut len = 0;
+            for (i, &c) in self.counted[..per].iter().enumerate() {
+                self.flat[len] = i;
+                len += usize::from(c);
+            }
+        }
+    }
+}
+
+/// How one task evaluates Q_tot of one network at the counted entries of one state's subspace.
+/// A trait with `#[inline(always)]` methods rather than a closure: a closure's body is compiled
+/// without the SIMD features of the function that calls it (and `mul_add` becomes a libm call).
+trait SubspaceQTot<T: Real> {
+    /// Whether `q_tot` reads `Entries::flat`.
+    const NEEDS_LIST: bool;
+
+    /// The greedy actions of one state (`greedy_branch_free`).
+    #[inline(always)]
+    fn greedy(&mut self, q: &[T], avail: Option<&[u8]>, k: usize, g: &mut [usize]) {
+        greedy_branch_free(q, avail, k, g)
+    }
+
+    /// Q_tot(mix; q at each counted entry) into `out[..entries.len]`, in entry order (`out`
+    /// may be written up to the next multiple of 16 beyond); returns Q_tot at the greedy joint
+    /// action.
+    fn q_tot(&mut self, q: &[T], g: &[usize], mix: &StateMix<'_, T>, entries: &Entries, out: &mut [T]) -> T;
+}
+
+/// The portable lane layout ([`subspace_q_tot`]); `EF` as in [`fused_task_body`].
+struct LanesQTot<T, const EF: usize> {
+    k: usize,
+    h: Vec<T>,
+    /// Q_tot at every entry (a, k) of the state, n·K
+    all: Vec<T>,
+}
+
+impl<T: Real, const EF: usize> SubspaceQTot<T> for LanesQTot<T, EF> {
+    const NEEDS_LIST: bool = true;
+
+    #[inline(always)]
+    fn q_tot(&mut self, q: &[T], g: &[usize], mix: &StateMix<'_, T>, entries: &Entries, out: &mut [T]) -> T {
+        let greedy = subspace_q_tot::<T, EF>(q, g, self.k, mix, &mut self.h, &mut self.all);
+        for (o, &i) in out.iter_mut().zip(&entries.flat[..entries.len]) {
+            *o = self.all[i];
+        }
+        greedy
+    }
+}
+
+/// The states `first..first + out.len()`, one after the other (the body of one task): greedy
+/// actions, the counted entries, Q_tot at them for the current network (logits) and the target
+/// network (values), and the softmax-weighted mean. Scratch is allocated once per task, none
+/// per state.
 #[inline(always)]
-fn fused_task_body<T: Real, const EF: usize>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
+fn fused_states<T: Real, Q: SubspaceQTot<T>>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64], eval: &mut Q) {
     let (n, k, per) = (args.dims.agents, args.dims.actions, args.dims.per_state());
-    let mut sc = Scratch::<T>::new(n, k, args.mix.embed);
+    let mut g = vec![0usize; n];
+    let mut entries = Entries::new(n, k, Q::NEEDS_LIST);
+    // room for the padded packed entries (a multiple of 16, plus one vector stored past them)
+    // and then the greedy copies
+    let slots = per.div_ceil(16) * 16 + 16 + n;
+    let (mut logits, mut values, mut weights) = (vec![T::zero(); slots], vec![T::zero(); slots], vec![T::zero(); slots]);
+    let every = vec![true; slots];
     for (i, o) in out.iter_mut().enumerate() {
         let s = first + i;
         let q = &args.agent_qs[s * per..(s + 1) * per];
         let qt = &args.target_agent_qs[s * per..(s + 1) * per];
         let av = args.avail.map(|av| &av[s * per..(s + 1) * per]);
-        greedy_branch_free(q, av, k, &mut sc.g);
-        for a in 0..n {
-            for kk in 0..k {
-                sc.keep[a * k + kk] = counts(av, &sc.g, a, kk, k, args.dedup);
-            }
-        }
+        eval.greedy(q, av, k, &mut g);
+        entries.fill(&g, k, av, args.dedup);
         let (m, mt) = (args.mix.state(s, n), args.target_mix.state(s, n));
-        subspace_q_tot::<T, EF>(q, &sc.g, k, &m, &sc.keep, &mut sc.h, &mut sc.logits);
-        subspace_q_tot::<T, EF>(qt, &sc.g, k, &mt, &sc.keep, &mut sc.h, &mut sc.values);
-        for z in sc.logits.iter_mut() {
+        let greedy_logit = eval.q_tot(q, &g, &m, &entries, &mut logits);
+        let greedy_value = eval.q_tot(qt, &g, &mt, &entries, &mut values);
+        let (len, total) = (entries.len, entries.len + entries.greedy_copies);
+        logits[len..total].fill(greedy_logit);
+        values[len..total].fill(greedy_value);
+        for z in logits[..total].iter_mut() {
             *z = args.beta * *z;
         }
-        *o = softmax_mean(&sc.logits, &sc.values, &sc.keep, &mut sc.weights);
-        for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&sc.g) {
+        *o = softmax_mean(&logits[..total], &values[..total], &every[..total], &mut weights[..total]);
+        for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
             *dst = src as i64;
         }
     }
+}
+
+/// [`fused_states`] with the portable lane layout. `EF` is the embedding size when it is known
+/// at compile time (32, QMIX's default), else 0.
+#[inline(always)]
+fn fused_task_body<T: Real, const EF: usize>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
+    let per = args.dims.per_state();
+    let mut eval = LanesQTot::<T, EF> { k: args.dims.actions, h: vec![T::zero(); args.mix.embed], all: vec![T::zero(); per] };
+    fused_states(args, first, out, greedy_out, &mut eval);
 }
 
 #[inline(always)]
@@ -356,8 +442,97 @@ fn fused_task_any<T: Real>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T],
 simd_dispatch!(fn fused_task_fixed<T>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) => fused_task_e32);
 simd_dispatch!(fn fused_task_dyn<T>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) => fused_task_any);
 
-/// One task: the constant-size path for E = 32, the general one otherwise.
+/// The packed AVX-512 layout for f32 (`packed::packed_values`); same bits as [`LanesQTot`].
+/// Only built by [`fused_task_packed`], which checks the CPU. `EF` as in [`fused_task_body`].
+#[cfg(target_arch = "x86_64")]
+struct PackedQTot<const EF: usize> {
+    k: usize,
+    h: Vec<f32>,
+    /// w1 transposed, (E, MAX_AGENTS): columns >= n stay 0 and are never selected
+    w1t: Vec<f32>,
+    /// the agent of each flat entry a·K + k, padded like `Entries::counted`
+    agent_of: Vec<i32>,
+    /// delta and agent of each packed entry, padded to a multiple of 16 with 0
+    deltas: Vec<f32>,
+    agents: Vec<i32>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<const EF: usize> PackedQTot<EF> {
+    fn new(n: usize, k: usize, e: usize) -> Self {
+        let padded = (n * k).div_ceil(packed::WIDTH) * packed::WIDTH;
+        let agent_of = (0..padded).map(|i| (i / k).min(n - 1) as i32).collect();
+        let slots = padded + packed::WIDTH;
+        Self { k, h: vec![0.0; e], w1t: vec![0.0; e * packed::MAX_AGENTS], agent_of, deltas: vec![0.0; slots], agents: vec![0; slots] }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<const EF: usize> SubspaceQTot<f32> for PackedQTot<EF> {
+    const NEEDS_LIST: bool = false;
+
+    #[inline(always)]
+    fn greedy(&mut self, q: &[f32], avail: Option<&[u8]>, k: usize, g: &mut [usize]) {
+        if k <= packed::WIDTH {
+            // SAFETY: only `fused_task_packed` builds a PackedQTot, after checking AVX-512.
+            unsafe { packed::greedy_actions16(q, avail, k, g) }
+        } else {
+            greedy_branch_free(q, avail, k, g)
+        }
+    }
+
+    #[inline(always)]
+    fn q_tot(&mut self, q: &[f32], g: &[usize], mix: &StateMix<'_, f32>, entries: &Entries, out: &mut [f32]) -> f32 {
+        use packed::{pack_entries, packed_values, MAX_AGENTS, WIDTH};
+        let (k, e, n) = (self.k, self.h.len(), g.len());
+        greedy_hidden::<f32, EF>(q, g, k, mix, &mut self.h);
+        let greedy = greedy_value::<f32, EF>(&self.h, mix.w2) + mix.b2;
+        let mut qg = [0f32; MAX_AGENTS];
+        for (a, &ga) in g.iter().enumerate() {
+            qg[a] = q[a * k + ga];
+        }
+        // w1ᵀ by plain copies: measured faster than masked gathers (one per hidden unit) here
+        for (a, w1a) in mix.w1[..n * e].chunks_exact(e).enumerate() {
+            for (dst, &w) in self.w1t.chunks_exact_mut(MAX_AGENTS).zip(w1a) {
+                dst[a] = w;
+            }
+        }
+        // SAFETY: only `fused_task_packed` builds a PackedQTot, after checking AVX-512F and
+        // n <= MAX_AGENTS (so every agent index selects a real column).
+        unsafe {
+            let len = pack_entries(q, &qg, &entries.counted, &self.agent_of, &mut self.deltas, &mut self.agents);
+            debug_assert_eq!(len, entries.len);
+            let used = len.div_ceil(WIDTH) * WIDTH;
+            packed_values(&self.h, &self.w1t, mix.w2, mix.b2, &self.deltas[..used], &self.agents[..used], &mut out[..used]);
+        }
+        greedy
+    }
+}
+
+/// [`fused_states`] for f32 with the entries of all agents packed into full vectors.
+///
+/// # Safety
+/// The CPU must support the features enabled here (`real::has_avx512`), and n <= packed::MAX_AGENTS.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2,fma,bmi2")]
+unsafe fn fused_task_packed(args: &FusedArgs<'_, f32>, first: usize, out: &mut [f32], greedy_out: &mut [i64]) {
+    let (n, k, e) = (args.dims.agents, args.dims.actions, args.mix.embed);
+    if e == 32 {
+        fused_states(args, first, out, greedy_out, &mut PackedQTot::<32>::new(n, k, e));
+    } else {
+        fused_states(args, first, out, greedy_out, &mut PackedQTot::<0>::new(n, k, e));
+    }
+}
+
 fn fused_task<T: Real>(args: &FusedArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
+    #[cfg(target_arch = "x86_64")]
+    if args.dims.agents <= packed::MAX_AGENTS && crate::real::has_avx512() {
+        if let (Some(args32), Some(out32)) = (args.as_f32(), T::as_f32_mut(out)) {
+            // SAFETY: the features are present (checked above) and n <= MAX_AGENTS.
+            unsafe { fused_task_packed(&args32, first, out32, greedy_out) };
+            return;
+        }
+    }
     if args.mix.embed == 32 {
         fused_task_fixed(args, first, out, greedy_out)
     } else {
@@ -502,6 +677,7 @@ pub fn full_space_target<T: Real>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::subspace::counts;
 
     /// n = 2, K = 2, E = 1: w1 = [1, 2], b1 = 0, w2 = 1, b2 = 0.5, q = [[0, 1], [-1, 0.5]].
     /// Greedy (1, 1): h = 1 + 1 = 2. Subspace entries (no dedup):
@@ -644,8 +820,8 @@ mod tests {
 
     #[test]
     fn both_layouts_match_the_plain_computation() {
-        // K = 5 (one entry at a time), K = 16 and K = 20 (entries in lanes, one partial block);
-        // E = 32 (the constant-size path), E = 20 and E = 7 (the general path, partial lanes)
+        // K = 5 (8 lanes), K = 16 and K = 20 (16 lanes, one partial block); E = 32 (the
+        // constant-size path), E = 20 and E = 7 (the general path, partial lanes)
         for &(n, k, e) in &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)] {
             let s = 70; // more than one task
             let q: Vec<f64> = noise(1, s * n * k).iter().map(|x| 3.0 * x).collect();
@@ -674,17 +850,59 @@ mod tests {
         let w: Vec<Vec<f32>> = weights(30, s, n, e).iter().map(|v| v.iter().map(|&x| x as f32).collect()).collect();
         let mix = QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e };
         let dims = Dims::new(s, n, k).unwrap();
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let bits = |threads: usize, shared: bool| {
+            let pool = std::sync::Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap());
             let (mut out, mut g) = (vec![0f32; s], vec![0i64; s * n]);
-            pool.install(|| qmix_subspace_target(&q, &q, mix, mix, None, dims, 0.5, false, &mut out, &mut g)).unwrap();
-            out
+            let job = || qmix_subspace_target(&q, &q, mix, mix, None, dims, 0.5, false, &mut out, &mut g);
+            if shared { crate::tasks::sharing_with(&pool, job) } else { pool.install(job) }.unwrap();
+            out.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
         };
-        let (one, two, three) = (run(1), run(2), run(3));
-        assert_eq!(one.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), two.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
-        assert_eq!(one.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), three.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        let one = bits(1, false);
+        for (threads, shared) in [(2, false), (3, false), (2, true), (3, true)] {
+            assert_eq!(one, bits(threads, shared), "{threads} threads, shared: {shared}");
+        }
+        let one: Vec<f32> = one.into_iter().map(f32::from_bits).collect();
         for (i, v) in one.iter().enumerate() {
             assert_eq!(v.is_nan(), i == 7, "state {i}: {v}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn packed_avx512_path_gives_the_portable_bits() {
+        if !crate::real::has_avx512() {
+            return; // the packed path never runs on this CPU
+        }
+        // n up to MAX_AGENTS (two permute registers), K below and above 8 and 16, E = 32 and not
+        for &(n, k, e) in &[(3, 5, 32), (10, 16, 32), (27, 10, 32), (32, 3, 20), (4, 20, 7), (1, 1, 1)] {
+            let s = 20;
+            let f = |v: Vec<f64>| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let q = f(noise(11, s * n * k).iter().map(|x| 3.0 * x).collect());
+            let tq = f(noise(12, s * n * k).iter().map(|x| 3.0 * x).collect());
+            let (w, tw) = (weights(13, s, n, e).map(f), weights(17, s, n, e).map(f));
+            let av: Vec<u8> = noise(21, s * n * k).iter().enumerate().map(|(i, &x)| u8::from(i % k == 0 || x > -0.4)).collect();
+            let mix = QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e };
+            let tmix = QMixWeights { w1: &tw[0], b1: &tw[1], w2: &tw[2], b2: &tw[3], embed: e };
+            for (avail, dedup) in [(None, false), (Some(&av[..]), true), (Some(&av[..]), false)] {
+                let args = FusedArgs {
+                    agent_qs: &q,
+                    target_agent_qs: &tq,
+                    mix,
+                    target_mix: tmix,
+                    avail,
+                    dims: Dims::new(s, n, k).unwrap(),
+                    beta: 0.7,
+                    dedup,
+                };
+                let (mut packed, mut portable) = (vec![0f32; s], vec![0f32; s]);
+                let (mut g1, mut g2) = (vec![0i64; s * n], vec![0i64; s * n]);
+                // SAFETY: AVX-512 checked above; n <= MAX_AGENTS.
+                unsafe { fused_task_packed(&args, 0, &mut packed, &mut g1) };
+                fused_task_dyn(&args, 0, &mut portable, &mut g2);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&packed), bits(&portable), "n={n} K={k} E={e} dedup={dedup} avail={}", avail.is_some());
+                assert_eq!(g1, g2);
+            }
         }
     }
 

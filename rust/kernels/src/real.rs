@@ -19,12 +19,26 @@ pub trait Real: Float + faer::traits::ComplexField + Send + Sync + std::fmt::Deb
     /// returns about that result (1e-38 in f32, 3e-308 in f64) instead of 0, which is exact
     /// enough wherever 1 is subtracted next (elu).
     fn exp_clamped(x: Self) -> Self;
+
+    /// `x` as f32, when Self is f32 (for f32-only paths), else None.
+    fn as_f32(x: &[Self]) -> Option<&[f32]>;
+
+    /// `x` as f32, when Self is f32, else None.
+    fn as_f32_mut(x: &mut [Self]) -> Option<&mut [f32]>;
 }
 
 impl Real for f32 {
     #[inline(always)]
     fn of(x: f64) -> Self {
         x as f32
+    }
+
+    fn as_f32(x: &[f32]) -> Option<&[f32]> {
+        Some(x)
+    }
+
+    fn as_f32_mut(x: &mut [f32]) -> Option<&mut [f32]> {
+        Some(x)
     }
 
     #[inline(always)]
@@ -67,6 +81,14 @@ impl Real for f64 {
     #[inline(always)]
     fn of(x: f64) -> Self {
         x
+    }
+
+    fn as_f32(_: &[f64]) -> Option<&[f32]> {
+        None
+    }
+
+    fn as_f32_mut(_: &mut [f64]) -> Option<&mut [f32]> {
+        None
     }
 
     #[inline(always)]

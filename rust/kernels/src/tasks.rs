@@ -7,9 +7,11 @@
 //! waiting for it costs 7 µs when the worker's vCPU is busy and 50–100 µs when it is idle (woken
 //! by the hypervisor), more than a small kernel call itself.
 
-use std::cell::Cell;
+use std::cell::RefCell;
+use std::sync::{Arc, Mutex};
 
 use rayon::prelude::*;
+use rayon::ThreadPool;
 
 /// States handled by one task: large enough to amortize scheduling, small enough to balance.
 pub const STATES_PER_TASK: usize = 64;
@@ -17,37 +19,96 @@ pub const STATES_PER_TASK: usize = 64;
 /// Time steps (episodes × T) handled by one task of the return kernels: a few µs of work.
 pub const STEPS_PER_TASK: usize = 8192;
 
+/// Who runs the tasks of the kernels called on this thread.
+enum Mode {
+    /// rayon's current pool (the global one unless inside `ThreadPool::install`): the default.
+    Rayon,
+    /// the calling thread alone, one task after the other.
+    CallingThread,
+    /// the calling thread, joined by up to `threads - 1` workers of this pool as they wake.
+    SharedWith(Arc<ThreadPool>),
+}
+
 thread_local! {
-    static ON_CALLING_THREAD: Cell<bool> = const { Cell::new(false) };
+    static MODE: RefCell<Mode> = const { RefCell::new(Mode::Rayon) };
+}
+
+/// Runs `work` with this thread's mode set to `mode`, restored afterwards (also on unwind).
+fn with_mode<R>(mode: Mode, work: impl FnOnce() -> R) -> R {
+    struct Restore(Option<Mode>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            if let Some(mode) = self.0.take() {
+                MODE.with(|m| *m.borrow_mut() = mode);
+            }
+        }
+    }
+    let _restore = Restore(Some(MODE.with(|m| m.replace(mode))));
+    work()
 }
 
 /// Runs `work` so that every kernel it calls does its tasks one after the other on this thread,
 /// without entering any rayon pool (the results are the same bits). Nests, and is restored on
 /// unwind.
 pub fn on_calling_thread<R>(work: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            ON_CALLING_THREAD.with(|flag| flag.set(self.0));
-        }
-    }
-    let _restore = Restore(ON_CALLING_THREAD.with(|flag| flag.replace(true)));
-    work()
+    with_mode(Mode::CallingThread, work)
 }
 
-/// Whether a job of `tasks` tasks runs on the calling thread.
-fn sequential(tasks: usize) -> bool {
-    tasks <= 1 || ON_CALLING_THREAD.with(Cell::get)
+/// Runs `work` so that every kernel it calls works through its tasks on this thread while up to
+/// `pool.current_num_threads() - 1` workers of `pool` join in, each taking the next task as it
+/// frees up (the results are the same bits). Unlike `pool.install`, the caller never sleeps
+/// while a worker wakes: a job is never slower than on the calling thread alone by more than
+/// the wait for a late worker's last task.
+pub fn sharing_with<R>(pool: &Arc<ThreadPool>, work: impl FnOnce() -> R) -> R {
+    with_mode(Mode::SharedWith(pool.clone()), work)
+}
+
+/// How a job of `tasks` tasks runs on this thread: `None` = sequentially here,
+/// `Some(None)` = on rayon's current pool, `Some(Some(pool))` = shared with `pool`.
+fn placement(tasks: usize) -> Option<Option<Arc<ThreadPool>>> {
+    if tasks <= 1 {
+        return None;
+    }
+    MODE.with_borrow(|mode| match mode {
+        Mode::Rayon => Some(None),
+        Mode::CallingThread => None,
+        Mode::SharedWith(pool) if pool.current_num_threads() > 1 => Some(Some(pool.clone())),
+        Mode::SharedWith(_) => None,
+    })
+}
+
+/// Runs `body` on every item of `items` (`tasks` of them), taken one at a time from a shared
+/// queue by this thread and by helpers spawned on `pool`.
+fn share<I>(pool: &ThreadPool, tasks: usize, items: I, body: impl Fn(I::Item) + Sync)
+where
+    I: Iterator + Send,
+{
+    let queue = Mutex::new(items);
+    // a poisoned lock only means another participant panicked; the scope re-raises that panic
+    let next = || queue.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).next();
+    let drain = || {
+        while let Some(item) = next() {
+            body(item);
+        }
+    };
+    let helpers = (pool.current_num_threads() - 1).min(tasks - 1);
+    pool.in_place_scope(|scope| {
+        for _ in 0..helpers {
+            scope.spawn(|_| drain());
+        }
+        drain();
+    });
 }
 
 /// Calls `body(task, chunk)` for the consecutive chunks of `out` of `task_len` elements (the last
 /// may be shorter), in parallel unless there is one chunk or [`on_calling_thread`] is in effect.
 pub(crate) fn for_each_task<A: Send>(out: &mut [A], task_len: usize, body: impl Fn(usize, &mut [A]) + Sync + Send) {
     let task_len = task_len.max(1);
-    if sequential(out.len().div_ceil(task_len)) {
-        out.chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk));
-    } else {
-        out.par_chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk));
+    let tasks = out.len().div_ceil(task_len);
+    match placement(tasks) {
+        None => out.chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk)),
+        Some(None) => out.par_chunks_mut(task_len).enumerate().for_each(|(task, chunk)| body(task, chunk)),
+        Some(Some(pool)) => share(&pool, tasks, out.chunks_mut(task_len).enumerate(), |(task, chunk)| body(task, chunk)),
     }
 }
 
@@ -61,10 +122,13 @@ pub(crate) fn for_each_task_pair<A: Send, B: Send>(
     body: impl Fn(usize, &mut [A], &mut [B]) + Sync + Send,
 ) {
     let (a_len, b_len) = (a_len.max(1), b_len.max(1));
-    if sequential(a.len().div_ceil(a_len)) {
-        a.chunks_mut(a_len).zip(b.chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y));
-    } else {
-        a.par_chunks_mut(a_len).zip(b.par_chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y));
+    let tasks = a.len().div_ceil(a_len);
+    match placement(tasks) {
+        None => a.chunks_mut(a_len).zip(b.chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y)),
+        Some(None) => a.par_chunks_mut(a_len).zip(b.par_chunks_mut(b_len)).enumerate().for_each(|(task, (x, y))| body(task, x, y)),
+        Some(Some(pool)) => {
+            share(&pool, tasks, a.chunks_mut(a_len).zip(b.chunks_mut(b_len)).enumerate(), |(task, (x, y))| body(task, x, y))
+        }
     }
 }
 
@@ -91,16 +155,27 @@ mod tests {
 
     #[test]
     fn every_item_once_in_order_within_tasks() {
-        for calling_thread in [false, true] {
+        let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(3).thread_name(|i| format!("helper-{i}")).build().unwrap());
+        let caller = std::thread::current().id();
+        for mode in ["rayon", "calling thread", "shared"] {
             let mut out = vec![0usize; 1000];
-            let run = |out: &mut [usize]| for_each_item(out, 3, 7, |item, o| o.iter_mut().for_each(|x| *x = item + 1));
-            if calling_thread {
-                on_calling_thread(|| run(&mut out));
-            } else {
-                run(&mut out);
+            let run = |out: &mut [usize]| {
+                for_each_item(out, 3, 7, |item, o| {
+                    let here = std::thread::current();
+                    if mode != "rayon" {
+                        let helper = mode == "shared" && here.name().is_some_and(|n| n.starts_with("helper-"));
+                        assert!(here.id() == caller || helper, "{mode}: ran on {:?}", here.name());
+                    }
+                    o.iter_mut().for_each(|x| *x = item + 1)
+                })
+            };
+            match mode {
+                "calling thread" => on_calling_thread(|| run(&mut out)),
+                "shared" => sharing_with(&pool, || run(&mut out)),
+                _ => run(&mut out),
             }
             let expected: Vec<usize> = (0..1000).map(|i| i / 3 + 1).collect();
-            assert_eq!(out, expected);
+            assert_eq!(out, expected, "{mode}");
         }
     }
 
@@ -111,12 +186,12 @@ mod tests {
             let mut out = vec![0u8; 10 * STATES_PER_TASK];
             for_each_task(&mut out, STATES_PER_TASK, |_, _| assert_eq!(std::thread::current().id(), me));
             on_calling_thread(|| ());
-            assert!(ON_CALLING_THREAD.with(Cell::get), "an inner call must not clear the outer one");
+            assert!(placement(2).is_none(), "an inner call must not clear the outer one");
         });
-        assert!(!ON_CALLING_THREAD.with(Cell::get));
+        assert!(matches!(placement(2), Some(None)));
         let caught = std::panic::catch_unwind(|| on_calling_thread(|| panic!("inside")));
         assert!(caught.is_err());
-        assert!(!ON_CALLING_THREAD.with(Cell::get), "restored on unwind");
+        assert!(matches!(placement(2), Some(None)), "restored on unwind");
     }
 
     #[test]
