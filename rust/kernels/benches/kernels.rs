@@ -4,14 +4,17 @@
 //!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
 //!
 //! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
-//! K=16, E=32); each on a 1-thread rayon pool and on one with all cores.
+//! K=16, E=32); each on 1 thread and on all cores, run the way the Python bindings run them:
+//! on the calling thread alone, or shared with a pool of all cores (`tasks::sharing_with`).
 
 use std::hint::black_box;
+use std::sync::Arc;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
-    discounted_returns, qmix_subspace_target, softmax_value, td_lambda_targets, vdn_subspace_target, Dims, QMixWeights, Real,
+    discounted_returns, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with, td_lambda_targets,
+    vdn_subspace_target, Dims, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -65,13 +68,29 @@ fn mix<'a, T>(w: &'a [Vec<T>; 4], e: usize) -> QMixWeights<'a, T> {
     QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e }
 }
 
-fn pools() -> Vec<(String, rayon::ThreadPool)> {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let mut counts = vec![1];
-    if cores > 1 {
-        counts.push(cores);
+/// "t1" (the calling thread) and "t{cores}" (shared with a pool of all cores), as the bindings run.
+struct Threads {
+    name: String,
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
+
+impl Threads {
+    fn run<R: Send>(&self, job: impl FnOnce() -> R + Send) -> R {
+        match &self.pool {
+            None => on_calling_thread(job),
+            Some(pool) => sharing_with(pool, job),
+        }
     }
-    counts.into_iter().map(|t| (format!("t{t}"), rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap())).collect()
+}
+
+fn pools() -> Vec<Threads> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mut all = vec![Threads { name: "t1".into(), pool: None }];
+    if cores > 1 {
+        let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(cores).build().unwrap());
+        all.push(Threads { name: format!("t{cores}"), pool: Some(pool) });
+    }
+    all
 }
 
 fn bench_qmix<T: Real>(c: &mut Criterion, dtype: &str) {
@@ -82,10 +101,10 @@ fn bench_qmix<T: Real>(c: &mut Criterion, dtype: &str) {
         // elu evaluations the kernel must do: 2 networks x (n(K-1) + 1) joint actions x E
         g.throughput(Throughput::Elements((2 * (n * (k - 1) + 1) * 32 * states) as u64));
         let (mut out, mut greedy) = (vec![T::zero(); states], vec![0i64; states * n]);
-        for (pname, pool) in pools() {
-            g.bench_function(BenchmarkId::new(name, &pname), |b| {
+        for threads in pools() {
+            g.bench_function(BenchmarkId::new(name, &threads.name), |b| {
                 b.iter(|| {
-                    pool.install(|| {
+                    threads.run(|| {
                         qmix_subspace_target(&p.q, &p.tq, mix(&p.w, p.e), mix(&p.tw, p.e), None, p.dims, 0.05, false, &mut out, &mut greedy)
                             .unwrap()
                     })
@@ -108,18 +127,18 @@ fn bench_small_ops(c: &mut Criterion) {
     let mask = vec![1f32; b * t];
     let qs: Vec<f32> = rng.vec(b * (t + 1), 1.0, 0.0);
     let mut ret = vec![0f32; b * t];
-    for (pname, pool) in pools() {
-        g.bench_function(BenchmarkId::new("vdn_subspace_target", &pname), |bch| {
-            bch.iter(|| pool.install(|| vdn_subspace_target(&p.q, &p.tq, None, p.dims, 0.05, false, &mut out, &mut greedy).unwrap()))
+    for threads in pools() {
+        g.bench_function(BenchmarkId::new("vdn_subspace_target", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| vdn_subspace_target(&p.q, &p.tq, None, p.dims, 0.05, false, &mut out, &mut greedy).unwrap()))
         });
-        g.bench_function(BenchmarkId::new("softmax_value", &pname), |bch| {
-            bch.iter(|| pool.install(|| softmax_value(&p.q, &p.tq, None, states, n * k, 0.05, &mut out).unwrap()))
+        g.bench_function(BenchmarkId::new("softmax_value", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| softmax_value(&p.q, &p.tq, None, states, n * k, 0.05, &mut out).unwrap()))
         });
-        g.bench_function(BenchmarkId::new("discounted_returns_32x120", &pname), |bch| {
-            bch.iter(|| pool.install(|| discounted_returns(&rewards, &mask, b, t, 0.99, &mut ret).unwrap()))
+        g.bench_function(BenchmarkId::new("discounted_returns_32x120", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| discounted_returns(&rewards, &mask, b, t, 0.99, &mut ret).unwrap()))
         });
-        g.bench_function(BenchmarkId::new("td_lambda_targets_32x120", &pname), |bch| {
-            bch.iter(|| pool.install(|| td_lambda_targets(&rewards, &mask, &mask, &qs, b, t + 1, 1, 0.99, 0.8, &mut ret).unwrap()))
+        g.bench_function(BenchmarkId::new("td_lambda_targets_32x120", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| td_lambda_targets(&rewards, &mask, &mask, &qs, b, t + 1, 1, 0.99, 0.8, &mut ret).unwrap()))
         });
     }
     g.finish();

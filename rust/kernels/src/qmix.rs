@@ -877,8 +877,14 @@ mod tests {
         for &(n, k, e) in &[(3, 5, 32), (10, 16, 32), (27, 10, 32), (32, 3, 20), (4, 20, 7), (1, 1, 1)] {
             let s = 20;
             let f = |v: Vec<f64>| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            let q = f(noise(11, s * n * k).iter().map(|x| 3.0 * x).collect());
+            let mut q = f(noise(11, s * n * k).iter().map(|x| 3.0 * x).collect());
             let tq = f(noise(12, s * n * k).iter().map(|x| 3.0 * x).collect());
+            // a NaN (state 1), a tie (state 2), -inf utilities (state 3), an infinite one (state 4)
+            let at = |state: usize, i: usize| (state * n * k + i).min(s * n * k - 1);
+            q[at(1, k / 2)] = f32::NAN;
+            q[at(2, 1)] = q[at(2, 0)];
+            q[at(3, 0)] = f32::NEG_INFINITY;
+            q[at(4, k - 1)] = f32::INFINITY;
             let (w, tw) = (weights(13, s, n, e).map(f), weights(17, s, n, e).map(f));
             let av: Vec<u8> = noise(21, s * n * k).iter().enumerate().map(|(i, &x)| u8::from(i % k == 0 || x > -0.4)).collect();
             let mix = QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e };
@@ -899,7 +905,8 @@ mod tests {
                 // SAFETY: AVX-512 checked above; n <= MAX_AGENTS.
                 unsafe { fused_task_packed(&args, 0, &mut packed, &mut g1) };
                 fused_task_dyn(&args, 0, &mut portable, &mut g2);
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                // NaN payloads may differ between paths; compare NaN-ness there, bits elsewhere
+                let bits = |v: &[f32]| v.iter().map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() }).collect::<Vec<_>>();
                 assert_eq!(bits(&packed), bits(&portable), "n={n} K={k} E={e} dedup={dedup} avail={}", avail.is_some());
                 assert_eq!(g1, g2);
             }
