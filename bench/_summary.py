@@ -41,7 +41,8 @@ def ops_tables(ops):
                 ratio += f" ({fmt_ratio(r['cpu_ratio_to_rust'])})"
             note = r.get("note") or ""
             if "fraction_of_exp_limit" in r:
-                note = (f"{r['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread, {100 * r['fraction_of_exp_limit']:.0f}% of the exp limit"
+                lim_row = f" ({r['exp_limit_in_row'] / 1e9:.2f} G exp/s in this row)" if "exp_limit_in_row" in r else ""
+                note = (f"{r['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread, {100 * r['fraction_of_exp_limit']:.0f}% of the exp limit{lim_row}"
                         + (f" ({100 * r['cpu_fraction_of_exp_limit']:.0f}% by CPU time)" if "cpu_fraction_of_exp_limit" in r else ""))
             if "ratio_to_pipeline" in r:
                 note = f"{fmt_ratio(r['ratio_to_pipeline'])} the pipeline's time"

@@ -189,6 +189,18 @@ def check_agreement(outputs: dict, dtype: torch.dtype) -> dict:
     return notes
 
 
+EXP_PROBE = "exp limit probe (torch.exp, 16K)"
+EXP_PROBE_N = 1 << 14
+
+
+def exp_probe(dtype: torch.dtype):
+    """torch.exp with out= on EXP_PROBE_N cache-resident elements in [-10, 0]: below torch's
+    parallel grain size, so one thread whatever torch's thread count."""
+    x = -10 * torch.rand(EXP_PROBE_N, dtype=dtype)
+    y = torch.empty_like(x)
+    return lambda: torch.exp(x, out=y)
+
+
 def measure_exp_limit(quick: bool) -> dict:
     """Single-core exp throughput in a tight vectorized loop: torch.exp / torch.special.expm1 /
     numpy.exp with out= on a contiguous 16384-element array (64-128 KiB, cache resident), x in
@@ -291,8 +303,16 @@ def main(argv=None) -> int:
                 if op == "qmix_subspace_target" and not d["authors"]:
                     skipped["authors loop (2nK mixer calls)"] = ("not run with --quick" if a.quick else
                                                                  "not run at this size by default (see --authors-large)")
+                if op == "qmix_subspace_target":
+                    # the exp limit again, interleaved with this row's variants, so that the kernel's
+                    # fraction of it holds even when the shared machine changes speed during the run
+                    variants[EXP_PROBE] = exp_probe(dtype)
                 outputs = {}
                 res = time_row(variants, min_sample_s=min_sample, rounds=rounds, budget_s=budget, outputs=outputs)
+                outputs.pop(EXP_PROBE, None)
+                probe = res.pop(EXP_PROBE, None)
+                row_lim = EXP_PROBE_N / probe.median if probe is not None and probe.median else lim
+                row_lim_cpu = EXP_PROBE_N / probe.cpu_median if probe is not None and probe.cpu_median else lim_cpu
                 notes = check_agreement(outputs, dtype)
                 for name, why in skipped.items():
                     notes.setdefault(name, why)
@@ -310,15 +330,17 @@ def main(argv=None) -> int:
                         evals = elu_evals(d, size["E"])
                         row["elu_evals"] = evals
                         row["elu_per_s_per_thread"] = evals / tm.median / t
-                        row["fraction_of_exp_limit"] = row["elu_per_s_per_thread"] / lim
+                        row["exp_limit_in_row"] = row_lim
+                        row["fraction_of_exp_limit"] = row["elu_per_s_per_thread"] / row_lim
                         if tm.cpu_median:
                             row["elu_per_cpu_s"] = evals / tm.cpu_median
-                            row["cpu_fraction_of_exp_limit"] = row["elu_per_cpu_s"] / lim_cpu
+                            row["cpu_fraction_of_exp_limit"] = row["elu_per_cpu_s"] / row_lim_cpu
                     rows.append(row)
                     extra = ""
                     if "fraction_of_exp_limit" in row:
-                        extra = (f"{row['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread = {100 * row['fraction_of_exp_limit']:.0f}% of limit"
-                                 f" (CPU time: {100 * row.get('cpu_fraction_of_exp_limit', 0):.0f}%)")
+                        extra = (f"{row['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread = {100 * row['fraction_of_exp_limit']:.0f}% of "
+                                 f"the limit ({row_lim / 1e9:.2f} G exp/s in this row; CPU time: "
+                                 f"{100 * row.get('cpu_fraction_of_exp_limit', 0):.0f}%)")
                     if "ratio_to_pipeline" in row:
                         extra = f"{fmt_ratio(row['ratio_to_pipeline'])} vs pipeline"
                     compile_t = fmt_time(tm.first_call) if "compiled" in name else ""

@@ -15,8 +15,8 @@ B=32 predator_prey episodes (T=25, n=3 predators, K=5), for
 interleaved in one process, medians; plus the target computation alone for each.
 
 Part 2, end-to-end env steps per second of res-train (res_core.train.train) on predator_prey for a
-short fixed budget with each of those targets (the authors' variant swaps the Learner class the
-training loop builds; nothing in res_core is changed).
+short fixed budget with each of those targets (the authors' variant passes its Learner subclass
+as `learner_cls`).
 
 Prints tables and writes bench/update.json.
 """
@@ -145,7 +145,6 @@ def e2e_rows(threads: int, t_max: int, rounds: int) -> list:
     """env steps/s of res_core.train.train for each variant, a fresh run each, variants alternated."""
     out = []
     times = {name: [] for name in VARIANTS}
-    updates = {}
     for r in range(rounds):
         order = list(VARIANTS)[r % len(VARIANTS):] + list(VARIANTS)[:r % len(VARIANTS)]
         for name in order:
@@ -153,15 +152,9 @@ def e2e_rows(threads: int, t_max: int, rounds: int) -> list:
             with tempfile.TemporaryDirectory() as tmp:
                 cfg = config(algo, backend, threads, t_max=t_max, out=os.path.join(tmp, "run"), seed=0,
                              test_nepisode=0, test_interval=10 * t_max, log_interval=t_max, save_interval=10 ** 9)
-                saved = rtrain.Learner
-                rtrain.Learner = cls  # the authors' variant: the loop builds this learner instead
-                try:
-                    t0 = time.perf_counter()
-                    result = rtrain.train(cfg, plots=False)
-                    times[name].append(time.perf_counter() - t0)
-                finally:
-                    rtrain.Learner = saved
-                updates[name] = getattr(result, "n_updates", None) or getattr(result, "updates", None)
+                t0 = time.perf_counter()
+                rtrain.train(cfg, plots=False, learner_cls=cls)
+                times[name].append(time.perf_counter() - t0)
     qmix_t = sorted(times["qmix"])[len(times["qmix"]) // 2]
     for name, ts in times.items():
         med = sorted(ts)[len(ts) // 2]

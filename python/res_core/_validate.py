@@ -78,8 +78,10 @@ def same_shape(t: torch.Tensor, name: str, ref: torch.Tensor, ref_name: str) -> 
         raise ValueError(f"{name}: shape {shape_str(t)} differs from {ref_name}'s {shape_str(ref)}")
 
 
-def avail_tensor(avail: object, agent_qs: torch.Tensor) -> Optional[torch.Tensor]:
-    """`avail_actions` as a bool tensor of agent_qs' shape, with an available action per agent."""
+def avail_tensor(avail: object, agent_qs: torch.Tensor, *, each_agent: bool = True) -> Optional[torch.Tensor]:
+    """`avail_actions` as a bool tensor of agent_qs' shape; with `each_agent`, also checks that
+    every agent has an available action (`check_each_agent_has_action`). The Rust kernels check
+    that themselves, so the Rust path skips it (a full pass over the mask: ~1 ms at SMAC size)."""
     if avail is None:
         return None
     if not isinstance(avail, torch.Tensor):
@@ -87,13 +89,22 @@ def avail_tensor(avail: object, agent_qs: torch.Tensor) -> Optional[torch.Tensor
     if avail.is_floating_point() or avail.is_complex():
         raise TypeError(f"avail_actions: expected a bool or integer tensor, got {avail.dtype}")
     same_shape(avail, "avail_actions", agent_qs, "agent_qs")
-    avail = avail.detach() != 0
+    avail = avail.detach()
+    if avail.dtype != torch.bool:
+        avail = avail != 0
+    if each_agent:
+        check_each_agent_has_action(avail)
+    return avail
+
+
+def check_each_agent_has_action(avail: torch.Tensor) -> None:
+    """Raises ValueError naming the first (batch index, agent) of bool `avail` (..., n, K) with
+    no available action."""
     none = ~avail.any(dim=-1)  # (..., n)
     if none.any():
         first = torch.nonzero(none)[0].tolist()
         batch, agent = tuple(first[:-1]), first[-1]
         raise ValueError(f"avail_actions: agent {agent} at batch index {batch} has no available action")
-    return avail
 
 
 def mix_weights(mix: object, name: str, agent_qs: torch.Tensor) -> QMixWeights:

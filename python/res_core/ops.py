@@ -95,6 +95,18 @@ def _states(lead: tuple[int, ...]) -> int:
     return math.prod(lead)
 
 
+def _kernel_call(avail: Optional[torch.Tensor], call):
+    """`call()` into the native module. The kernels check that every agent has an available
+    action (so the Python side need not pass over the mask); when that fails, the Python check
+    runs to name the batch index rather than the kernel's flat state index."""
+    try:
+        return call()
+    except ValueError:
+        if avail is not None:
+            v.check_each_agent_has_action(avail)
+        raise
+
+
 def _agent_dims(q: torch.Tensor) -> tuple[tuple[int, ...], int, int, int]:
     """(lead, S, n, K) of agent utilities (*lead, n, K), S = prod(lead) states."""
     shape = tuple(q.shape)
@@ -116,11 +128,13 @@ def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor]
         int64 (..., n). Ties go to the lowest index; a NaN counts as the maximum (as torch.argmax).
     """
     q = v.agent_qs_tensor(agent_qs, "agent_qs")
-    avail = v.avail_tensor(avail_actions, q)
+    avail = v.avail_tensor(avail_actions, q, each_agent=False)
     if v.backend_for(backend, *[t for t in (q, avail) if t is not None]) == "torch":
+        if avail is not None:
+            v.check_each_agent_has_action(avail)
         return ref._greedy_actions(q, avail)
     lead, s, n, k = _agent_dims(q)
-    out = _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k)))
+    out = _kernel_call(avail, lambda: _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k))))
     return _from_np(out, lead + (n,))
 
 
@@ -224,13 +238,16 @@ def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, 
     Returns:
         (values (...), greedy int64 (..., n)).
     """
-    q, tq, m, tm, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions)
+    q, tq, m, tm, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions,
+                                                     each_agent=False)
     tensors = [q, tq, *m, *tm] + ([avail] if avail is not None else [])
     if v.backend_for(backend, *tensors) == "torch":
+        if avail is not None:
+            v.check_each_agent_has_action(avail)
         return ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
     lead, s, n, k = _agent_dims(q)
-    values, greedy = _core.qmix_subspace_target(
-        _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup))
+    values, greedy = _kernel_call(avail, lambda: _core.qmix_subspace_target(
+        _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup)))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
 
 
@@ -245,11 +262,14 @@ def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, b
     Returns:
         (values (...), greedy int64 (..., n)).
     """
-    q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions)
+    q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions, each_agent=False)
     if v.backend_for(backend, *[t for t in (q, tq, avail) if t is not None]) == "torch":
+        if avail is not None:
+            v.check_each_agent_has_action(avail)
         return ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
     lead, s, n, k = _agent_dims(q)
-    values, greedy = _core.vdn_subspace_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup))
+    values, greedy = _kernel_call(avail, lambda: _core.vdn_subspace_target(
+        _np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup)))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
 
 

@@ -180,7 +180,7 @@ def _lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
 # Validation shared with res_core.ops
 
 
-def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions):
+def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, *, each_agent=True):
     q = v.agent_qs_tensor(agent_qs, "agent_qs")
     tq = v.agent_qs_tensor(target_agent_qs, "target_agent_qs", q.dtype)
     v.same_shape(tq, "target_agent_qs", q, "agent_qs")
@@ -188,7 +188,7 @@ def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_
     tm = v.mix_weights(target_mix, "target_mix", q) if target_mix is not None else None
     if m is not None and tm is not None and m.w1.shape[-1] != tm.w1.shape[-1]:
         raise ValueError(f"target_mix.w1: embedding size {tm.w1.shape[-1]} differs from mix.w1's {m.w1.shape[-1]}")
-    return q, tq, m, tm, v.check_beta(beta), v.avail_tensor(avail_actions, q)
+    return q, tq, m, tm, v.check_beta(beta), v.avail_tensor(avail_actions, q, each_agent=each_agent)
 
 
 def check_greedy(greedy: object, k: Optional[int] = None, lead: Optional[tuple] = None) -> torch.Tensor:

@@ -222,10 +222,13 @@ def _default_make_env(cfg: TrainConfig, seed: int):
 
 def train(cfg: TrainConfig, *, resume: bool = False,
           make_env: Optional[Callable[[TrainConfig, int], Any]] = None,
-          stop_after_episodes: Optional[int] = None, plots: bool = True) -> TrainResult:
+          stop_after_episodes: Optional[int] = None, plots: bool = True,
+          learner_cls: type[Learner] = Learner) -> TrainResult:
     """Train with a resolved config (``res_core.learn.resolve``); ``resume`` continues cfg.out.
 
     ``make_env(cfg, seed)`` builds an environment (default: res_core.envs.make_env).
+    ``learner_cls`` is the learner to build: a ``Learner`` subclass with its constructor, e.g. an
+    alternative target for a benchmark (bench/update.py).
     ``stop_after_episodes`` simulates a Ctrl-C after that many episodes of this call (tests).
     ``plots`` False skips the plots at the end (res-plot draws them later).
     """
@@ -251,7 +254,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     env = make_env(cfg, derive_seed(cfg.seed, SEED_TRAIN_ENV))
     test_env = make_env(cfg, derive_seed(cfg.seed, SEED_TEST_ENV))
     info = env.info
-    learner = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
+    learner = learner_cls(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
     buffer = ReplayBuffer(cfg.buffer_size, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
 
     # --- counters and per-interval accumulators (all checkpointed) ---
