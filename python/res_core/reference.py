@@ -205,7 +205,9 @@ def check_greedy(greedy: object, k: Optional[int] = None, lead: Optional[tuple] 
     return greedy.detach()
 
 
-def check_softmax_args(logits, values, beta, mask):
+def check_softmax_args(logits, values, beta, mask, *, each_row=True):
+    """Checked (logits, values, beta, mask as bool); with `each_row`, also that every row of the
+    mask keeps an entry (`check_mask_rows`; the Rust kernel checks that itself)."""
     lg = v.float_tensor(logits, "logits")
     vs = v.float_tensor(values, "values", lg.dtype)
     v.same_shape(vs, "values", lg, "logits")
@@ -216,11 +218,19 @@ def check_softmax_args(logits, values, beta, mask):
         if not isinstance(mask, torch.Tensor):
             raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
         v.same_shape(mask, "mask", lg, "logits")
-        mk = mask.detach() != 0
-        empty = ~mk.any(dim=-1)
-        if empty.any():
-            raise ValueError(f"mask: row at batch index {tuple(torch.nonzero(empty)[0].tolist())} excludes every entry, its softmax is undefined")
+        mk = mask.detach()
+        if mk.dtype != torch.bool:
+            mk = mk != 0
+        if each_row:
+            check_mask_rows(mk)
     return lg, vs, v.check_beta(beta), mk
+
+
+def check_mask_rows(mask: torch.Tensor) -> None:
+    """Raises ValueError naming the first batch index of bool `mask` (..., M) whose row keeps nothing."""
+    empty = ~mask.any(dim=-1)
+    if empty.any():
+        raise ValueError(f"mask: row at batch index {tuple(torch.nonzero(empty)[0].tolist())} excludes every entry, its softmax is undefined")
 
 
 def check_td_lambda_args(rewards, terminated, mask, target_qs, gamma, td_lambda):

@@ -293,27 +293,26 @@ pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool], _w: &mut [T
     let len = z.len();
     let (v, keep) = (&v[..len], &keep[..len]);
     // full chunks of LANES entries, then the last partial one padded (not kept) to a full chunk,
-    // so that every exp runs vectorized
+    // so that every exp runs vectorized; selects with `&`, not `&&`, so no lane branches
     let full = len / LANES * LANES;
     let (mut zt, mut vt, mut kt) = ([T::zero(); LANES], [T::zero(); LANES], [false; LANES]);
     zt[..len - full].copy_from_slice(&z[full..]);
     vt[..len - full].copy_from_slice(&v[full..]);
     kt[..len - full].copy_from_slice(&keep[full..]);
-    let chunk = |c: usize| -> (&[T; LANES], &[T; LANES], &[bool; LANES]) {
-        if c * LANES < full {
-            let r = c * LANES..(c + 1) * LANES;
-            (z[r.clone()].try_into().expect("full"), v[r.clone()].try_into().expect("full"), keep[r].try_into().expect("full"))
-        } else {
-            (&zt, &vt, &kt)
+    let has_tail = full < len;
+    let lanes = |x: &[T]| -> [T; LANES] { x.try_into().expect("a full chunk") };
+    let flags = |x: &[bool]| -> [bool; LANES] { x.try_into().expect("a full chunk") };
+    let mut mx = [T::neg_infinity(); LANES];
+    let mut max_step = |zz: &[T; LANES], kk: &[bool; LANES]| {
+        for l in 0..LANES {
+            mx[l] = if kk[l] & (zz[l] > mx[l]) { zz[l] } else { mx[l] };
         }
     };
-    let chunks = len.div_ceil(LANES);
-    let mut mx = [T::neg_infinity(); LANES];
-    for c in 0..chunks {
-        let (zz, _, kk) = chunk(c);
-        for l in 0..LANES {
-            mx[l] = if kk[l] && zz[l] > mx[l] { zz[l] } else { mx[l] };
-        }
+    for (zz, kk) in z[..full].chunks_exact(LANES).zip(keep[..full].chunks_exact(LANES)) {
+        max_step(&lanes(zz), &flags(kk));
+    }
+    if has_tail {
+        max_step(&zt, &kt);
     }
     let mut m = T::neg_infinity();
     for &x in &mx {
@@ -324,14 +323,19 @@ pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool], _w: &mut [T
         m = T::zero();
     }
     let (mut ws, mut wv) = ([T::zero(); LANES], [T::zero(); LANES]);
-    for c in 0..chunks {
-        let (zz, vv, kk) = chunk(c);
+    let mut sum_step = |zz: &[T; LANES], vv: &[T; LANES], kk: &[bool; LANES]| {
         for l in 0..LANES {
             let e = T::exp_nonpositive(zz[l] - m);
             let (wl, wvl) = if kk[l] { (e, e * vv[l]) } else { (T::zero(), T::zero()) };
             ws[l] += wl;
             wv[l] += wvl;
         }
+    };
+    for ((zz, vv), kk) in z[..full].chunks_exact(LANES).zip(v[..full].chunks_exact(LANES)).zip(keep[..full].chunks_exact(LANES)) {
+        sum_step(&lanes(zz), &lanes(vv), &flags(kk));
+    }
+    if has_tail {
+        sum_step(&zt, &vt, &kt);
     }
     reduce_lanes(&wv) / reduce_lanes(&ws)
 }
