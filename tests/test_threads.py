@@ -17,8 +17,9 @@ import torch
 import res_core
 from conftest import make_problem
 
-# large enough to be split into many rayon tasks (the kernels use tasks of tens of states)
-S = 1024
+# large enough to be shared between threads: 32 tasks of 64 states, above the bindings'
+# MIN_TASKS_TO_SHARE (16); smaller jobs run on the calling thread
+S = 2048
 
 
 @functools.lru_cache(maxsize=None)

@@ -3,7 +3,7 @@
 //! This layer only converts arrays, checks everything memory safety depends on (dtype, ndim,
 //! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
 //! and runs the kernels with the GIL released on the calling thread, joined by res_core's rayon
-//! pool for jobs of more than one task (see `run`). Python callers reach it through
+//! pool for jobs large enough to be worth it (see `run`). Python callers reach it through
 //! `res_core.ops`, which flattens leading batch dimensions first, so every array here has a
 //! fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
 
@@ -74,13 +74,13 @@ fn get_num_threads() -> PyResult<usize> {
     Ok(pool()?.current_num_threads())
 }
 
-/// Runs `work` with the GIL released, on the calling thread, joined by res_core's pool workers
-/// when the job has more than one task (`!one_task`) and the pool more than one thread.
-/// The caller never waits for a worker to wake (`pool.install` would: 7 µs when that vCPU is
-/// busy, 50–100 µs when it is idle, more than a small job takes).
-fn run<R: Send>(py: Python<'_>, one_task: bool, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
+/// Runs `work` with the GIL released on the calling thread, joined by res_core's pool workers
+/// when `share` (the job is worth it) and the pool has more than one thread. The caller never
+/// waits for a worker to wake (`pool.install` would: 7 µs when that vCPU is busy, 50–100 µs when
+/// it is idle, more than a small job takes).
+fn run<R: Send>(py: Python<'_>, share: bool, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
     let pool = pool()?;
-    let result = if one_task || pool.current_num_threads() == 1 {
+    let result = if !share || pool.current_num_threads() == 1 {
         py.detach(|| kernels::on_calling_thread(work))
     } else {
         py.detach(|| kernels::tasks::sharing_with(&pool, work))
@@ -88,14 +88,20 @@ fn run<R: Send>(py: Python<'_>, one_task: bool, work: impl FnOnce() -> Result<R,
     result.map_err(|e| PyValueError::new_err(e.to_string()))
 }
 
-/// Whether `states` states (or rows) are one task of the per-state kernels.
-fn one_task_of_states(states: usize) -> bool {
-    states <= STATES_PER_TASK
+/// Jobs of fewer tasks than this stay on the calling thread. A second thread saves at most half
+/// of a job this small (under ~1 ms at MPE size: 13 tasks), and on a 2-vCPU machine shared with
+/// torch's OpenMP threads, which spin after each torch op, it lost more: MPE size took 434 µs
+/// on one thread and 802 µs shared with a second one in the interleaved benchmark (bench/ops.py).
+const MIN_TASKS_TO_SHARE: usize = 16;
+
+/// Whether a job over `states` states (or rows) of the per-state kernels is worth sharing.
+fn worth_sharing_states(states: usize) -> bool {
+    states.div_ceil(STATES_PER_TASK) >= MIN_TASKS_TO_SHARE
 }
 
-/// Whether `steps` time steps (B·T) are one task of the return kernels.
-fn one_task_of_steps(steps: usize) -> bool {
-    steps <= STEPS_PER_TASK
+/// Whether a job over `steps` time steps (B·T) of the return kernels is worth sharing.
+fn worth_sharing_steps(steps: usize) -> bool {
+    steps.div_ceil(STEPS_PER_TASK) >= MIN_TASKS_TO_SHARE
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -248,7 +254,7 @@ fn greedy_actions_impl<'py, T: Real + Element>(
     let av = avail_view(avail, dims)?;
     let (qs, avs) = (slice(&qv, "agent_qs")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
     let mut out = vec![0i64; dims.states * dims.agents];
-    run(py, one_task_of_states(dims.states), || kernels::greedy_actions(qs, avs, dims, &mut out))?;
+    run(py, worth_sharing_states(dims.states), || kernels::greedy_actions(qs, avs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -282,7 +288,7 @@ fn subspace_mask<'py>(
     let av = avail_view(avail_actions, dims)?;
     let (gs, avs) = (slice(&g, "greedy")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
     let mut out = vec![false; dims.states * dims.per_state()];
-    run(py, one_task_of_states(dims.states), || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
+    run(py, worth_sharing_states(dims.states), || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -296,7 +302,7 @@ fn subspace_utilities_impl<'py, T: Real + Element>(
     expect_shape(&g, "greedy", &[dims.states, dims.agents])?;
     let (qs, gs) = (slice(&qv, "agent_qs")?, slice(&g, "greedy")?);
     let mut out = vec![T::zero(); dims.states * dims.per_state() * dims.agents];
-    run(py, one_task_of_states(dims.states), || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
+    run(py, worth_sharing_states(dims.states), || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -326,7 +332,7 @@ fn softmax_value_impl<'py, T: Real + Element>(
     }
     let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
     let mut out = vec![T::zero(); shape[0]];
-    run(py, one_task_of_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
+    run(py, worth_sharing_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -367,7 +373,7 @@ fn qmix_subspace_target_impl<'py, T: Real + Element>(
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
     let mut out = vec![T::zero(); dims.states];
     let mut greedy = vec![0i64; dims.states * dims.agents];
-    run(py, one_task_of_states(dims.states), || {
+    run(py, worth_sharing_states(dims.states), || {
         kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
     })?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
@@ -406,7 +412,7 @@ fn vdn_subspace_target_impl<'py, T: Real + Element>(
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
     let mut out = vec![T::zero(); dims.states];
     let mut greedy = vec![0i64; dims.states * dims.agents];
-    run(py, one_task_of_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    run(py, worth_sharing_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
 }
 
@@ -441,7 +447,7 @@ fn full_space_target_impl<'py, T: Real + Element>(
     let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
     let (mw, mtw) = (m.weights()?, mt.weights()?);
     let mut out = vec![T::zero(); dims.states];
-    run(py, dims.states <= 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
+    run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -486,7 +492,7 @@ fn discounted_returns_impl<'py, T: Real + Element>(
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
     let mut out = vec![T::zero(); b * t];
-    run(py, one_task_of_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
+    run(py, worth_sharing_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
@@ -518,7 +524,7 @@ fn td_lambda_targets_impl<'py, T: Real + Element>(
     expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
     let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
     let mut out = vec![T::zero(); b * steps * width];
-    run(py, one_task_of_steps(b * steps * width), || {
+    run(py, worth_sharing_steps(b * steps * width), || {
         kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
     })?;
     Ok(PyArray1::from_vec(py, out))
@@ -552,7 +558,7 @@ fn lambda_returns_impl<'py, T: Real + Element>(
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
     let mut out = vec![T::zero(); b * t];
-    run(py, one_task_of_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
+    run(py, worth_sharing_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
 
