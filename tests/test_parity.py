@@ -654,6 +654,27 @@ def test_parity_wide_embeddings(backend, dtype, n, K, E):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("n,K,E", [(3, 5, 32), (4, 5, 32), (10, 16, 32), (27, 10, 32), (32, 3, 32), (33, 3, 8)])
+def test_parity_at_benchmark_sizes(backend, dtype, n, K, E):
+    """The agent and action counts of bench/ops.py (MPE, world, SMAC-like, large), plus n = 32 (the
+    most agents the packed AVX-512 path selects from) and n = 33 (beyond it: the portable path)."""
+    seed = 7000 + 100 * n + K
+    pr = make_problem(seed, (2, 3), n, K, E, dtype, avail=True)
+    for dedup, beta in ((False, 0.05), (True, 5.0)):
+        v, g = res_core.qmix_subspace_target(pr["q"], pr["tq"], pr["mix"], pr["tmix"], beta,
+                                             avail_actions=pr["avail"], dedup=dedup, backend=backend)
+        key = ("bench", seed, dtype, beta, dedup)
+        if key not in _ORACLE_CACHE:  # shared by both backends
+            _ORACLE_CACHE[key] = oracle.qmix_subspace_target(
+                pr["np_q"], pr["np_tq"], pr["np_mix"], pr["np_tmix"], beta, avail=pr["np_avail"], dedup=dedup,
+                eps=EPS[dtype])
+        ref, ref_g, extra = _ORACLE_CACHE[key]
+        np.testing.assert_array_equal(g.numpy(), ref_g)
+        assert_close(v, ref, dtype, extra, what=f"qmix n={n} K={K} E={E} beta={beta} dedup={dedup}")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n,K,E", [(5, 4, 3), (3, 9, 17), (2, 30, 1), (10, 2, 2)])
 def test_full_space_many_joint_actions(backend, dtype, n, K, E):
     """K^n above a few hundred (several blocks of joint actions in the kernel)."""

@@ -46,7 +46,9 @@ MAX_THREADS = 1024
 def set_num_threads(threads: int) -> None:
     """Sets the threads of the Rust kernels (default: env RES_CORE_NUM_THREADS, else all cores).
 
-    Results are bitwise identical for every thread count.
+    A call runs on the calling thread (GIL released); calls over at least 1024 states (or
+    131072 time steps for the returns) are shared with the other threads as they wake. Results
+    are bitwise identical for every thread count.
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= MAX_THREADS:
         raise ValueError(f"threads: expected an integer in [1, {MAX_THREADS}], got {threads!r}")
