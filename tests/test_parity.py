@@ -640,16 +640,22 @@ def test_parity_wide_embeddings(backend, dtype, n, K, E):
     for seed, beta, scale in [(n * 100 + E, 5.0, 1.0), (n * 100 + E + 1, 0.05, 30.0)]:
         pr = make_problem(seed, (6,), n, K, E, dtype, scale=scale, avail=True)
         for dedup in (False, True):
-            v, g = res_core.qmix_subspace_target(pr["q"], pr["tq"], pr["mix"], pr["tmix"], beta,
-                                                 avail_actions=pr["avail"], dedup=dedup, backend=backend)
-            key = ("wide", seed, dtype, beta, dedup)
-            if key not in _ORACLE_CACHE:  # shared by both backends
-                _ORACLE_CACHE[key] = oracle.qmix_subspace_target(
-                    pr["np_q"], pr["np_tq"], pr["np_mix"], pr["np_tmix"], beta, avail=pr["np_avail"], dedup=dedup,
-                    eps=EPS[dtype])
-            ref, ref_g, extra = _ORACLE_CACHE[key]
-            np.testing.assert_array_equal(g.numpy(), ref_g)
-            assert_close(v, ref, dtype, extra, what=f"qmix n={n} K={K} E={E} beta={beta}")
+            _check_qmix_against_oracle(pr, ("wide", seed), backend, dtype, beta, dedup)
+
+
+def _check_qmix_against_oracle(pr, key, backend, dtype, beta, dedup):
+    """qmix_subspace_target on problem `pr` against the float64 oracle, whose result is cached
+    under `key` (+ dtype, beta, dedup) so that both backends share it."""
+    v, g = res_core.qmix_subspace_target(pr["q"], pr["tq"], pr["mix"], pr["tmix"], beta,
+                                         avail_actions=pr["avail"], dedup=dedup, backend=backend)
+    key = key + (dtype, beta, dedup)
+    if key not in _ORACLE_CACHE:
+        _ORACLE_CACHE[key] = oracle.qmix_subspace_target(
+            pr["np_q"], pr["np_tq"], pr["np_mix"], pr["np_tmix"], beta, avail=pr["np_avail"], dedup=dedup, eps=EPS[dtype])
+    ref, ref_g, extra = _ORACLE_CACHE[key]
+    np.testing.assert_array_equal(g.numpy(), ref_g)
+    n, k = pr["q"].shape[-2:]
+    assert_close(v, ref, dtype, extra, what=f"qmix n={n} K={k} E={pr['mix'].w1.shape[-1]} beta={beta} dedup={dedup}")
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -661,16 +667,7 @@ def test_parity_at_benchmark_sizes(backend, dtype, n, K, E):
     seed = 7000 + 100 * n + K
     pr = make_problem(seed, (2, 3), n, K, E, dtype, avail=True)
     for dedup, beta in ((False, 0.05), (True, 5.0)):
-        v, g = res_core.qmix_subspace_target(pr["q"], pr["tq"], pr["mix"], pr["tmix"], beta,
-                                             avail_actions=pr["avail"], dedup=dedup, backend=backend)
-        key = ("bench", seed, dtype, beta, dedup)
-        if key not in _ORACLE_CACHE:  # shared by both backends
-            _ORACLE_CACHE[key] = oracle.qmix_subspace_target(
-                pr["np_q"], pr["np_tq"], pr["np_mix"], pr["np_tmix"], beta, avail=pr["np_avail"], dedup=dedup,
-                eps=EPS[dtype])
-        ref, ref_g, extra = _ORACLE_CACHE[key]
-        np.testing.assert_array_equal(g.numpy(), ref_g)
-        assert_close(v, ref, dtype, extra, what=f"qmix n={n} K={K} E={E} beta={beta} dedup={dedup}")
+        _check_qmix_against_oracle(pr, ("bench", seed), backend, dtype, beta, dedup)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
