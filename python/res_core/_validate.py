@@ -97,9 +97,11 @@ def avail_tensor(avail: object, agent_qs: torch.Tensor, *, each_agent: bool = Tr
     return avail
 
 
-def check_each_agent_has_action(avail: torch.Tensor) -> None:
+def check_each_agent_has_action(avail: Optional[torch.Tensor]) -> None:
     """Raises ValueError naming the first (batch index, agent) of bool `avail` (..., n, K) with
-    no available action."""
+    no available action (nothing to check for None)."""
+    if avail is None:
+        return
     none = ~avail.any(dim=-1)  # (..., n)
     if none.any():
         first = torch.nonzero(none)[0].tolist()

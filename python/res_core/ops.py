@@ -97,7 +97,7 @@ def _states(lead: tuple[int, ...]) -> int:
     return math.prod(lead)
 
 
-def _kernel_call(call, reword=None):
+def _kernel_call(call, reword):
     """`call()` into the native module. The kernels check masks themselves (every agent has an
     available action, every softmax row keeps an entry), so the Python side need not pass over
     them; when a kernel refuses its input, `reword()` (the Python check) runs to raise the error
@@ -105,13 +105,8 @@ def _kernel_call(call, reword=None):
     try:
         return call()
     except ValueError:
-        if reword is not None:
-            reword()
+        reword()
         raise
-
-
-def _agents_reworded(avail: Optional[torch.Tensor]):
-    return None if avail is None else (lambda: v.check_each_agent_has_action(avail))
 
 
 def _agent_dims(q: torch.Tensor) -> tuple[tuple[int, ...], int, int, int]:
@@ -137,11 +132,11 @@ def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor]
     q = v.agent_qs_tensor(agent_qs, "agent_qs")
     avail = v.avail_tensor(avail_actions, q, each_agent=False)
     if v.backend_for(backend, *[t for t in (q, avail) if t is not None]) == "torch":
-        if avail is not None:
-            v.check_each_agent_has_action(avail)
+        v.check_each_agent_has_action(avail)
         return ref._greedy_actions(q, avail)
     lead, s, n, k = _agent_dims(q)
-    out = _kernel_call(lambda: _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k))), _agents_reworded(avail))
+    out = _kernel_call(lambda: _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k))),
+                       lambda: v.check_each_agent_has_action(avail))
     return _from_np(out, lead + (n,))
 
 
@@ -214,13 +209,12 @@ def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask:
     """
     lg, vs, b, mk = ref.check_softmax_args(logits, values, beta, mask, each_row=False)
     if v.backend_for(backend, *[t for t in (lg, vs, mk) if t is not None]) == "torch":
-        if mk is not None:
-            ref.check_mask_rows(mk)
+        ref.check_mask_rows(mk)
         return ref._softmax_value(lg, vs, b, mk)
     lead, m = tuple(lg.shape[:-1]), lg.shape[-1]
     r = _states(lead)
     out = _kernel_call(lambda: _core.softmax_value(_np(lg, (r, m)), _np(vs, (r, m)), b, _np_flags(mk, (r, m))),
-                       None if mk is None else (lambda: ref.check_mask_rows(mk)))
+                       lambda: ref.check_mask_rows(mk))
     return _from_np(out, lead)
 
 
@@ -252,13 +246,12 @@ def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, 
                                                      each_agent=False)
     tensors = [q, tq, *m, *tm] + ([avail] if avail is not None else [])
     if v.backend_for(backend, *tensors) == "torch":
-        if avail is not None:
-            v.check_each_agent_has_action(avail)
+        v.check_each_agent_has_action(avail)
         return ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
     lead, s, n, k = _agent_dims(q)
     values, greedy = _kernel_call(lambda: _core.qmix_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup)),
-        _agents_reworded(avail))
+        lambda: v.check_each_agent_has_action(avail))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
 
 
@@ -275,12 +268,12 @@ def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, b
     """
     q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions, each_agent=False)
     if v.backend_for(backend, *[t for t in (q, tq, avail) if t is not None]) == "torch":
-        if avail is not None:
-            v.check_each_agent_has_action(avail)
+        v.check_each_agent_has_action(avail)
         return ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
     lead, s, n, k = _agent_dims(q)
     values, greedy = _kernel_call(lambda: _core.vdn_subspace_target(
-        _np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup)), _agents_reworded(avail))
+        _np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup)),
+        lambda: v.check_each_agent_has_action(avail))
     return _from_np(values, lead), _from_np(greedy, lead + (n,))
 
 

@@ -226,8 +226,11 @@ def check_softmax_args(logits, values, beta, mask, *, each_row=True):
     return lg, vs, v.check_beta(beta), mk
 
 
-def check_mask_rows(mask: torch.Tensor) -> None:
-    """Raises ValueError naming the first batch index of bool `mask` (..., M) whose row keeps nothing."""
+def check_mask_rows(mask: Optional[torch.Tensor]) -> None:
+    """Raises ValueError naming the first batch index of bool `mask` (..., M) whose row keeps
+    nothing (nothing to check for None)."""
+    if mask is None:
+        return
     empty = ~mask.any(dim=-1)
     if empty.any():
         raise ValueError(f"mask: row at batch index {tuple(torch.nonzero(empty)[0].tolist())} excludes every entry, its softmax is undefined")

@@ -40,7 +40,7 @@ import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -493,8 +493,9 @@ def _save(plt, fig, path: Path) -> Path:
     return path
 
 
-def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str = "test_return_mean",
-                        ylabel: str = "test return", smooth: int = 1) -> Path:
+def _per_task_curves(col: Collection, path: Path, key: str, confidence: float, smooth: int, ylabel: str,
+                     title: Callable[[str, dict], str], log_scale: bool = False, zero_line: bool = False) -> Path:
+    """One panel per task, one band (mean and CI of metric `key`) per method."""
     plt = _plt()
     g = groups(col.runs)
     colors = _colors(sorted({r.algo for r in col.runs}, key=_method_key))
@@ -502,12 +503,22 @@ def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str
     for ax, (env, methods) in zip(axes, g.items()):
         for a, rs in methods.items():
             _band(ax, curve(rs, key, confidence, smooth=smooth), colors[a], f"{label(a)} (n={len(rs)})")
-        ax.set_title(f"{task_label(env)} ({_seeds_note(methods)}, {int(confidence * 100)}% CI)")
+        if zero_line:
+            ax.axhline(0.0, color="black", lw=0.8)
+        ax.set_title(title(env, methods))
         ax.set_xlabel("environment steps")
         ax.set_ylabel(ylabel)
+        if log_scale:
+            ax.set_yscale("symlog", linthresh=1.0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     return _save(plt, fig, path)
+
+
+def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str = "test_return_mean",
+                        ylabel: str = "test return", smooth: int = 1) -> Path:
+    return _per_task_curves(col, path, key, confidence, smooth, ylabel,
+                            lambda env, methods: f"{task_label(env)} ({_seeds_note(methods)}, {int(confidence * 100)}% CI)")
 
 
 def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
@@ -548,22 +559,9 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
 
 
 def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
-    plt = _plt()
-    g = groups(col.runs)
-    colors = _colors(sorted({r.algo for r in col.runs}, key=_method_key))
-    fig, axes = _grid_axes(plt, len(g))
-    for ax, (env, methods) in zip(axes, g.items()):
-        for a, rs in methods.items():
-            _band(ax, curve(rs, "normalized_bias", confidence, smooth=smooth), colors[a], f"{label(a)} (n={len(rs)})")
-        ax.axhline(0.0, color="black", lw=0.8)
-        ax.set_title(f"{task_label(env)}: (estimate - true) / |true|")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("normalized bias")
-        if log_scale:
-            ax.set_yscale("symlog", linthresh=1.0)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    return _per_task_curves(col, path, "normalized_bias", confidence, smooth, "normalized bias",
+                            lambda env, _: f"{task_label(env)}: (estimate - true) / |true|",
+                            log_scale=log_scale, zero_line=True)
 
 
 def fig_normalized_returns(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Path:

@@ -296,9 +296,6 @@ impl<'a, T: Real> FusedArgs<'a, T> {
 /// The counted entries of one state's subspace, in the order the softmax sums them: the
 /// entries (a, k) with k != g_a in row-major order, then the greedy joint action once per counted
 /// copy (n copies, or 1 with dedup). One order for every code path, so all give the same bits.
-///
-/// Entry (a, k) with k != g_a counts iff action k is available (`subspace::counts`); the greedy
-/// action is always available, so its n copies count, or only agent 0's with dedup.
 struct Entries {
     /// whether entry a·K + k counts (k != g_a); false in the padding to a multiple of 16
     counted: Vec<bool>,
@@ -319,6 +316,9 @@ impl Entries {
     }
 
     /// Fills the entries of a state with greedy actions `g` and availability `avail` (n·K).
+    /// The same rule as `subspace::counts`, which every other target uses (test
+    /// `entries_count_what_subspace_counts_counts`), written as two passes that vectorize: with
+    /// per-entry `counts` calls the SMAC-like target took 7 % longer.
     #[inline(always)]
     fn fill(&mut self, g: &[usize], k: usize, avail: Option<&[u8]>, dedup: bool) {
         let per = g.len() * k;
@@ -330,6 +330,8 @@ impl Entries {
             self.counted[a * k + ga] = false;
         }
         self.len = self.counted[..per].iter().map(|&c| usize::from(c)).sum();
+        // the greedy action is available (it is the argmax over available actions), so all n
+        // copies count, or only agent 0's with dedup
         self.greedy_copies = if dedup { 1 } else { g.len() };
         if self.list {
             // branch-free: each entry is written at the next slot, which advances only if it
@@ -395,7 +397,7 @@ fn fused_states<T: Real, Q: SubspaceQTot<T>>(args: &FusedArgs<'_, T>, first: usi
     // room for the padded packed entries (a multiple of 16, plus one vector stored past them)
     // and then the greedy copies
     let slots = per.div_ceil(16) * 16 + 16 + n;
-    let (mut logits, mut values, mut weights) = (vec![T::zero(); slots], vec![T::zero(); slots], vec![T::zero(); slots]);
+    let (mut logits, mut values) = (vec![T::zero(); slots], vec![T::zero(); slots]);
     let every = vec![true; slots];
     for (i, o) in out.iter_mut().enumerate() {
         let s = first + i;
@@ -413,7 +415,7 @@ fn fused_states<T: Real, Q: SubspaceQTot<T>>(args: &FusedArgs<'_, T>, first: usi
         for z in logits[..total].iter_mut() {
             *z = args.beta * *z;
         }
-        *o = softmax_mean(&logits[..total], &values[..total], &every[..total], &mut weights[..total]);
+        *o = softmax_mean(&logits[..total], &values[..total], &every[..total]);
         for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
             *dst = src as i64;
         }
@@ -909,6 +911,25 @@ mod tests {
                 let bits = |v: &[f32]| v.iter().map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() }).collect::<Vec<_>>();
                 assert_eq!(bits(&packed), bits(&portable), "n={n} K={k} E={e} dedup={dedup} avail={}", avail.is_some());
                 assert_eq!(g1, g2);
+            }
+        }
+    }
+
+    #[test]
+    fn entries_count_what_subspace_counts_counts() {
+        let (n, k) = (4, 6);
+        for (seed, dedup) in [(1u64, false), (2, true), (3, false)] {
+            let av: Vec<u8> = noise(seed, n * k).iter().enumerate().map(|(i, &x)| u8::from(i % k == 1 || x > 0.0)).collect();
+            let q = noise(seed + 10, n * k);
+            let mut g = vec![0usize; n];
+            crate::subspace::greedy_of_state(&q, Some(&av), k, &mut g);
+            for avail in [None, Some(&av[..])] {
+                let mut e = Entries::new(n, k, true);
+                e.fill(&g, k, avail, dedup);
+                let want: Vec<usize> = (0..n * k).filter(|&i| i % k != g[i / k] && counts(avail, &g, i / k, i % k, k, dedup)).collect();
+                assert_eq!(&e.flat[..e.len], &want[..]);
+                let copies = (0..n).filter(|&a| counts(avail, &g, a, g[a], k, dedup)).count();
+                assert_eq!(e.greedy_copies, copies);
             }
         }
     }

@@ -9,11 +9,23 @@ pub trait Real: Float + faer::traits::ComplexField + Send + Sync + std::fmt::Deb
     /// Converts a finite `f64` parameter (beta, gamma, lambda) to this type.
     fn of(x: f64) -> Self;
 
+    /// The argument below which [`Real::exp_clamped`] clamps (its result is the smallest
+    /// normal number there).
+    const EXP_LOWEST: Self;
+
     /// exp(x) for x <= 0, branch-free (vectorizable); exactly 0 below the smallest normal
     /// result, NaN for NaN. Accuracy: within 2 ulp of exp (a Cody-Waite range reduction to
     /// |r| <= ln2/2 and a Taylor polynomial whose truncation error is below 0.1 ulp). Arguments
     /// above 0 are not supported (the kernels pass only x - max or min(x, 0)).
-    fn exp_nonpositive(x: Self) -> Self;
+    #[inline(always)]
+    fn exp_nonpositive(x: Self) -> Self {
+        let e = Self::exp_clamped(x);
+        if x < Self::EXP_LOWEST {
+            Self::zero()
+        } else {
+            e
+        }
+    }
 
     /// [`Real::exp_nonpositive`] without the final select: below the smallest normal result it
     /// returns about that result (1e-38 in f32, 3e-308 in f64) instead of 0, which is exact
@@ -41,20 +53,11 @@ impl Real for f32 {
         Some(x)
     }
 
-    #[inline(always)]
-    fn exp_nonpositive(x: f32) -> f32 {
-        const LOWEST: f32 = -87.0; // exp(-87) = 1.6e-38, just above the smallest normal f32
-        let e = Self::exp_clamped(x);
-        if x < LOWEST {
-            0.0
-        } else {
-            e
-        }
-    }
+    const EXP_LOWEST: f32 = -87.0; // exp(-87) = 1.6e-38, just above the smallest normal f32
 
     #[inline(always)]
     fn exp_clamped(x: f32) -> f32 {
-        const LOWEST: f32 = -87.0;
+        const LOWEST: f32 = f32::EXP_LOWEST;
         const LOG2E: f32 = std::f32::consts::LOG2_E;
         const SHIFT: f32 = 12_582_912.0; // 1.5·2^23: adding it rounds to an integer (ulp 1)
         const LN2_HI: f32 = 0.693_359_4; // 0.693359375: few bits, k·LN2_HI is exact
@@ -91,20 +94,11 @@ impl Real for f64 {
         None
     }
 
-    #[inline(always)]
-    fn exp_nonpositive(x: f64) -> f64 {
-        const LOWEST: f64 = -708.0; // exp(-708) = 3.3e-308, just above the smallest normal f64
-        let e = Self::exp_clamped(x);
-        if x < LOWEST {
-            0.0
-        } else {
-            e
-        }
-    }
+    const EXP_LOWEST: f64 = -708.0; // exp(-708) = 3.3e-308, just above the smallest normal f64
 
     #[inline(always)]
     fn exp_clamped(x: f64) -> f64 {
-        const LOWEST: f64 = -708.0;
+        const LOWEST: f64 = f64::EXP_LOWEST;
         const LOG2E: f64 = std::f64::consts::LOG2_E;
         const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5·2^52
         const LN2_HI: f64 = 6.931_471_803_691_238e-1; // fdlibm's split of ln 2
@@ -283,13 +277,12 @@ impl<T: Real> Default for OnlineSoftmax<T> {
 }
 
 /// Two-pass max-shifted softmax-weighted mean over the entries with `keep[i]`:
-/// sum exp(z_i - m) v_i / sum exp(z_i - m), m = max z_i. `z` holds beta·logits; `_w` (scratch
-/// of the same length) is no longer needed and kept for the callers. Branch-free and vectorizable: lane-wise maxima, exps and sums over
-/// `LANES` accumulators (a fixed order), entries not kept replaced by 0 after the product, so
+/// sum exp(z_i - m) v_i / sum exp(z_i - m), m = max z_i; `z` holds beta·logits. Branch-free and
+/// vectorizable: lane-wise maxima, exps and sums over `LANES` accumulators (a fixed order), entries not kept replaced by 0 after the product, so
 /// whatever they hold (stale numbers, inf, NaN) never reaches the result. NaN in a kept z or v
 /// poisons the result (exp(NaN - m) is NaN).
 #[inline(always)]
-pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool], _w: &mut [T]) -> T {
+pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool]) -> T {
     let len = z.len();
     let (v, keep) = (&v[..len], &keep[..len]);
     // full chunks of LANES entries, then the last partial one padded (not kept) to a full chunk,
@@ -404,11 +397,10 @@ mod tests {
     fn softmax_mean_two_pass() {
         let z = [0.0, 3f64.ln(), 5.0];
         let v = [10.0, 20.0, f64::NAN];
-        let mut w = [0.0; 3];
-        let got = softmax_mean(&z, &v, &[true, true, false], &mut w);
+        let got = softmax_mean(&z, &v, &[true, true, false]);
         assert!((got - 17.5).abs() < 1e-14);
-        assert!(softmax_mean(&z, &v, &[true, true, true], &mut w).is_nan());
+        assert!(softmax_mean(&z, &v, &[true, true, true]).is_nan());
         let z = [f64::NAN, 0.0];
-        assert!(softmax_mean(&z, &[1.0, 1.0], &[true, true], &mut w[..2]).is_nan());
+        assert!(softmax_mean(&z, &[1.0, 1.0], &[true, true]).is_nan());
     }
 }

@@ -18,7 +18,7 @@ struct SoftmaxArgs<'a, T> {
 #[inline(always)]
 fn softmax_task_body<T: Real>(args: &SoftmaxArgs<'_, T>, first: usize, out: &mut [T]) {
     let m = args.width;
-    let (mut z, mut w, mut keep) = (vec![T::zero(); m], vec![T::zero(); m], vec![true; m]);
+    let (mut z, mut keep) = (vec![T::zero(); m], vec![true; m]);
     for (i, o) in out.iter_mut().enumerate() {
         let r = first + i;
         let (lg, vs) = (&args.logits[r * m..(r + 1) * m], &args.values[r * m..(r + 1) * m]);
@@ -30,7 +30,7 @@ fn softmax_task_body<T: Real>(args: &SoftmaxArgs<'_, T>, first: usize, out: &mut
                 *kj = b != 0;
             }
         }
-        *o = softmax_mean(&z, vs, &keep, &mut w);
+        *o = softmax_mean(&z, vs, &keep);
     }
 }
 

@@ -22,7 +22,7 @@ struct VdnArgs<'a, T> {
 fn vdn_task_body<T: Real>(args: &VdnArgs<'_, T>, first: usize, out: &mut [T], greedy_out: &mut [i64]) {
     let (n, k, per) = (args.dims.agents, args.dims.actions, args.dims.per_state());
     let mut g = vec![0usize; n];
-    let (mut z, mut v, mut w) = (vec![T::zero(); per], vec![T::zero(); per], vec![T::zero(); per]);
+    let (mut z, mut v) = (vec![T::zero(); per], vec![T::zero(); per]);
     let mut keep = vec![false; per];
     for (i, o) in out.iter_mut().enumerate() {
         let s = first + i;
@@ -41,7 +41,7 @@ fn vdn_task_body<T: Real>(args: &VdnArgs<'_, T>, first: usize, out: &mut [T], gr
                 v[j] = target_greedy_sum + (qt[j] - qtg);
             }
         }
-        *o = softmax_mean(&z, &v, &keep, &mut w);
+        *o = softmax_mean(&z, &v, &keep);
         for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
             *dst = src as i64;
         }
