@@ -1,20 +1,30 @@
 # Two entry points for a fresh clone: `make train` (the main job) and `make test`.
-# Everything is installed into .venv; pip's cache makes repeated setups fast.
+#
+# Everything is installed from the committed lock (uv.lock, with hashes) into .venv:
+# pip bootstraps exactly one pinned tool, uv (requirements/uv.txt, hash-checked), into .tools,
+# and `uv sync --locked` installs the locked versions and builds the Rust extension. A lock that
+# is out of date with pyproject.toml is an error, never a silent re-resolve.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-export VIRTUAL_ENV := $(abspath $(VENV))
+TOOLS := .tools
+UV := $(TOOLS)/bin/uv
+# Use this machine's Python; never download one.
+export UV_PYTHON_DOWNLOADS := never
+export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
+SYNC := $(UV) sync --locked --all-extras --python $(PY)
 
-.PHONY: develop test demo train bench clean
+.PHONY: develop test demo train bench wheel lock-upgrade clean
 
-$(BIN)/maturin:
-	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q "maturin>=1.7,<2"
+$(UV): requirements/uv.txt
+	$(PY) -m venv $(TOOLS)
+	$(TOOLS)/bin/pip install -q --disable-pip-version-check --require-hashes -r requirements/uv.txt
+	touch $(UV)
 
-# Builds the Rust extension (release) and installs the package with its extras into .venv.
-develop: $(BIN)/maturin
-	$(BIN)/maturin develop --release --extras test,train,sweep
+# The locked dependencies, the dev tools and the package itself (the extension built with the
+# fast `release` profile; uv rebuilds it when rust/ changes).
+develop: $(UV)
+	$(SYNC)
 
 test: develop
 	cargo test -q -p res_core_kernels
@@ -26,9 +36,16 @@ demo: develop
 train: develop
 	$(BIN)/res-train --env predator_prey --algo res_qmix --t-max 40000 --seed 0 --out runs/quickstart
 
-bench: develop
+# Benchmarks run on the fully optimized `dist` profile (fat LTO, one codegen unit).
+bench: $(UV)
+	MATURIN_PEP517_ARGS="--profile dist" $(SYNC) --reinstall-package res-core
 	$(BIN)/python bench/ops.py
 	$(BIN)/python bench/update.py
+	$(SYNC) --reinstall-package res-core
+
+# Move every locked version to the newest that pyproject.toml allows; then run `make test`.
+lock-upgrade: $(UV)
+	$(UV) lock --upgrade --python $(PY)
 
 clean:
-	rm -rf $(VENV) target
+	rm -rf $(VENV) $(TOOLS) target

@@ -43,7 +43,44 @@ from types import ModuleType
 from typing import Mapping
 
 import numpy as np
-from mpe2 import simple_adversary_v3, simple_crypto_v3, simple_tag_v3, simple_world_comm_v3
+
+#: The mpe2 releases this adapter is written and tested for. mpe2 1.2 renamed the tasks
+#: (simple_tag_v3 -> v4, ...) and made success on simple_tag's last cycle a termination, which
+#: changes the episodes this module promises; it is refused rather than half-supported.
+SUPPORTED_MPE2 = (">=1.1", "<1.2")
+
+
+class UnsupportedMPE2Error(ImportError):
+    """The installed mpe2 is missing or outside :data:`SUPPORTED_MPE2`."""
+
+
+def _check_mpe2_version(found: str | None) -> None:
+    """Raise :class:`UnsupportedMPE2Error` unless ``found`` (a version string) is in 1.1.x."""
+    hint = ("res_core's mpe2 suite (env_suite='mpe2') needs mpe2 >=1.1,<1.2: "
+            "pip install 'mpe2>=1.1,<1.2' (or `make develop`, which installs the lock), "
+            "or use the native paper suite (env_suite='paper'), which needs no mpe2")
+    if found is None:
+        raise UnsupportedMPE2Error(f"mpe2 is not installed. {hint}")
+    parts = found.split(".")
+    try:
+        major, minor = int(parts[0]), int(parts[1])
+    except (IndexError, ValueError):
+        raise UnsupportedMPE2Error(f"mpe2 {found} has an unrecognised version. {hint}") from None
+    if (major, minor) != (1, 1):
+        raise UnsupportedMPE2Error(f"mpe2 {found} is installed. {hint}")
+
+
+def _installed_mpe2_version() -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mpe2")
+    except PackageNotFoundError:
+        return None
+
+
+_check_mpe2_version(_installed_mpe2_version())
+from mpe2 import simple_adversary_v3, simple_crypto_v3, simple_tag_v3, simple_world_comm_v3  # noqa: E402
 
 from res_core.envs.opponents import OPPONENT_NAMES, OpponentPolicy, make_opponent
 

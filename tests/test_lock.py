@@ -1,0 +1,73 @@
+"""The environment the tests run in is the locked one, and the mpe2 adapter refuses releases it
+does not support with a message instead of an ImportError from deep inside the package."""
+from __future__ import annotations
+
+import re
+import sys
+from importlib.metadata import distributions
+from pathlib import Path
+
+import pytest
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    tomllib = pytest.importorskip("tomli")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _normalize(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _locked_versions() -> dict[str, set[str]]:
+    lock = tomllib.loads((ROOT / "uv.lock").read_text())
+    locked: dict[str, set[str]] = {}
+    for pkg in lock["package"]:
+        locked.setdefault(_normalize(pkg["name"]), set()).add(pkg["version"])
+    return locked
+
+
+def test_every_installed_distribution_is_the_locked_version():
+    """`make test` installs with `uv sync --locked`: anything else in the venv, or another version,
+    means the tests did not run on what the lock records."""
+    locked = _locked_versions()
+    if "res-core" not in {_normalize(d.metadata["Name"]) for d in distributions()}:
+        pytest.skip("res_core is not installed in this interpreter (run through `make test`)")
+    wrong = []
+    for dist in distributions():
+        name = _normalize(dist.metadata["Name"])
+        if name in ("pip", "setuptools", "wheel"):  # the venv's own seed packages, if any
+            continue
+        if dist.version not in locked.get(name, set()):
+            wrong.append(f"{name}=={dist.version} (lock: {sorted(locked.get(name, [])) or 'absent'})")
+    assert not wrong, "installed but not as locked: " + ", ".join(sorted(wrong))
+
+
+def test_lock_pins_the_supported_mpe2():
+    locked = _locked_versions()
+    assert locked["mpe2"] and all(v.startswith("1.1.") for v in locked["mpe2"]), locked["mpe2"]
+
+
+def test_abi3_floor_matches_requires_python():
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    floor = re.fullmatch(r">=3\.(\d+)", pyproject["project"]["requires-python"])
+    assert floor, pyproject["project"]["requires-python"]
+    bindings = (ROOT / "rust" / "bindings" / "Cargo.toml").read_text()
+    assert f'"abi3-py3{floor.group(1)}"' in bindings
+
+
+@pytest.mark.parametrize("found", ["1.2.0", "1.0.0", "2.0", None, "weird"])
+def test_unsupported_mpe2_is_refused_with_the_supported_range(found):
+    from res_core.envs.mpe import UnsupportedMPE2Error, _check_mpe2_version
+
+    with pytest.raises(UnsupportedMPE2Error, match=r"mpe2 >=1\.1,<1\.2"):
+        _check_mpe2_version(found)
+
+
+@pytest.mark.parametrize("found", ["1.1.0", "1.1.1", "1.1.7"])
+def test_supported_mpe2_is_accepted(found):
+    from res_core.envs.mpe import _check_mpe2_version
+
+    _check_mpe2_version(found)  # no exception
