@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import sys
+import sysconfig
 from importlib.metadata import distributions
 from pathlib import Path
 
@@ -35,8 +36,11 @@ def test_every_installed_distribution_is_the_locked_version():
     locked = _locked_versions()
     if "res-core" not in {_normalize(d.metadata["Name"]) for d in distributions()}:
         pytest.skip("res_core is not installed in this interpreter (run through `make test`)")
+    # Only what the installer put into this environment: ray, once imported, puts its vendored
+    # copies (psutil, colorama) on sys.path, and those are part of the locked ray.
+    site = {Path(sysconfig.get_paths()[k]).resolve() for k in ("purelib", "platlib")}
     wrong = []
-    for dist in distributions():
+    for dist in distributions(path=[str(p) for p in site]):
         name = _normalize(dist.metadata["Name"])
         if name in ("pip", "setuptools", "wheel"):  # the venv's own seed packages, if any
             continue
