@@ -46,6 +46,7 @@ import numpy as np
 from mpe2 import simple_adversary_v3, simple_crypto_v3, simple_tag_v3, simple_world_comm_v3
 
 from res_core.envs.opponents import OPPONENT_NAMES, OpponentPolicy, make_opponent
+from res_core.envs.spec import EnvInfo
 
 __all__ = [
     "ENV_NAMES",
@@ -96,17 +97,6 @@ _TASKS: dict[str, _TaskSpec] = {
 
 #: env name -> mpe2 agent whose raw reward is the team reward.
 TEAM_REWARD_AGENT: dict[str, str] = {k: v.team_reward_agent for k, v in _TASKS.items()}
-
-
-@dataclass(frozen=True)
-class EnvInfo:
-    """Static sizes of a :class:`TeamEnv` (PyMARL ``get_env_info``)."""
-
-    n_agents: int  #: controlled agents
-    n_actions: int  #: K, shared by all controlled agents
-    obs_dim: int  #: per-agent observation length (max over the team, zero-padded)
-    state_dim: int  #: sum of ALL agents' raw observation lengths
-    episode_limit: int  #: 25
 
 
 @dataclass(frozen=True)

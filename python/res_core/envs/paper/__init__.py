@@ -1,0 +1,36 @@
+"""The RES paper's four particle tasks, as the authors' MPE fork computes them, batched over N
+environments in numpy float64 (spec: ``paper-particle-tasks.md``; reference data: ``tests/data/paper_mpe``).
+
+=====================  ================  =====================  ===================
+our name               authors' scenario learners (world idx)   opponents (world idx)
+=====================  ================  =====================  ===================
+predator_prey          simple_tag        predators 0, 1, 2       prey 3
+world                  simple_world      predators 0..3          prey 4, 5
+physical_deception     simple_adversary  good agents 1, 2        adversary 0
+covert_communication   simple_crypto     Bob 1, Alice 2          Eve 0
+=====================  ================  =====================  ===================
+
+>>> import numpy as np
+>>> from res_core.envs.paper import PaperVecEnv
+>>> env = PaperVecEnv("predator_prey", 8)
+>>> env.reset(np.arange(8))
+>>> env.get_obs().shape, env.get_state().shape
+((8, 3, 16), (8, 62))
+"""
+
+from res_core.envs.paper.actions import ACTION_ORDERS, world_actions
+from res_core.envs.paper.replay import replay
+from res_core.envs.paper.tasks import SCENARIO_OF, TASK_NAMES, PaperTask, get_task
+from res_core.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
+
+__all__ = [
+    "ACTION_ORDERS",
+    "EPISODE_LIMIT",
+    "SCENARIO_OF",
+    "TASK_NAMES",
+    "PaperTask",
+    "PaperVecEnv",
+    "get_task",
+    "replay",
+    "world_actions",
+]
