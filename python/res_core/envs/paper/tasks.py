@@ -66,8 +66,9 @@ def bound(x: np.ndarray) -> np.ndarray:
 
     ``0`` if x < 0.9; ``(x − 0.9)·10`` if 0.9 <= x < 1.0; ``min(exp(2x − 2), 10)`` otherwise.
     """
-    with np.errstate(over="ignore"):
-        far = np.minimum(np.exp(2 * x - 2), 10.0)
+    # exp(min(2x − 2, 50)) equals exp(2x − 2) wherever the cap of 10 does not apply (e^50 > 10),
+    # and never overflows.
+    far = np.minimum(np.exp(np.minimum(2 * x - 2, 50.0)), 10.0)
     return np.where(x < 0.9, 0.0, np.where(x < 1.0, (x - 0.9) * 10, far))
 
 
