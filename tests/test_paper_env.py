@@ -206,9 +206,9 @@ def test_contact_example_14():
     """Two predators at rest overlapping by 0.01 u (r = 0.14, r_min = 0.15): pen = 0.0100000454,
     force magnitude 1.00 each, pushing apart; after one step they separate at 0.1 u/s each."""
     pos = np.array([[[0.0, 0.0], [0.14, 0.0]]])  # (1, 2, 2)
-    delta, dist = physics.pairwise_geometry(pos)
+    rel, dist = physics.pairwise_geometry(pos, 2)
     contact_dist = np.full((2, 2), 0.075 + 0.075)
-    force = physics.add_contact_forces(np.zeros((1, 2, 2)), delta, dist, 2, contact_dist, np.eye(2))
+    force = physics.add_contact_forces(np.zeros((1, 2, 2)), rel, dist, 2, contact_dist, np.eye(2))
     pen = 0.001 * math.log1p(math.exp(-(0.14 - 0.15) / 0.001))  # independent scalar softplus
     assert pen == pytest.approx(0.0100000454, abs=1e-10)
     np.testing.assert_allclose(force[0], [[-100 * pen, 0.0], [100 * pen, 0.0]], rtol=1e-14, atol=0)
@@ -233,8 +233,8 @@ def test_contact_accumulates_in_pair_order():
             f = 100.0 * dp / r * pen
             ref[a] = f + ref[a]
             ref[b] = -f + ref[b]
-    delta, dist = physics.pairwise_geometry(pos)
-    got = physics.add_contact_forces(action, delta, dist, 3, np.full((3, 3), 2 * size), np.eye(3))
+    rel, dist = physics.pairwise_geometry(pos, 3)
+    got = physics.add_contact_forces(action, rel, dist, 3, np.full((3, 3), 2 * size), np.eye(3))
     np.testing.assert_array_equal(got[0], np.stack(ref))
 
 

@@ -28,6 +28,7 @@ __all__ = [
     "pairwise_geometry",
     "add_contact_forces",
     "integrate",
+    "ordered_sum",
 ]
 
 DT: float = 0.1  #: s per env step
@@ -69,27 +70,29 @@ def action_force_table(accel: np.ndarray, movable: np.ndarray, n_actions: int) -
     return table
 
 
-def pairwise_geometry(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All ordered entity differences and distances (spec §0).
+def pairwise_geometry(pos: np.ndarray, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every agent's offsets to every entity, and their distances (spec §0).
 
     Args:
-        pos: (N, Ne, 2) float64 positions.
+        pos: (N, Ne, 2) float64 positions; entities 0..n_agents−1 are the agents.
+        n_agents: Na.
 
     Returns:
-        ``(delta, dist)``: delta (N, Ne, Ne, 2) with ``delta[:, i, j] = p_i − p_j``, and dist
-        (N, Ne, Ne) with ``dist = sqrt(Δx² + Δy²)`` (symmetric, exact zeros on the diagonal).
-        ``−delta[:, i, j]`` equals ``delta[:, j, i]`` exactly (IEEE subtraction is sign-symmetric).
+        ``(rel, dist)``: rel (N, Na, Ne, 2) with ``rel[:, i, j] = p_j − p_i`` (what agent i
+        observes of entity j), and dist (N, Na, Ne) with ``dist = sqrt(Δx² + Δy²)`` (exact zeros
+        at j = i). Because IEEE subtraction is sign-symmetric, ``rel[:, i, j] = −(p_i − p_j)``
+        exactly and ``dist[:, i, j]`` is bitwise the fork's ``d(i, j)`` and ``d(j, i)``.
     """
-    delta = pos[:, :, None, :] - pos[:, None, :, :]  # (N, Ne, Ne, 2)
-    dx = delta[..., 0]  # (N, Ne, Ne)
-    dy = delta[..., 1]  # (N, Ne, Ne)
-    dist = np.sqrt(dx * dx + dy * dy)  # (N, Ne, Ne)
-    return delta, dist
+    rel = pos[:, None, :, :] - pos[:, :n_agents, None, :]  # (N, Na, Ne, 2)
+    dx = rel[..., 0]  # (N, Na, Ne)
+    dy = rel[..., 1]
+    dist = np.sqrt(dx * dx + dy * dy)  # (N, Na, Ne)
+    return rel, dist
 
 
 def add_contact_forces(
     force: np.ndarray,
-    delta: np.ndarray,
+    rel: np.ndarray,
     dist: np.ndarray,
     n_colliders: int,
     contact_dist: np.ndarray,
@@ -101,30 +104,38 @@ def add_contact_forces(
     tag and world, where all agents are movable and collide). For agent a, the fork visits its
     pairs in lexicographic order, i.e. its partners b in increasing entity index; the term of pair
     (a, b) on a is ``+f(p_a − p_b)`` when a < b and ``−f(p_b − p_a)`` when b < a, and both equal
-    ``C·delta[a, b]/r·pen`` exactly. So the running sum ``F_a + term(b=0) + term(b=1) + ...`` over
-    the partners in index order reproduces the fork bit for bit; the self term b = a is an exact
-    +0 (``delta`` is 0 and the distance is replaced by 1). The mass ratio factors are 1.0 (§1.1).
+    ``−C·rel[a, b]/r·pen`` exactly (``rel[a, b] = p_b − p_a``; every operation is sign-symmetric).
+    So ``F_a − g(b=0) − g(b=1) − ...`` with ``g = C·rel/r·pen``, a sequential fold over the
+    partners in index order, reproduces the fork's running sum bit for bit. The self term b = a is
+    an exact 0 (``rel`` is 0 and the distance is replaced by 1). The mass ratios are 1.0 (§1.1).
 
     Args:
         force: (N, Na, 2) float64 action forces (:func:`action_force_table` rows).
-        delta, dist: from :func:`pairwise_geometry` of the pre-step positions.
+        rel, dist: from :func:`pairwise_geometry` of the pre-step positions.
         n_colliders: number of colliding entities (a prefix of the entity order).
         contact_dist: (Na, n_colliders) float64, ``r_min = s_a + s_b``.
-        self_pair_one: (Na, n_colliders) float64, 1.0 where b == a, else 0.0 (makes the self
-            pair's distance 1 so its term is 0·.../1 = 0 instead of NaN).
+        self_pair_one: (Na, n_colliders) float64, 1.0 where b == a, else 0.0.
 
     Returns:
         (N, Na, 2) float64 total force on each agent.
     """
-    n_agents = force.shape[1]
-    d = delta[:, :n_agents, :n_colliders]  # (N, Na, nC, 2), p_a − p_b
-    r = dist[:, :n_agents, :n_colliders]  # (N, Na, nC)
+    d = rel[:, :, :n_colliders]  # (N, Na, nC, 2), p_b − p_a
+    r = dist[:, :, :n_colliders]  # (N, Na, nC)
     pen = np.logaddexp(0.0, -(r - contact_dist) / CONTACT_MARGIN) * CONTACT_MARGIN  # (N, Na, nC)
-    f = CONTACT_FORCE * d / (r + self_pair_one)[..., None] * pen[..., None]  # (N, Na, nC, 2)
-    total = force
-    for b in range(n_colliders):
-        total = total + f[:, :, b]  # (N, Na, 2), the fork's `p_force[a] = f_a + p_force[a]`
-    return total
+    g = CONTACT_FORCE * d / (r + self_pair_one)[..., None] * pen[..., None]  # (N, Na, nC, 2)
+    terms = np.concatenate([force[:, :, None, :], g], axis=2)  # (N, Na, 1 + nC, 2)
+    # the fork's `p_force[a] = f_a + p_force[a]`, partner by partner (f_a = −g): a sequential fold
+    return np.subtract.accumulate(terms, axis=2)[:, :, -1]  # (N, Na, 2)
+
+
+def ordered_sum(terms: np.ndarray, axis: int = -1) -> np.ndarray:
+    """``((t_0 + t_1) + t_2) + ...`` along ``axis``: a strictly sequential left fold.
+
+    ``np.add.accumulate`` is sequential by definition (``out[k] = out[k−1] + t_k``), unlike
+    ``np.sum``, which adds pairwise and so rounds differently from the scenario code's chain of
+    ``rew += ...`` statements. Returns ``terms`` with ``axis`` removed.
+    """
+    return np.take(np.add.accumulate(terms, axis=axis), -1, axis=axis)
 
 
 def integrate(

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from res_core.envs.paper import physics
+
 __all__ = [
     "TASK_NAMES",
     "SCENARIO_OF",
@@ -48,8 +50,8 @@ class WorldArrays:
         comm: (N, Na, dc) communication states.
         goal_idx: (N,) int64 goal landmark index (adversary, crypto; zeros otherwise).
         key_idx: (N,) int64 key landmark index (crypto; zeros otherwise).
-        delta: (N, Ne, Ne, 2) ``p_i − p_j`` of the current positions.
-        dist: (N, Ne, Ne) ``|p_i − p_j|`` of the current positions.
+        rel: (N, Na, Ne, 2) ``p_j − p_i`` (agent i to entity j) of the current positions.
+        dist: (N, Na, Ne) ``|p_j − p_i|`` of the current positions.
     """
 
     pos: np.ndarray
@@ -57,7 +59,7 @@ class WorldArrays:
     comm: np.ndarray
     goal_idx: np.ndarray
     key_idx: np.ndarray
-    delta: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rel: np.ndarray = field(default_factory=lambda: np.zeros(0))
     dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -68,6 +70,8 @@ def bound(x: np.ndarray) -> np.ndarray:
     """
     # exp(min(2x − 2, 50)) equals exp(2x − 2) wherever the cap of 10 does not apply (e^50 > 10),
     # and never overflows.
+    if not (x >= 0.9).any():
+        return np.zeros_like(x)
     far = np.minimum(np.exp(np.minimum(2 * x - 2, 50.0)), 10.0)
     return np.where(x < 0.9, 0.0, np.where(x < 1.0, (x - 0.9) * 10, far))
 
@@ -75,24 +79,25 @@ def bound(x: np.ndarray) -> np.ndarray:
 class _Layout:
     """Compiles per-agent observation layouts into one gather index over the feature vector
 
-    ``features = [delta (Ne·Ne·2) | vel (Na·2) | pos (Ne·2) | comm (Na·dc) | extra (X)]``
+    ``features = [rel (Na·Ne·2) | vel (Na·2) | pos (Ne·2) | comm (Na·dc) | extra (X)]``
 
-    (per environment, C order). Items: ``("rel", j, i)`` = p_j − p_i, ``("vel", i)``,
+    (per environment, C order). Items: ``("rel", j, i)`` = p_j − p_i for agent i, ``("vel", i)``,
     ``("pos", e)``, ``("comm", i)``, ``("extra", start, width)``.
     """
 
     def __init__(self, n_entities: int, n_agents: int, dim_c: int) -> None:
         self.ne, self.na, self.dc = n_entities, n_agents, dim_c
-        self.off_vel = n_entities * n_entities * 2
+        self.off_vel = n_agents * n_entities * 2
         self.off_pos = self.off_vel + n_agents * 2
         self.off_comm = self.off_pos + n_entities * 2
         self.off_extra = self.off_comm + n_agents * dim_c
 
     def index(self, item: tuple) -> list[int]:
         kind = item[0]
-        if kind == "rel":  # p_j − p_i = delta[j, i]
+        if kind == "rel":  # p_j − p_i = rel[i, j]
             j, i = item[1], item[2]
-            base = (j * self.ne + i) * 2
+            assert i < self.na
+            base = (i * self.ne + j) * 2
             return [base, base + 1]
         if kind == "vel":
             return [self.off_vel + 2 * item[1], self.off_vel + 2 * item[1] + 1]
@@ -184,7 +189,7 @@ class PaperTask:
         n = w.pos.shape[0]
         features = np.concatenate(
             [
-                w.delta.reshape(n, -1),  # (N, Ne·Ne·2)
+                w.rel.reshape(n, -1),  # (N, Na·Ne·2)
                 w.vel.reshape(n, -1),  # (N, Na·2)
                 w.pos.reshape(n, -1),  # (N, Ne·2)
                 w.comm.reshape(n, -1),  # (N, Na·dc)
@@ -244,24 +249,20 @@ class _Tag(PaperTask):
             out.append(items)
         return out
 
+    # Terms of the two reward sums, in the scenario's statement order (§3.1):
+    #   predator: −0.1·d(i, prey) for i = 0, 1, 2, then +10 per touching predator i = 0, 1, 2;
+    #   prey:     +0.1·d(prey, i) for i = 0, 1, 2, −10 per touch, −bound(|x|), −bound(|y|).
+    # columns of [0.1·d (3) | 10·touch (3) | bound (2)], one row per reward
+    _SIGNS = np.array([[-1, -1, -1, 1, 1, 1, 0, 0], [1, 1, 1, -1, -1, -1, -1, -1]], dtype=np.float64)
+    _ROWS = np.array([0, 0, 0, 1])  # world agent -> reward row (predators share one)
+
     def rewards(self, w):
-        d = w.dist[:, 3, :3]  # (N, 3) prey to each predator
-        touch = (d < 0.075 + 0.05).astype(np.float64)  # (N, 3), collides(prey, predator i)
-        r_pred = 0.0 - 0.1 * d[:, 0]  # (N,)
-        for i in (1, 2):
-            r_pred = r_pred - 0.1 * d[:, i]
-        for i in range(3):
-            r_pred = r_pred + 10.0 * touch[:, i]
-        r_prey = 0.1 * d[:, 0]
-        for i in (1, 2):
-            r_prey = r_prey + 0.1 * d[:, i]
-        for i in range(3):
-            r_prey = r_prey - 10.0 * touch[:, i]
-        ab = np.abs(w.pos[:, 3])  # (N, 2)
-        b = bound(ab)  # (N, 2)
-        r_prey = r_prey - b[:, 0]
-        r_prey = r_prey - b[:, 1]
-        return np.stack([r_pred, r_pred, r_pred, r_prey], axis=1)  # (N, 4)
+        d = w.dist[:, 3, :3]  # (N, 3): d(prey, predator i)
+        touch10 = np.where(d < 0.075 + 0.05, 10.0, 0.0)  # (N, 3): collides(prey, predator i)
+        b = bound(np.abs(w.pos[:, 3]))  # (N, 2)
+        terms = np.concatenate([0.1 * d, touch10, b], axis=1)[:, None, :] * self._SIGNS  # (N, 2, 8)
+        r = physics.ordered_sum(terms)  # (N, 2): predator, prey
+        return r[:, self._ROWS]  # (N, 4)
 
 
 class _World(PaperTask):
@@ -313,32 +314,26 @@ class _World(PaperTask):
         return np.where(inside, 1.0, -1.0).reshape(w.pos.shape[0], 12)  # (N, 12)
 
     def rewards(self, w):
+        """Terms in the scenario's statement order (§3.2). Predators (shared):
+        −0.1·min_g d(i, g) for i = 0..3, then +5 per (prey g, predator i) contact, g-major.
+        Prey g: +0.1·d(g, i) for i = 0..3, −5 per contact, −2·bound(|x|), −2·bound(|y|),
+        +2 per food touched (food 0, 1), +0.05·min_f d(f, g)."""
         n = w.pos.shape[0]
         d_prey = w.dist[:, 4:6, :4]  # (N, 2, 4): d(prey g, predator i)
-        touch = (d_prey < 0.045 + 0.075).astype(np.float64)  # (N, 2, 4)
-        nearest = np.minimum(d_prey[:, 0], d_prey[:, 1])  # (N, 4) min over prey
-        r_pred = 0.0 - 0.1 * nearest[:, 0]  # (N,)
-        for i in (1, 2, 3):
-            r_pred = r_pred - 0.1 * nearest[:, i]
-        for g in range(2):
-            for i in range(4):
-                r_pred = r_pred + 5.0 * touch[:, g, i]
-        r_prey = 0.1 * d_prey[:, :, 0]  # (N, 2)
-        for i in (1, 2, 3):
-            r_prey = r_prey + 0.1 * d_prey[:, :, i]
-        for i in range(4):
-            r_prey = r_prey - 5.0 * touch[:, :, i]
+        touch5 = np.where(d_prey < 0.045 + 0.075, 5.0, 0.0)  # (N, 2, 4)
+        nearest = np.minimum(d_prey[:, 0], d_prey[:, 1])  # (N, 4): min over prey
+        pred_terms = np.concatenate([-(0.1 * nearest), touch5.reshape(n, 8)], axis=1)  # (N, 12)
+        r_pred = physics.ordered_sum(pred_terms)  # (N,)
         b = bound(np.abs(w.pos[:, 4:6]))  # (N, 2 prey, 2 coords)
-        r_prey = r_prey - 2 * b[:, :, 0]
-        r_prey = r_prey - 2 * b[:, :, 1]
         d_food = w.dist[:, 4:6, 7:9]  # (N, 2 prey, 2 food)
-        eat = (d_food < 0.045 + 0.03).astype(np.float64)
-        r_prey = r_prey + 2.0 * eat[:, :, 0]
-        r_prey = r_prey + 2.0 * eat[:, :, 1]
-        r_prey = r_prey + 0.05 * np.minimum(d_food[:, :, 0], d_food[:, :, 1])
+        eat2 = np.where(d_food < 0.045 + 0.03, 2.0, 0.0)  # (N, 2, 2)
+        food_min = 0.05 * np.minimum(d_food[:, :, 0], d_food[:, :, 1])  # (N, 2)
+        prey_terms = np.concatenate(
+            [0.1 * d_prey, -touch5, -(2 * b), eat2, food_min[:, :, None]], axis=2
+        )  # (N, 2, 13)
         out = np.empty((n, 6))
         out[:, :4] = r_pred[:, None]
-        out[:, 4:] = r_prey
+        out[:, 4:] = physics.ordered_sum(prey_terms)
         return out
 
 
@@ -384,7 +379,7 @@ class _Adversary(PaperTask):
     def extra_features(self, w):
         n = w.pos.shape[0]
         goal_ent = 3 + w.goal_idx  # (N,)
-        goal_minus = w.delta[np.arange(n), goal_ent, 1:3]  # (N, 2 good, 2): p_goal − p_g
+        goal_minus = w.rel[np.arange(n), 1:3, goal_ent]  # (N, 2 good, 2): p_goal − p_g
         return goal_minus.reshape(n, 4)
 
     def rewards(self, w):
@@ -392,7 +387,7 @@ class _Adversary(PaperTask):
         rows = np.arange(n)
         goal_ent = 3 + w.goal_idx  # (N,)
         d_goal = w.dist[rows, :3, goal_ent]  # (N, 3): d(agent i, goal)
-        dg = w.delta[rows, 0, goal_ent]  # (N, 2): p_0 − p_goal
+        dg = w.rel[rows, 0, goal_ent]  # (N, 2): p_goal − p_0 (squares: sign-symmetric)
         r_adv = -(dg[:, 0] * dg[:, 0] + dg[:, 1] * dg[:, 1])  # −|p_0 − p_G|²
         r_good = -np.minimum(d_goal[:, 1], d_goal[:, 2]) + d_goal[:, 0]
         return np.stack([r_adv, r_good, r_good], axis=1)  # (N, 3)

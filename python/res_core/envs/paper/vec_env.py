@@ -157,7 +157,7 @@ class PaperVecEnv:
             goal_idx=goal,
             key_idx=key,
         )
-        w.delta, w.dist = physics.pairwise_geometry(w.pos)
+        w.rel, w.dist = physics.pairwise_geometry(w.pos, na)
         self._w = w
         self._state = spec.state(w)
         self.rewards = np.zeros((n, na))
@@ -191,7 +191,7 @@ class PaperVecEnv:
             force = self._force_table[self._agent_rows, a]  # (N, Na, 2)
             if spec.n_colliders:
                 force = physics.add_contact_forces(
-                    force, w.delta, w.dist, spec.n_colliders, self._contact_dist,
+                    force, w.rel, w.dist, spec.n_colliders, self._contact_dist,
                     self._self_pair_one,
                 )
             na = self.n_world_agents
@@ -199,7 +199,7 @@ class PaperVecEnv:
                 w.pos[:, :na], w.vel, force, self._max_speed, self._cap_divisor
             )
             w.pos[:, :na] = new_pos
-            w.delta, w.dist = physics.pairwise_geometry(w.pos)
+            w.rel, w.dist = physics.pairwise_geometry(w.pos, na)
         if self._speakers.size:
             w.comm[:, self._speakers] = self._onehot[a[:, self._speakers]]  # (N, nS, dc)
         self._state = spec.state(w)
