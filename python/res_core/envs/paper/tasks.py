@@ -233,12 +233,10 @@ class _Tag(PaperTask):
     team_reward_index = 0
 
     def draw_reset(self, rs):
-        pos = np.empty((6, 2))
-        for i in range(4):
-            pos[i] = rs.uniform(-1, +1, 2)
-        for l in range(2):
-            pos[4 + l] = rs.uniform(-0.9, +0.9, 2)
-        return pos, 0, 0
+        # one uniform(lo, hi, (k, 2)) call draws the same doubles as k calls of uniform(lo, hi, 2)
+        agents = rs.uniform(-1, +1, (4, 2))  # p_0..p_3, x then y each
+        landmarks = rs.uniform(-0.9, +0.9, (2, 2))  # L_0, L_1
+        return np.concatenate([agents, landmarks]), 0, 0
 
     def obs_layouts(self):
         out = []
@@ -288,14 +286,10 @@ class _World(PaperTask):
 
     def draw_reset(self, rs):
         pos = np.empty((11, 2))
-        for i in range(6):
-            pos[i] = rs.uniform(-1, +1, 2)
-        for e in range(6, 11):  # obstacle, food0, food1, forest0, forest1
-            pos[e] = rs.uniform(-0.9, +0.9, 2)
-        for e in (7, 8):  # food again (this draw is kept)
-            pos[e] = rs.uniform(-0.9, +0.9, 2)
-        for e in (9, 10):  # forests again (kept)
-            pos[e] = rs.uniform(-0.9, +0.9, 2)
+        pos[:6] = rs.uniform(-1, +1, (6, 2))  # agents
+        pos[6:11] = rs.uniform(-0.9, +0.9, (5, 2))  # obstacle, food0, food1, forest0, forest1
+        pos[7:9] = rs.uniform(-0.9, +0.9, (2, 2))  # food again (this draw is kept)
+        pos[9:11] = rs.uniform(-0.9, +0.9, (2, 2))  # forests again (kept)
         return pos, 0, 0
 
     def obs_layouts(self):
@@ -360,11 +354,7 @@ class _Adversary(PaperTask):
 
     def draw_reset(self, rs):
         goal = int(rs.randint(2))  # == np.random.choice(landmarks)
-        pos = np.empty((5, 2))
-        for i in range(3):
-            pos[i] = rs.uniform(-1, +1, 2)
-        for l in range(2):
-            pos[3 + l] = rs.uniform(-1, +1, 2)
+        pos = rs.uniform(-1, +1, (5, 2))  # p_0..p_2, then L_0, L_1 (the same range)
         return pos, goal, 0
 
     def obs_layouts(self):
@@ -417,11 +407,7 @@ class _Crypto(PaperTask):
     def draw_reset(self, rs):
         goal = int(rs.randint(2))
         key = int(rs.randint(2))
-        pos = np.empty((5, 2))
-        for i in range(3):
-            pos[i] = rs.uniform(-1, +1, 2)
-        for l in range(2):
-            pos[3 + l] = rs.uniform(-1, +1, 2)
+        pos = rs.uniform(-1, +1, (5, 2))  # p_0..p_2, then L_0, L_1 (drawn, never used)
         return pos, goal, key
 
     def obs_layouts(self):
