@@ -431,3 +431,10 @@ def test_world_actions_bad_input():
         world_actions("physical_deception", la, oa + 5)
     with pytest.raises(TypeError, match="learner_actions"):
         world_actions("physical_deception", la.astype(float), oa)
+
+
+def test_softplus_cut_is_exact():
+    """Contacts skip logaddexp below SOFTPLUS_ZERO_BELOW: there it is exactly 0 (exp underflows)."""
+    x = np.linspace(-2000.0, physics.SOFTPLUS_ZERO_BELOW, 10_001)
+    assert np.all(np.logaddexp(0.0, x) == 0.0)
+    assert np.logaddexp(0.0, -700.0) > 0.0  # and the cut is not far above the underflow

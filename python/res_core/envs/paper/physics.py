@@ -29,6 +29,7 @@ __all__ = [
     "add_contact_forces",
     "integrate",
     "ordered_sum",
+    "SOFTPLUS_ZERO_BELOW",
 ]
 
 DT: float = 0.1  #: s per env step
@@ -121,21 +122,34 @@ def add_contact_forces(
     """
     d = rel[:, :, :n_colliders]  # (N, Na, nC, 2), p_b − p_a
     r = dist[:, :, :n_colliders]  # (N, Na, nC)
-    pen = np.logaddexp(0.0, -(r - contact_dist) / CONTACT_MARGIN) * CONTACT_MARGIN  # (N, Na, nC)
+    x = -(r - contact_dist) / CONTACT_MARGIN  # (N, Na, nC)
+    near = x > SOFTPLUS_ZERO_BELOW  # (N, Na, nC); elsewhere logaddexp(0, x) is exactly 0
+    pen = np.zeros_like(x)
+    pen[near] = np.logaddexp(0.0, x[near]) * CONTACT_MARGIN
     g = CONTACT_FORCE * d / (r + self_pair_one)[..., None] * pen[..., None]  # (N, Na, nC, 2)
-    terms = np.concatenate([force[:, :, None, :], g], axis=2)  # (N, Na, 1 + nC, 2)
-    # the fork's `p_force[a] = f_a + p_force[a]`, partner by partner (f_a = −g): a sequential fold
-    return np.subtract.accumulate(terms, axis=2)[:, :, -1]  # (N, Na, 2)
+    total = force.copy()  # (N, Na, 2)
+    for b in range(n_colliders):
+        # the fork's `p_force[a] = f_a + p_force[a]`, partner by partner (f_a = −g)
+        np.subtract(total, g[:, :, b], out=total)
+    return total
 
 
-def ordered_sum(terms: np.ndarray, axis: int = -1) -> np.ndarray:
-    """``((t_0 + t_1) + t_2) + ...`` along ``axis``: a strictly sequential left fold.
+#: logaddexp(0, x) = log1p(exp(x)) is exactly +0.0 for x < −745.2 (exp underflows to 0), so the
+#: contact penetration is only evaluated above this (conservative) bound.
+SOFTPLUS_ZERO_BELOW: float = -750.0
 
-    ``np.add.accumulate`` is sequential by definition (``out[k] = out[k−1] + t_k``), unlike
-    ``np.sum``, which adds pairwise and so rounds differently from the scenario code's chain of
-    ``rew += ...`` statements. Returns ``terms`` with ``axis`` removed.
+
+def ordered_sum(terms: np.ndarray) -> np.ndarray:
+    """``((t_0 + t_1) + t_2) + ...`` over the last axis: a strictly sequential left fold.
+
+    Unlike ``np.sum`` (pairwise), this rounds exactly like the scenario code's chain of
+    ``rew += ...`` statements. (``np.add.accumulate`` would too, but it loops over every other
+    index in C, which is slower for these short folds.) ``terms`` (..., K) -> (...).
     """
-    return np.take(np.add.accumulate(terms, axis=axis), -1, axis=axis)
+    acc = terms[..., 0].copy()
+    for k in range(1, terms.shape[-1]):
+        np.add(acc, terms[..., k], out=acc)
+    return acc
 
 
 def integrate(
