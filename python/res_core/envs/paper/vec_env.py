@@ -1,8 +1,9 @@
 """N lockstep environments of one paper task (spec §1-§4), numpy float64.
 
 One :class:`PaperVecEnv` holds N copies of the world as stacked arrays and advances them together;
-the only Python loops on the step path run over the few colliding entities (force accumulation,
-whose order matters for bit-exactness) and over agents inside the reward sums.
+the only Python loops on the step path are the short ordered folds whose order matters for
+bit-exactness (force accumulation over the colliding partners, the terms of each reward sum),
+each iteration one numpy operation over all N environments. Resets loop over the N seeds.
 """
 
 from __future__ import annotations
