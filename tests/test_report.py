@@ -210,3 +210,85 @@ def test_res_report_on_run_dirs_with_notes(sweep_dir, tmp_path):
     assert "moving average over 3 logged points" in text
     assert (out / "figures" / "ablation.png").exists()
     assert res_report_main([str(tmp_path / "nope")]) == 2
+
+
+# --------------------------------------------------------------------------- other confidence levels
+def t_closed_form(p: float, df: int) -> float:
+    """Student-t quantiles in closed form: df = 1 is the Cauchy, tan(pi (p - 1/2)); df = 2 has the CDF
+    1/2 + t / (2 sqrt(2 + t^2)), whose inverse is (2p - 1) / sqrt(2 p (1 - p))."""
+    if df == 1:
+        return math.tan(math.pi * (p - 0.5))
+    if df == 2:
+        return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
+    raise ValueError(df)
+
+
+# Printed tables (e.g. NIST/SEMATECH e-Handbook 1.3.6.7.2), upper-tail quantiles for n = 2, 3 seeds.
+T_TABLE = {(0.95, 1): 6.314, (0.95, 2): 2.920, (0.975, 1): 12.706, (0.975, 2): 4.303,
+           (0.995, 1): 63.657, (0.995, 2): 9.925, (0.90, 1): 3.078, (0.90, 2): 1.886}
+
+
+def test_t_quantiles_for_two_and_three_seeds_match_tables_and_closed_forms():
+    for (p, df), table in T_TABLE.items():
+        exact = t_closed_form(p, df)
+        assert exact == pytest.approx(table, abs=5e-4)  # the closed form agrees with the printed table
+        assert t_quantile(p, df) == pytest.approx(exact, rel=1e-12)
+        assert t_quantile(1 - p, df) == pytest.approx(-exact, rel=1e-12)
+    for bad_p in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="p must be in"):
+            t_quantile(bad_p, 3)
+    with pytest.raises(ValueError, match="df must be > 0"):
+        t_quantile(0.9, 0)
+
+
+def test_mean_ci_and_welch_at_other_levels_hand_computed():
+    # n = 2: [1, 3]: mean 2, s = sqrt(2): half = t(0.95, 1) sqrt(2) / sqrt(2) = tan(0.45 pi)
+    m, h, n = report.mean_ci([1.0, 3.0], 0.90)
+    assert (m, n) == (2.0, 2) and h == pytest.approx(math.tan(0.45 * math.pi), rel=1e-12)
+    # n = 3: [1, 2, 6]: mean 3, s^2 = (4 + 1 + 9) / 2 = 7: half = t(0.95, 2) sqrt(7 / 3)
+    m, h, n = report.mean_ci([1.0, 2.0, 6.0, float("nan"), None], 0.90)
+    assert (m, n) == (3.0, 3) and h == pytest.approx(0.9 / math.sqrt(0.095) * math.sqrt(7 / 3), rel=1e-12)
+    # at 99%: t(0.995, 2) = 0.99 / sqrt(2 * 0.995 * 0.005)
+    assert report.mean_ci([1.0, 2.0, 6.0], 0.99)[1] == pytest.approx(0.99 / math.sqrt(0.00995) * math.sqrt(7 / 3))
+    assert math.isnan(report.mean_ci([4.0], 0.9)[1]) and report.mean_ci([4.0], 0.9)[0] == 4.0
+    # Welch with equal sizes and variances: [0, 2] - [5, 7] = 1 - 6: va = vb = 1, se = sqrt(2), df = 4 / 2 = 2
+    d, h = report.welch_diff_ci([0.0, 2.0], [5.0, 7.0], 0.95)
+    assert d == -5.0 and h == pytest.approx(t_closed_form(0.975, 2) * math.sqrt(2), rel=1e-12)
+    d, h = report.welch_diff_ci([0.0, 2.0], [5.0, 7.0], 0.90)
+    assert h == pytest.approx(t_closed_form(0.95, 2) * math.sqrt(2), rel=1e-12)
+
+
+def test_report_text_follows_the_confidence_level(sweep_dir):
+    assert res_report_main([str(sweep_dir), "--confidence", "0.9"]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert "90% Student-t confidence interval over seeds" in text
+    assert "same 90% intervals" in text and "90% Welch t-intervals" in text
+    assert "with the 90% confidence band" in text
+    assert "mean ± t(0.95, n-1)·s/√n" in text
+    assert "95%" not in text and "0.975" not in text
+    # the table's half-widths are 90% ones: predator-prey QMIX final returns 4, 5, 5 (s^2 = 1/3)
+    half = 0.9 / math.sqrt(0.095) * math.sqrt(1 / 3) / math.sqrt(3)
+    assert f"| predator-prey | QMIX | 3 | 3000-4000 | {14 / 3:.2f} ± {half:.2f} |" in text
+    assert res_report_main([str(sweep_dir), "--confidence", "0.975"]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert "97.5% Student-t" in text and "t(0.9875, n-1)" in text
+
+
+def test_figure_titles_follow_the_confidence_level(sweep_dir, monkeypatch, tmp_path):
+    from res_core.report import figures
+
+    titles: list[str] = []
+    real_save = figures._save
+
+    def save(plt, fig, path):
+        titles.extend(ax.get_title() for ax in fig.axes if ax.get_visible())
+        return real_save(plt, fig, path)
+
+    monkeypatch.setattr(figures, "_save", save)
+    col = collect([sweep_dir])
+    figures.fig_learning_curves(col, tmp_path / "lc.png", 0.9)
+    figures.fig_normalized_returns(col, tmp_path / "nr.png", 0.9)
+    figures.fig_normalized_returns(col, tmp_path / "nr.png", 0.975)
+    assert titles == ["predator-prey (3 seeds, 90% CI)", "world (2/3 seeds, 90% CI)",
+                      "mean normalized test return over 2 task(s), 90% CI",
+                      "mean normalized test return over 2 task(s), 97.5% CI"]

@@ -1,0 +1,331 @@
+"""Reading runs and aggregating them over seeds: curves aligned on t_env, final values, tables.
+
+Runs are grouped by (task, method) from their ``config.json``; the seeds of a group are the samples.
+Curves are aligned on ``t_env``: the grid is the union of the logged steps of the group's runs, each
+run is linearly interpolated on it inside its own range and is missing (NaN) outside it (never
+extrapolated), so runs of unequal length are averaged over the seeds present at each step. Test-round
+metrics (test return, value estimates) are taken at the step of their test round (``test_t_env``).
+
+Every file is read by :func:`read_dir_files` (metrics through ``res_core.sweep.read_metrics``).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from res_core.report.labels import method_key
+from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
+from res_core.sweep import CONFIG, MANIFEST, read_metrics
+
+TEST_KEYS = ("test_return_mean", "test_return_std", "q_estimate", "true_return", "bias", "normalized_bias")
+
+
+@dataclass
+class Run:
+    dir: Path
+    env: str
+    algo: str
+    seed: int
+    t_max: Optional[int]
+    config: dict
+    rows: list[dict]
+
+    @property
+    def t_env(self) -> int:
+        return int(self.rows[-1]["t_env"]) if self.rows else 0
+
+    @property
+    def finished(self) -> bool:
+        return self.t_max is not None and self.t_env >= self.t_max
+
+    def series(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of one metric; test metrics at the step of their test round, repeats dropped."""
+        xs: list[float] = []
+        ys: list[float] = []
+        for r in self.rows:
+            v = r.get(key)
+            if v is None or not isinstance(v, (int, float)) or not math.isfinite(v):
+                continue
+            x = r.get("test_t_env") if key in TEST_KEYS and r.get("test_t_env") is not None else r.get("t_env")
+            if x is None:
+                continue
+            if xs and x == xs[-1]:
+                ys[-1] = float(v)  # the same test round repeated on consecutive lines
+                continue
+            if xs and x < xs[-1]:
+                continue  # not monotone (should not happen): keep the first pass
+            xs.append(float(x))
+            ys.append(float(v))
+        return np.asarray(xs), np.asarray(ys)
+
+
+@dataclass
+class DirFiles:
+    """What res-report reads of one directory (a run directory, a sweep directory or neither)."""
+    path: Path
+    has_config: bool  # config.json exists: the directory is a run directory
+    config: Optional[dict]  # parsed config.json; None when missing, unreadable or not a JSON object
+    rows: list[dict]  # metrics.jsonl rows carrying a numeric t_env (torn or foreign lines skipped)
+    manifest: Optional[dict]  # parsed sweep.json; None when missing, unreadable or not a JSON object
+
+
+def read_dir_files(directory: str | Path) -> DirFiles:
+    """The one place res-report reads run-directory files: config.json, metrics.jsonl (through
+    ``res_core.sweep.read_metrics``) and sweep.json of ``directory``. Missing or malformed files read
+    as None / no rows; nothing raises."""
+    directory = Path(directory)
+
+    def json_object(name: str) -> Optional[dict]:
+        try:
+            obj = json.loads((directory / name).read_text())
+        except (OSError, ValueError):  # missing, unreadable, not UTF-8, not JSON
+            return None
+        return obj if isinstance(obj, dict) else None
+
+    has_config = (directory / CONFIG).exists()
+    config = json_object(CONFIG) if has_config else None
+    rows = [r for r in read_metrics(directory) if isinstance(r.get("t_env"), (int, float))] if has_config else []
+    manifest = json_object(MANIFEST) if (directory / MANIFEST).exists() else None
+    return DirFiles(path=directory, has_config=has_config, config=config, rows=rows, manifest=manifest)
+
+
+def _run_from_files(files: DirFiles, expected_t_max: Optional[int] = None) -> Optional[Run]:
+    """The Run of a run directory's files (None if its config.json is missing or unreadable)."""
+    cfg = files.config
+    if cfg is None:
+        return None
+    t_max = expected_t_max if expected_t_max is not None else cfg.get("t_max")
+    return Run(dir=files.path, env=str(cfg.get("env")), algo=str(cfg.get("algo")), seed=int(cfg.get("seed", 0)),
+               t_max=int(t_max) if t_max is not None else None, config=cfg, rows=files.rows)
+
+
+def load_run(run_dir: str | Path, expected_t_max: Optional[int] = None) -> Optional[Run]:
+    """The Run of ``run_dir`` (None if it has no readable config.json); ``expected_t_max`` (from the
+    sweep manifest) overrides the config's t_max to tell finished from incomplete runs."""
+    return _run_from_files(read_dir_files(run_dir), expected_t_max)
+
+
+@dataclass
+class Collection:
+    runs: list[Run] = field(default_factory=list)
+    missing: list[dict] = field(default_factory=list)  # expected runs with no data: {env, algo, seed, dir, why}
+    sources: list[str] = field(default_factory=list)
+    manifests: list[dict] = field(default_factory=list)
+
+
+def _rel(p: Path) -> str:
+    """``p`` relative to the working directory when it is below it (reports get committed)."""
+    try:
+        return str(Path(p).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
+
+
+def collect(paths: Sequence[str | Path]) -> Collection:
+    """Runs from sweep directories (sweep.json + run dirs) and run directories."""
+    col = Collection()
+    seen: set[Path] = set()
+
+    def add(files: DirFiles, t_max: Optional[int]) -> Optional[Run]:
+        rd = files.path.resolve()
+        if rd in seen:
+            return None
+        seen.add(rd)
+        run = _run_from_files(replace(files, path=rd), t_max)
+        if run is not None:
+            col.runs.append(run)
+        return run
+
+    for p in map(Path, paths):
+        col.sources.append(str(p))
+        top = read_dir_files(p)
+        if top.has_config:  # a run directory
+            add(top, None)
+            continue
+        if not p.is_dir():
+            col.missing.append({"env": "?", "algo": "?", "seed": "?", "dir": str(p), "why": "path not found"})
+            continue
+        manifest = top.manifest
+        if manifest is not None:
+            col.manifests.append(manifest)
+        expected = {}
+        if manifest:
+            for r in manifest.get("runs", []):
+                expected[(p / r["dir"]).resolve()] = r
+        for rd in sorted(p.iterdir()):
+            if not rd.is_dir():
+                continue
+            files = read_dir_files(rd)
+            if files.has_config:
+                spec = expected.get(rd.resolve())
+                add(files, spec.get("t_max") if spec else None)  # one without metrics is reported below
+        for rd, spec in expected.items():
+            run = next((r for r in col.runs if r.dir == rd), None)
+            if run is None:
+                why = "run directory not found" if not rd.exists() else "no config.json (never started?)"
+                col.missing.append({**{k: spec.get(k) for k in ("env", "algo", "seed")}, "dir": _rel(rd), "why": why})
+            elif not run.rows:
+                col.missing.append({**{k: spec.get(k) for k in ("env", "algo", "seed")}, "dir": _rel(rd),
+                                    "why": "no metrics yet"})
+    col.runs = [r for r in col.runs if r.rows]
+    col.runs.sort(key=lambda r: (r.env, method_key(r.algo), r.seed))
+    return col
+
+
+# ----------------------------------------------------------------------------- aggregation
+@dataclass
+class Curve:
+    x: np.ndarray  # (T,)
+    mean: np.ndarray  # (T,)
+    half: np.ndarray  # (T,) CI half-width, NaN where n < 2
+    n: np.ndarray  # (T,) seeds present
+    values: np.ndarray  # (R, T) per run, NaN outside a run's range
+
+
+def smooth_series(y: np.ndarray, k: int) -> np.ndarray:
+    """Centred moving average over ``k`` consecutive points (fewer at the ends); k <= 1: unchanged."""
+    if k <= 1 or y.size == 0:
+        return y
+    lo, hi = (k - 1) // 2, k // 2
+    c = np.concatenate([[0.0], np.cumsum(y)])
+    idx = np.arange(y.size)
+    a, b = np.maximum(idx - lo, 0), np.minimum(idx + hi + 1, y.size)
+    return (c[b] - c[a]) / (b - a)
+
+
+def align(runs: Sequence[Run], key: str, grid: Optional[np.ndarray] = None, smooth: int = 1
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values (R, T)): each run's series (moving-averaged over ``smooth`` points first)
+    linearly interpolated on the grid inside its range."""
+    series = [(x, smooth_series(y, smooth)) for x, y in (r.series(key) for r in runs)]
+    if grid is None:
+        xs = [x for x, _ in series if x.size]
+        grid = np.unique(np.concatenate(xs)) if xs else np.zeros(0)
+    vals = np.full((len(runs), grid.size), np.nan)
+    for i, (x, y) in enumerate(series):
+        if x.size == 0:
+            continue
+        inside = (grid >= x[0]) & (grid <= x[-1])
+        vals[i, inside] = np.interp(grid[inside], x, y)
+    return grid, vals
+
+
+def curve(runs: Sequence[Run], key: str, confidence: float = 0.95, grid: Optional[np.ndarray] = None,
+          smooth: int = 1) -> Curve:
+    grid, vals = align(runs, key, grid, smooth)
+    means, halves, ns = [], [], []
+    for j in range(grid.size):
+        m, h, n = mean_ci(vals[:, j], confidence)
+        means.append(m)
+        halves.append(h)
+        ns.append(n)
+    return Curve(grid, np.asarray(means), np.asarray(halves), np.asarray(ns, int), vals)
+
+
+def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
+    """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none)."""
+    out = []
+    for r in runs:
+        _, y = r.series(key)
+        out.append(float(np.mean(y[-window:])) if y.size else float("nan"))
+    return out
+
+
+def second_half_values(runs: Sequence[Run], key: str) -> list[float]:
+    """Per run: the mean of ``key`` over its test rounds at t_env >= t_max / 2.
+
+    For ``normalized_bias`` the ratio of the means, (mean q_estimate - mean true_return) /
+    |mean true_return|: a per-round ratio explodes when a round's true return is near 0.
+    """
+    if key == "normalized_bias":
+        q, tr = second_half_values(runs, "q_estimate"), second_half_values(runs, "true_return")
+        return [(a - b) / abs(b) if np.isfinite(a) and np.isfinite(b) and b != 0 else float("nan") for a, b in zip(q, tr)]
+    out = []
+    for r in runs:
+        x, y = r.series(key)
+        half = (r.t_max or r.t_env) / 2
+        sel = y[x >= half]
+        out.append(float(sel.mean()) if sel.size else float("nan"))
+    return out
+
+
+def groups(runs: Sequence[Run]) -> dict[str, dict[str, list[Run]]]:
+    """{env: {algo: [runs]}} in a stable order."""
+    g: dict[str, dict[str, list[Run]]] = {}
+    for r in runs:
+        g.setdefault(r.env, {}).setdefault(r.algo, []).append(r)
+    return {e: dict(sorted(m.items(), key=lambda kv: method_key(kv[0]))) for e, m in sorted(g.items())}
+
+
+def normalized_return_curves(runs: Sequence[Run], confidence: float = 0.95, key: str = "test_return_mean",
+                             smooth: int = 1) -> tuple[np.ndarray, dict[str, Curve], dict[str, tuple[float, float]]]:
+    """The paper's figure 7. For every task, min and max of the methods' mean curves (over all methods
+    and steps); each run normalized with its task's (min, max); per method, the mean over tasks of the
+    per-task mean normalized curve, with the half-width t * sqrt(sum_k s_k^2 / n_k) / K.
+
+    Returns (grid, {algo: Curve (values = per-task means, (K, T))}, {env: (min, max)}).
+    """
+    g = groups(runs)
+    xs = [r.series(key)[0] for r in runs]
+    xs = [x for x in xs if x.size]
+    grid = np.unique(np.concatenate(xs)) if xs else np.zeros(0)
+    bounds: dict[str, tuple[float, float]] = {}
+    per_task: dict[str, dict[str, np.ndarray]] = {}  # algo -> env -> normalized values (R, T)
+    for env, methods in g.items():
+        curves = {a: curve(rs, key, confidence, grid, smooth) for a, rs in methods.items()}
+        allm = np.concatenate([c.mean for c in curves.values()])
+        allm = allm[np.isfinite(allm)]
+        if allm.size == 0:
+            continue
+        lo, hi = float(allm.min()), float(allm.max())
+        bounds[env] = (lo, hi)
+        span = hi - lo
+        for a, c in curves.items():
+            norm = (c.values - lo) / span if span > 0 else np.where(np.isfinite(c.values), 0.5, np.nan)
+            per_task.setdefault(a, {})[env] = norm
+    out: dict[str, Curve] = {}
+    for a in sorted(per_task, key=method_key):
+        envs = per_task[a]
+        K = len(envs)
+        means = np.full((K, grid.size), np.nan)
+        var_over_n = np.full((K, grid.size), np.nan)
+        ns = np.zeros((K, grid.size), int)
+        for k, vals in enumerate(envs.values()):
+            for j in range(grid.size):
+                col = vals[:, j]
+                col = col[np.isfinite(col)]
+                ns[k, j] = col.size
+                if col.size:
+                    means[k, j] = col.mean()
+                if col.size >= 2:
+                    var_over_n[k, j] = col.var(ddof=1) / col.size
+        mean = np.full(grid.size, np.nan)
+        half = np.full(grid.size, np.nan)
+        for j in range(grid.size):
+            if np.all(np.isfinite(means[:, j])):  # every task of this method has data at this step
+                mean[j] = means[:, j].mean()
+                if np.all(np.isfinite(var_over_n[:, j])):
+                    df = int(ns[:, j].min()) - 1
+                    half[j] = t_quantile(two_sided_quantile(confidence), df) * math.sqrt(var_over_n[:, j].sum()) / K
+        out[a] = Curve(grid, mean, half, ns.min(axis=0) if K else np.zeros(grid.size, int), means)
+    return grid, out, bounds
+
+
+def final_table(col: Collection, confidence: float, window: int = 1) -> list[dict[str, Any]]:
+    rows = []
+    for env, methods in groups(col.runs).items():
+        for a, rs in methods.items():
+            row: dict[str, Any] = {"env": env, "algo": a, "n": len(rs), "t_env_min": min(r.t_env for r in rs),
+                                   "t_env_max": max(r.t_env for r in rs), "seeds": [r.seed for r in rs]}
+            for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"):
+                m, h, n = mean_ci(final_values(rs, k, window), confidence)
+                row[k] = (m, h, n)
+                m2, h2, n2 = mean_ci(second_half_values(rs, k), confidence)
+                row[k + "_2nd_half"] = (m2, h2, n2)
+            rows.append(row)
+    return rows

@@ -1,0 +1,183 @@
+"""The report's figures (PNG, matplotlib Agg): learning curves, value estimates against true returns
+(the paper's figure 9), normalized bias, mean normalized return across tasks (figure 7) and the
+RES / RE / S / QMIX ablation (figure 10). Bands are the ``confidence`` Student-t intervals of
+:mod:`res_core.report.stats`, and every title that names the level says it (``level_text``).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from res_core.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
+from res_core.report.labels import ABLATION, label, method_key, task_label
+from res_core.report.stats import level_text
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colors(algos: Sequence[str]) -> dict[str, Any]:
+    fixed = {"res_qmix": "tab:red", "re_qmix": "tab:orange", "s_qmix": "tab:green", "qmix": "tab:blue",
+             "res_vdn": "tab:purple", "vdn": "tab:cyan"}
+    spare = iter(["tab:brown", "tab:pink", "tab:olive", "tab:gray", "gold", "navy", "teal", "maroon"])
+    return {a: fixed.get(a) or next(spare, "black") for a in algos}
+
+
+def _band(ax, c: Curve, color, lab: Optional[str], ls: str = "-", lw: float = 1.6) -> None:
+    ok = np.isfinite(c.mean)
+    if not ok.any():
+        return
+    ax.plot(c.x[ok], c.mean[ok], ls, color=color, label=lab, lw=lw)
+    okb = ok & np.isfinite(c.half)
+    if okb.any():
+        ax.fill_between(c.x, np.where(okb, c.mean - c.half, np.nan), np.where(okb, c.mean + c.half, np.nan),
+                        color=color, alpha=0.18, lw=0)
+
+
+def _grid_axes(plt, n: int, ncols: int = 2, w: float = 5.2, h: float = 3.6):
+    ncols = max(1, min(ncols, n))
+    nrows = max(1, math.ceil(n / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(w * ncols, h * nrows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    return fig, flat[:n]
+
+
+def _seeds_note(runs_by_algo: dict[str, list[Run]]) -> str:
+    ns = sorted({len(v) for v in runs_by_algo.values()})
+    return f"{'/'.join(map(str, ns))} seeds"
+
+
+def _save(plt, fig, path: Path) -> Path:
+    """Lays out, writes (110 dpi) and closes a figure; returns its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _per_task_curves(col: Collection, path: Path, key: str, confidence: float, smooth: int, ylabel: str,
+                     title: Callable[[str, dict], str], log_scale: bool = False, zero_line: bool = False) -> Path:
+    """One panel per task, one band (mean and CI of metric `key`) per method."""
+    plt = _plt()
+    g = groups(col.runs)
+    colors = _colors(sorted({r.algo for r in col.runs}, key=method_key))
+    fig, axes = _grid_axes(plt, len(g))
+    for ax, (env, methods) in zip(axes, g.items()):
+        for a, rs in methods.items():
+            _band(ax, curve(rs, key, confidence, smooth=smooth), colors[a], f"{label(a)} (n={len(rs)})")
+        if zero_line:
+            ax.axhline(0.0, color="black", lw=0.8)
+        ax.set_title(title(env, methods))
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel)
+        if log_scale:
+            ax.set_yscale("symlog", linthresh=1.0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(plt, fig, path)
+
+
+def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str = "test_return_mean",
+                        ylabel: str = "test return", smooth: int = 1) -> Path:
+    return _per_task_curves(col, path, key, confidence, smooth, ylabel,
+                            lambda env, methods: f"{task_label(env)} ({_seeds_note(methods)}, {level_text(confidence)} CI)")
+
+
+def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
+    """The paper's figure 9: estimate (solid) vs true return (dashed), one panel per task and method."""
+    plt = _plt()
+    g = groups(col.runs)
+    algos = sorted({r.algo for r in col.runs}, key=method_key)
+    colors = _colors(algos)
+    nrows, ncols = len(g), len(algos)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.3 * nrows), squeeze=False, sharex=True)
+    for i, (env, methods) in enumerate(g.items()):
+        # shared y range per task so the methods compare at a glance
+        for j, a in enumerate(algos):
+            ax = axes[i][j]
+            rs = methods.get(a)
+            if not rs:
+                ax.set_visible(False)
+                continue
+            q = curve(rs, "q_estimate", confidence, smooth=smooth)
+            tr = curve(rs, "true_return", confidence, smooth=smooth)
+            _band(ax, q, colors[a], "estimate Q_tot")
+            _band(ax, tr, "black", "true return", ls="--", lw=1.3)
+            ax.set_title(f"{label(a)}, {task_label(env)} (n={len(rs)})", fontsize=9)
+            ax.set_xlabel("environment steps")
+            if j == 0:
+                ax.set_ylabel("value")
+            if log_scale:
+                ax.set_yscale("symlog", linthresh=1.0)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        row = [axes[i][j] for j in range(ncols) if axes[i][j].get_visible()]
+        if row:
+            lo = min(ax.get_ylim()[0] for ax in row)
+            hi = max(ax.get_ylim()[1] for ax in row)
+            for ax in row:
+                ax.set_ylim(lo, hi)
+    return _save(plt, fig, path)
+
+
+def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
+    return _per_task_curves(col, path, "normalized_bias", confidence, smooth, "normalized bias",
+                            lambda env, _: f"{task_label(env)}: (estimate - true) / |true|",
+                            log_scale=log_scale, zero_line=True)
+
+
+def fig_normalized_returns(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Path:
+    plt = _plt()
+    _, curves, bounds = normalized_return_curves(col.runs, confidence, smooth=smooth)
+    colors = _colors(list(curves))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for a, c in curves.items():
+        _band(ax, c, colors[a], label(a))
+    ax.set_title(f"mean normalized test return over {len(bounds)} task(s), {level_text(confidence)} CI")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("normalized return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(plt, fig, path)
+
+
+def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Optional[Path]:
+    """The paper's figure 10: RES / RE / S / QMIX (and RES-VDN / VDN): test return and bias per task."""
+    present = {r.algo for r in col.runs}
+    families = [[a for a in fam if a in present] for fam in ABLATION]
+    families = [f for f in families if len(f) >= 2]
+    if not families:
+        return None
+    plt = _plt()
+    g = groups(col.runs)
+    algos = [a for f in families for a in f]
+    colors = _colors(algos)
+    envs = list(g)
+    fig, axes = plt.subplots(2, len(envs), figsize=(5.2 * len(envs), 6.6), squeeze=False)
+    for j, env in enumerate(envs):
+        for a in algos:
+            rs = g[env].get(a)
+            if not rs:
+                continue
+            _band(axes[0][j], curve(rs, "test_return_mean", confidence, smooth=smooth), colors[a], f"{label(a)} (n={len(rs)})")
+            _band(axes[1][j], curve(rs, "bias", confidence, smooth=smooth), colors[a], label(a))
+        axes[0][j].set_title(f"ablation, {task_label(env)}")
+        axes[0][j].set_ylabel("test return")
+        axes[1][j].set_ylabel("bias: estimate - true return")
+        axes[1][j].axhline(0.0, color="black", lw=0.8)
+        for ax in (axes[0][j], axes[1][j]):
+            ax.set_xlabel("environment steps")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    return _save(plt, fig, path)

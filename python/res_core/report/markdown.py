@@ -1,0 +1,249 @@
+"""REPORT.md: the runs found (missing and incomplete ones listed), their settings, the final-value
+tables, the paper's claims checked against the data, the figures and how the numbers are computed.
+Every level and quantile in the text follows ``confidence`` (``--confidence``).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from res_core.report.aggregate import (Collection, Run, collect, final_table, final_values, groups,
+                                       second_half_values)
+from res_core.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
+                                     fig_normalized_returns, fig_value_estimates)
+from res_core.report.labels import label, method_key, task_label
+from res_core.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
+
+REPORT = "REPORT.md"
+FIG_DIR = "figures"
+
+
+def _pm(m: float, h: float, nd: int = 2) -> str:
+    """'m ± h' with ``nd`` decimals; 'm' when h is NaN; '-' when m is NaN."""
+    if not np.isfinite(m):
+        return "-"
+    if not np.isfinite(h):
+        return f"{m:.{nd}f}"
+    return f"{m:.{nd}f} ± {h:.{nd}f}"
+
+
+
+def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """Settings shared by every run, and per method the ones that differ between methods."""
+    skip = {"out", "seed", "_meta", "progress"}
+    cfgs = [{k: v for k, v in r.config.items() if k not in skip} for r in runs]
+    if not cfgs:
+        return {}, {}
+    keys = set().union(*cfgs)
+    common = {k: cfgs[0].get(k) for k in sorted(keys) if all(c.get(k) == cfgs[0].get(k) for c in cfgs)}
+    per_method: dict[str, dict[str, Any]] = {}
+    for r, c in zip(runs, cfgs):
+        per_method.setdefault(r.algo, {}).update({k: v for k, v in c.items() if k not in common})
+    return common, dict(sorted(per_method.items(), key=lambda kv: method_key(kv[0])))
+
+
+def _claims(col: Collection, confidence: float, window: int) -> list[str]:
+    """Plain statements of the paper's claims against the data, per task (QMIX vs RES-QMIX)."""
+    out = []
+    for env, methods in groups(col.runs).items():
+        q, res = methods.get("qmix"), methods.get("res_qmix")
+        lines = [f"**{task_label(env)}**"]
+        if not q:
+            lines.append("- no QMIX runs: the claims cannot be checked.")
+            out.append("\n".join(lines))
+            continue
+        for a in [x for x in ("qmix", "res_qmix", "re_qmix", "s_qmix") if x in methods]:
+            rs = methods[a]
+            b_fin = mean_ci(final_values(rs, "bias", window), confidence)
+            b_half = mean_ci(second_half_values(rs, "bias"), confidence)
+            nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
+            lines.append(f"- {label(a)} ({len(rs)} seeds): bias (estimate - true return) over the 2nd half of training "
+                         f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
+                         f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}.")
+        if res:
+            d, h = welch_diff_ci(second_half_values(res, "bias"), second_half_values(q, "bias"), confidence)
+            lines.append(f"- RES-QMIX bias minus QMIX bias (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')}).")
+            for k, name in (("test_return_mean", "test return"),):
+                d1, h1 = welch_diff_ci(final_values(res, k, window), final_values(q, k, window), confidence)
+                d2, h2 = welch_diff_ci(second_half_values(res, k), second_half_values(q, k), confidence)
+                lines.append(f"- RES-QMIX {name} minus QMIX {name}: final {_pm(d1, h1)} "
+                             f"({_diff_verdict(d1, h1, 'RES-QMIX higher', 'RES-QMIX lower')}), "
+                             f"2nd-half mean {_pm(d2, h2)} ({_diff_verdict(d2, h2, 'RES-QMIX higher', 'RES-QMIX lower')}).")
+        out.append("\n".join(lines))
+    return out
+
+
+def _sign_verdict(m: float, h: float) -> str:
+    if not np.isfinite(m):
+        return "no data"
+    if not np.isfinite(h):
+        return "over (one seed, no interval)" if m > 0 else "under (one seed, no interval)"
+    if m - h > 0:
+        return "overestimation (interval above 0)"
+    if m + h < 0:
+        return "underestimation (interval below 0)"
+    return "not distinguishable from 0 (interval contains 0)"
+
+
+def _diff_verdict(d: float, h: float, pos: str, neg: str) -> str:
+    if not np.isfinite(d):
+        return "no data"
+    if not np.isfinite(h):
+        return f"{pos if d > 0 else neg}, no interval"
+    if d - h > 0:
+        return f"{pos}, interval excludes 0"
+    if d + h < 0:
+        return f"{neg}, interval excludes 0"
+    return "not distinguishable: the interval contains 0"
+
+
+def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log_scale: bool = False,
+                 confidence: float = 0.95, final_window: int = 1, notes: Optional[str] = None,
+                 title: Optional[str] = None, command: Optional[str] = None, smooth: int = 1) -> Path:
+    """Write OUT/REPORT.md and OUT/figures/*.png; return the REPORT.md path."""
+    col = collect(paths)
+    out = Path(out) if out is not None else Path(paths[0])
+    fig_dir = out / FIG_DIR
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    figs: list[tuple[str, Path, str]] = []
+    if col.runs:
+        figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
+                     f"Mean test return over seeds with the {level_text(confidence)} confidence band, per task and method."))
+        figs.append(("Value estimates against true returns (paper's figure 9)",
+                     fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
+                     "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
+                     "discounted return actually collected from the same steps. Above the dashed line = overestimation."))
+        if log_scale:
+            figs.append(("Value estimates, symmetric log scale",
+                         fig_value_estimates(col, fig_dir / "value_estimates_log.png", confidence, log_scale=True, smooth=smooth), ""))
+        figs.append(("Normalized bias", fig_normalized_bias(col, fig_dir / "normalized_bias.png", confidence, log_scale, smooth),
+                     "(q_estimate - true_return) / |true_return| at each test round (undefined, so absent, when the true return is 0)."))
+        figs.append(("Mean normalized return across tasks (paper's figure 7)",
+                     fig_normalized_returns(col, fig_dir / "normalized_returns.png", confidence, smooth),
+                     "Each task's test returns min-max normalized with the minimum and maximum of the methods' mean "
+                     "curves in that task, then averaged over tasks."))
+        abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
+        if abl is not None:
+            figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
+                         "Top: test return; bottom: bias of the value estimate."))
+
+    pct = level_text(confidence)
+    L: list[str] = []
+    L.append(f"# {title or 'Results'}")
+    L.append("")
+    L.append(f"Generated by `res-report` on {_dt.datetime.now().isoformat(timespec='seconds')} from "
+             + ", ".join(f"`{s}`" for s in col.sources) + ".")
+    if command:
+        L.append(f"Regenerate with `{command}`.")
+    L.append("")
+    if notes:
+        L.append(notes.rstrip())
+        L.append("")
+    g = groups(col.runs)
+    L.append("## Runs")
+    L.append("")
+    if not col.runs:
+        L.append("No runs with metrics found.")
+    for env, methods in g.items():
+        L.append(f"- {task_label(env)} (`{env}`): " + "; ".join(
+            f"{label(a)} seeds {','.join(str(r.seed) for r in rs)} (t_env {min(r.t_env for r in rs)}"
+            + (f"-{max(r.t_env for r in rs)}" if min(r.t_env for r in rs) != max(r.t_env for r in rs) else "") + ")"
+            for a, rs in methods.items()))
+    incomplete = [r for r in col.runs if not r.finished]
+    if col.missing:
+        L.append("")
+        L.append(f"**Missing runs ({len(col.missing)})**, expected but without data:")
+        for m in col.missing:
+            L.append(f"- {m.get('env')} / {m.get('algo')} / seed {m.get('seed')}: {m['why']} (`{m['dir']}`)")
+    if incomplete:
+        L.append("")
+        L.append(f"**Incomplete runs ({len(incomplete)})**, included up to the step they reached "
+                 "(curves average the seeds present at each step):")
+        for r in incomplete:
+            L.append(f"- {r.env} / {r.algo} / seed {r.seed}: t_env {r.t_env} of {r.t_max}")
+    if not col.missing and not incomplete and col.runs:
+        L.append("")
+        L.append("All expected runs are present and finished.")
+    L.append("")
+
+    common, per_method = _common_settings(col.runs)
+    if common:
+        L.append("## Settings")
+        L.append("")
+        L.append("Shared by every run: " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in common.items()) + ".")
+        L.append("")
+        if per_method:
+            L.append("Per method: ")
+            for a, d in per_method.items():
+                L.append(f"- {label(a)} (`{a}`): " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in sorted(d.items())))
+            L.append("")
+        metas = [r.config.get("_meta", {}) for r in col.runs]
+        if metas and metas[0]:
+            v = metas[0].get("versions", {})
+            L.append("Versions: " + ", ".join(f"{k} {val}" for k, val in v.items())
+                     + f"; torch threads per run {metas[0].get('torch_threads')}; {metas[0].get('platform', '')}.")
+            L.append("")
+
+    if col.runs:
+        table = final_table(col, confidence, final_window)
+        which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
+        L.append("## Final values")
+        L.append("")
+        L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
+        L.append("")
+        L.append("| task | method | seeds | t_env | test return | estimate Q_tot | true return | bias | normalized bias |")
+        L.append("|---|---|---|---|---|---|---|---|---|")
+        for row in table:
+            t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
+            L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
+                     + " | ".join(_pm(*row[k][:2]) for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"))
+                     + " |")
+        L.append("")
+        L.append(f"Averaged over each run's test rounds in the second half of training (t_env >= t_max / 2), less noisy "
+                 f"than a single round (normalized bias here: (mean estimate - mean true return) / |mean true return| "
+                 f"per run); same {pct} intervals:")
+        L.append("")
+        L.append("| task | method | test return | estimate Q_tot | true return | bias | normalized bias |")
+        L.append("|---|---|---|---|---|---|---|")
+        for row in table:
+            L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
+                     + " | ".join(_pm(*row[k + "_2nd_half"][:2]) for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"))
+                     + " |")
+        L.append("")
+        L.append("## The paper's claims against these runs")
+        L.append("")
+        L.append(f"Computed from the tables above (differences: {pct} Welch t-intervals over seeds).")
+        L.append("")
+        L.extend(c + "\n" for c in _claims(col, confidence, final_window))
+
+    if figs:
+        L.append("## Figures")
+        L.append("")
+        if smooth > 1:
+            L.append(f"Every run's curve is a centred moving average over {smooth} logged points before the seeds are "
+                     "aggregated (`--smooth`); the tables are not smoothed.")
+            L.append("")
+        for name, path, caption in figs:
+            L.append(f"### {name}")
+            L.append("")
+            L.append(f"![{name}]({FIG_DIR}/{path.name})")
+            L.append("")
+            if caption:
+                L.append(caption)
+                L.append("")
+    L.append("## How the numbers are computed")
+    L.append("")
+    L.append("Curves are aligned on `t_env` (each run linearly interpolated on the union of logged steps, inside its own "
+             f"range only), averaged over the seeds present at each step, with the {pct} Student-t interval "
+             f"mean ± {quantile_text(confidence)}·s/√n. `q_estimate` / `true_return` come from the greedy test episodes of "
+             "`res-train`: the mixer's Q_tot of each taken joint action against the discounted return collected "
+             "from that step (the paper's section 4 measure).")
+    L.append("")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / REPORT
+    path.write_text("\n".join(L))
+    return path
