@@ -233,17 +233,19 @@ def _child_setup(niceness: Optional[int]):
 
 
 def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[list[str]] = None,
-                niceness: Optional[int] = None) -> dict[str, Any]:
+                niceness: Optional[int] = None, attempt_meta: Optional[dict[str, Any]] = None) -> dict[str, Any]:
     """Run ``res-train ARGS`` as a subprocess, its output appended to RUN_DIR/train.log.
 
-    Returns {"status": "done" | "failed" | "interrupted", "returncode", "error", ...}. Runs inside a
-    Ray task; usable directly too (no Ray needed).
+    RUN_DIR/sweep_attempt.json records the attempt (host, pid, start, and ``attempt_meta``) and,
+    once res-train has exited, its end, return code and status. Returns {"status": "done" | "failed"
+    | "interrupted", "returncode", "error", ...}. Usable without Ray.
     """
     rd = Path(run_dir)
     rd.mkdir(parents=True, exist_ok=True)
     cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "res_core.cli"]
     cmd += args
-    attempt = {"host": socket.gethostname(), "started": time.time(), "started_iso": _now(), "cmd": cmd}
+    attempt = {**(attempt_meta or {}), "host": socket.gethostname(), "started": time.time(), "started_iso": _now(),
+               "cmd": cmd}
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     log_path = rd / TRAIN_LOG
@@ -279,6 +281,99 @@ def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[l
     return {"status": status, "returncode": rc, "error": error, "host": attempt["host"], "run_dir": str(rd)}
 
 
+def _clear_unstarted(run_dir: Path) -> None:
+    """A run directory without a checkpoint (killed before its first one): nothing to resume; remove
+    what res-train wrote (keeping train.log) so that it starts afresh."""
+    for name in (METRICS, CONFIG, CHECKPOINT + ".tmp", METRICS + ".tmp", CONFIG + ".tmp"):
+        try:
+            (run_dir / name).unlink()
+        except FileNotFoundError:
+            pass
+
+
+def _pid_runs_in(pid: int, run_dir: Path) -> bool:
+    """Whether process ``pid`` is alive on this host and (Linux: by its command line) a res-train of
+    ``run_dir``; elsewhere, whether it is alive."""
+    cmdline = Path(f"/proc/{pid}/cmdline")
+    if sys.platform.startswith("linux"):
+        try:
+            status = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            return status != "Z" and str(run_dir) in cmdline.read_bytes().decode("utf-8", "replace")
+        except (OSError, IndexError):
+            return False
+    try:
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def _stop_orphan(lost: dict[str, Any], run_dir: Path, log_path: Path) -> None:
+    """A lost attempt's res-train still alive on this host (its Ray worker died, not the machine):
+    SIGTERM (it checkpoints and exits; PR_SET_PDEATHSIG has usually sent it already), wait up to
+    120 s, then SIGKILL, so that two processes never write one run directory."""
+    pid = lost.get("pid")
+    if lost.get("host") != socket.gethostname() or not isinstance(pid, int) or not _pid_runs_in(pid, run_dir):
+        return
+    with open(log_path, "ab") as log:
+        log.write(f"===== res-sweep {_now()}: the lost attempt's res-train (pid {pid}) is still running: "
+                  "SIGTERM, waiting for its checkpoint\n".encode())
+    sig = signal.SIGTERM
+    deadline = time.time() + 120
+    while _pid_runs_in(pid, run_dir):
+        try:
+            os.kill(pid, sig)
+        except OSError:
+            break
+        if time.time() > deadline:
+            sig = signal.SIGKILL
+        time.sleep(0.5)
+
+
+def sweep_task(env: str, algo: str, seed: int, run_dir: str, t_max: int, extra: list[str],
+               train_cmd: Optional[list[str]], niceness: Optional[int], sweep_id: str) -> dict[str, Any]:
+    """One attempt of one sweep run (the body of its Ray task).
+
+    What the run needs is decided here, when the attempt starts, not when the sweep submitted it:
+    Ray re-runs the task (``--max-retries``) when the node or the worker running it dies, and the
+    re-run must resume from the checkpoint the lost attempt left (res-train refuses ``--out`` on a
+    directory with a checkpoint), start afresh if there was none, or do nothing if the lost attempt
+    had finished. A lost attempt is one of this sweep (``sweep_id``) whose sweep_attempt.json has
+    no end; its res-train is stopped first if it survives on this host. The result of
+    :func:`execute_run` gets ``attempt`` (1 for the first) and ``resumed_from`` (None when started
+    afresh; else the t_env of the last metrics line found, which res-train cuts back to its checkpoint).
+    """
+    rd = Path(run_dir)
+    rd.mkdir(parents=True, exist_ok=True)
+    spec = RunSpec(env, algo, seed, rd)
+    attempt_no = 1
+    try:
+        previous = json.loads((rd / ATTEMPT).read_text())
+    except (OSError, ValueError):
+        previous = None
+    log_path = rd / TRAIN_LOG
+    if isinstance(previous, dict) and previous.get("sweep_id") == sweep_id and "ended" not in previous:
+        attempt_no = int(previous.get("attempt", 1)) + 1
+        with open(log_path, "ab") as log:
+            log.write(f"\n===== res-sweep {_now()}: attempt {attempt_no - 1} (host {previous.get('host')}, pid "
+                      f"{previous.get('pid')}) was lost: its node or Ray worker died\n".encode())
+        _stop_orphan(previous, rd, log_path)
+    state = run_state(rd, t_max)
+    meta = {"sweep_id": sweep_id, "attempt": attempt_no}
+    if state == "finished":  # the lost attempt had finished (died before returning)
+        _write_json(rd / ATTEMPT, {**meta, "host": socket.gethostname(), "started": time.time(), "ended": time.time(),
+                                   "returncode": 0, "status": "done"})
+        return {"status": "done", "returncode": 0, "error": None, "host": socket.gethostname(), "run_dir": str(rd),
+                "attempt": attempt_no, "resumed_from": (last_metrics(rd) or {}).get("t_env")}
+    resumed_from = None
+    if state == "new":
+        _clear_unstarted(rd)
+    else:
+        resumed_from = (last_metrics(rd) or {}).get("t_env")
+    result = execute_run(train_args(spec, t_max, extra, state), str(rd), t_max, train_cmd, niceness, meta)
+    return {**result, "attempt": attempt_no, "resumed_from": resumed_from}
+
+
 # ----------------------------------------------------------------------------- the sweep
 @dataclass
 class RunRecord:
@@ -307,6 +402,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="Ray cluster to join (HOST:PORT, ray://HOST:10001 or 'auto'); default: start Ray locally")
     p.add_argument("--num-cpus", type=int, default=None, help="local Ray only: CPUs to use (default: all cores)")
     p.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (default 1)")
+    p.add_argument("--max-retries", type=int, default=3,
+                   help="times Ray re-runs a run whose node or Ray worker died; the re-run resumes from the run's "
+                        "checkpoint (default 3). A res-train that fails by itself is not retried.")
     p.add_argument("--refresh", type=float, default=30.0, help="seconds between summaries (default 30)")
     p.add_argument("--nice", type=int, default=None,
                    help="niceness of the res-train processes (default: that of res-sweep; Ray's workers run at 15)")
@@ -396,6 +494,7 @@ def _summary(records: list[RunRecord], t_max: int, out: Path, t0: float, final: 
                             "status": r.status, "t_env": t_env, "t_max": t_max,
                             "return_mean": row.get("return_mean"), "test_return_mean": row.get("test_return_mean"),
                             "q_estimate": row.get("q_estimate"), "true_return": row.get("true_return"),
+                            "attempt": r.extra.get("attempt"), "resumed_from": r.extra.get("resumed_from"),
                             "error": r.error})
     try:
         _write_json(out / STATUS, {"time": _now(), "t_max": t_max, "counts": counts, "runs": status_rows})
@@ -425,6 +524,8 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
         parser.error(f"--t-max must be > 0, got {args.t_max}")
     if args.cpus_per_run <= 0:
         parser.error(f"--cpus-per-run must be > 0, got {args.cpus_per_run}")
+    if args.max_retries < 0:
+        parser.error(f"--max-retries must be >= 0, got {args.max_retries}")
     err = _validate_names(args.envs, args.algos)
     if err:
         print(f"res-sweep: {err}", file=sys.stderr)
@@ -474,23 +575,19 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
           f"t_max {args.t_max}, {args.cpus_per_run:g} CPU per run, Ray with {res.get('CPU', 0):g} CPUs"
           f"{' at ' + args.address if args.address else ' (local)'}; out {out}", flush=True)
 
-    remote_run = ray.remote(num_cpus=args.cpus_per_run, max_retries=0)(execute_run)
+    # max_retries: Ray re-runs a task whose worker or node died (system failures only; retry_exceptions
+    # stays off, and sweep_task reports a failed res-train as a result, not an exception).
+    remote_run = ray.remote(num_cpus=args.cpus_per_run, max_retries=args.max_retries)(sweep_task)
     t0 = time.time()
+    sweep_id = f"{socket.gethostname()}:{os.getpid()}:{t0:.6f}"
     futures: dict[Any, RunRecord] = {}
     # Submit seed-major (every method's seed 0 first), so a sweep stopped early has comparable runs.
     for r in sorted(records, key=lambda r: (r.spec.seed, args.envs.index(r.spec.env), args.algos.index(r.spec.algo))):
         if r.state == "finished":
             r.status = "skipped"
             continue
-        if r.state == "new" and r.spec.dir.exists():
-            # Killed before its first checkpoint: nothing to resume; keep the log, start afresh.
-            for name in (METRICS, CONFIG, CHECKPOINT + ".tmp", METRICS + ".tmp"):
-                try:
-                    (r.spec.dir / name).unlink()
-                except FileNotFoundError:
-                    pass
-        futures[remote_run.remote(train_args(r.spec, args.t_max, extra, r.state), str(r.spec.dir), args.t_max,
-                                  train_cmd, niceness)] = r
+        futures[remote_run.remote(r.spec.env, r.spec.algo, r.spec.seed, str(r.spec.dir), args.t_max, extra,
+                                  train_cmd, niceness, sweep_id)] = r
 
     stop = {"requested": False}
     old_handlers = {}
@@ -521,13 +618,20 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
                 try:
                     result = ray.get(f)
                     r.status, r.error = result["status"], result["error"]
+                    r.extra.update(attempt=result.get("attempt", 1), resumed_from=result.get("resumed_from"))
                 except Exception as e:  # noqa: BLE001 - the task itself failed (worker died, ...)
-                    r.status, r.error = "failed", f"Ray task failed: {type(e).__name__}: {e}"
+                    r.status = "failed"
+                    r.error = (f"Ray task failed ({args.max_retries} retries exhausted if its node or worker died; "
+                               f"re-run the same command to resume it from its checkpoint): {type(e).__name__}: {e}")
                 r.ended = time.time()
+                retried = ""
+                if r.extra.get("attempt", 1) > 1:
+                    retried = (f" at attempt {r.extra['attempt']}: {r.extra['attempt'] - 1} attempt(s) lost with their "
+                               f"node or worker, resumed from its checkpoint (last line found: t_env {r.extra.get('resumed_from')})")
                 if r.status != "done":
-                    print(f"res-sweep: {r.spec.name} {r.status}: {r.error}", file=sys.stderr, flush=True)
+                    print(f"res-sweep: {r.spec.name} {r.status}{retried}: {r.error}", file=sys.stderr, flush=True)
                 else:
-                    print(f"res-sweep: {r.spec.name} done", flush=True)
+                    print(f"res-sweep: {r.spec.name} done{retried}", flush=True)
             refresh_running()
             if time.time() - last_print >= args.refresh:
                 print(_summary(records, args.t_max, out, t0), flush=True)
