@@ -626,8 +626,10 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
                 r.ended = time.time()
                 retried = ""
                 if r.extra.get("attempt", 1) > 1:
+                    t_last = r.extra.get("resumed_from")
                     retried = (f" at attempt {r.extra['attempt']}: {r.extra['attempt'] - 1} attempt(s) lost with their "
-                               f"node or worker, resumed from its checkpoint (last line found: t_env {r.extra.get('resumed_from')})")
+                               "node or worker, resumed from its checkpoint "
+                               + (f"(last metrics line found: t_env {t_last})" if t_last is not None else "(no metrics line yet)"))
                 if r.status != "done":
                     print(f"res-sweep: {r.spec.name} {r.status}{retried}: {r.error}", file=sys.stderr, flush=True)
                 else:
