@@ -153,3 +153,40 @@ def test_sweep_kill_one_then_resume(local_ray, tmp_path):
     assert "--resume" in log and "[resume]" in log
     status = json.loads((out / sweep.STATUS).read_text())
     assert sorted(r["status"] for r in status["runs"]) == ["done", "skipped", "skipped", "skipped"]
+
+
+def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path):
+    """sweep_task as Ray re-runs it after a lost attempt: the lost attempt's res-train, still alive on
+    this host, is stopped before anything else writes the directory, and the run resumes from its
+    checkpoint (state decided at execution, not at submission). res-train is replaced by a stand-in
+    that records its arguments and writes the line a finished run ends with."""
+    import subprocess
+    import sys
+
+    rd = tmp_path / f"{ENVS}-qmix-s0"
+    rd.mkdir()
+    (rd / "checkpoint.pt").write_bytes(b"stand-in")
+    (rd / "metrics.jsonl").write_text('{"t_env": 100, "episode": 4}\n')
+    orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", str(rd)])
+    try:
+        (rd / sweep.ATTEMPT).write_text(json.dumps({"sweep_id": "S1", "attempt": 1, "host": os.uname().nodename,
+                                                    "pid": orphan.pid, "started": time.time()}))
+        stand_in = ("import json, sys; rd = sys.argv[sys.argv.index('--resume') + 1]; "
+                    "open(rd + '/argv.json', 'w').write(json.dumps(sys.argv[1:])); "
+                    "open(rd + '/metrics.jsonl', 'a').write(json.dumps({'t_env': 400, 'final': True}) + '\\n')")
+        result = sweep.sweep_task(ENVS, "qmix", 0, str(rd), 400, ["--no-progress"], [sys.executable, "-c", stand_in],
+                                  None, "S1")
+        assert orphan.poll() is not None, "the lost attempt's res-train was left running"
+    finally:
+        if orphan.poll() is None:
+            orphan.kill()
+        orphan.wait()
+    assert (result["status"], result["attempt"], result["resumed_from"]) == ("done", 2, 100)
+    assert json.loads((rd / "argv.json").read_text()) == ["--resume", str(rd), "--t-max", "400", "--no-progress"]
+    att = json.loads((rd / sweep.ATTEMPT).read_text())
+    assert (att["attempt"], att["sweep_id"], att["status"]) == (2, "S1", "done")
+    log = (rd / "train.log").read_text()
+    assert "attempt 1 (host" in log and f"pid {orphan.pid}) was lost" in log and "still running: SIGTERM" in log
+    # Another sweep's unfinished attempt is not "lost" to this one: attempt 1 again, no orphan hunt.
+    (rd / sweep.ATTEMPT).write_text(json.dumps({"sweep_id": "S0", "attempt": 3, "host": "elsewhere", "pid": 1}))
+    assert sweep.sweep_task(ENVS, "qmix", 0, str(rd), 400, [], [sys.executable, "-c", "pass"], None, "S1")["attempt"] == 1
