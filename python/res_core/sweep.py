@@ -6,7 +6,9 @@
 
 Every combination is one ``res-train`` run, in its own directory ``OUT/<env>-<algo>-s<seed>``,
 executed as a *subprocess* of a Ray task, so that a crash, an out-of-memory kill or a ``kill -9`` of
-one run is isolated from the others and from the sweep. Locally Ray is started on this machine's
+one run is isolated from the others and from the sweep. When the node or the Ray worker running a
+run dies, Ray re-runs it elsewhere (``--max-retries``, default 3), and the re-run resumes from the
+run's checkpoint; the sweep prints which attempt finished it. Locally Ray is started on this machine's
 cores (``--num-cpus`` to use fewer); ``--address`` joins an existing cluster (``ray start --head``
 on one node, ``ray start --address=HEAD:6379`` on the others, then ``--address HEAD:6379`` or
 ``--address auto`` on the head). On a cluster ``--out`` must be on a filesystem every node sees.
