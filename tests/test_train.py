@@ -77,7 +77,7 @@ def fake_make_env(cfg, seed):
 
 
 def tiny_cfg(tmp_path, name="run", **kw) -> TrainConfig:
-    base = dict(t_max=200, batch_size=4, buffer_size=16, test_interval=50, log_interval=50, test_nepisode=2,
+    base = dict(env_suite="mpe2", t_max=200, batch_size=4, buffer_size=16, test_interval=50, log_interval=50, test_nepisode=2,
                 save_interval=10, progress=False, rnn_hidden_dim=16, mixing_embed_dim=8, hypernet_embed=16,
                 target_update_interval=5, epsilon_anneal_time=100, out=str(tmp_path / name))
     base.update(kw)
@@ -97,7 +97,7 @@ def strip_timing(rows):
 def test_every_preset_trains_on_every_task(env, tmp_path):
     """Every preset on the real mpe2 task: one episode, one update on it, one greedy test episode."""
     for algo in PRESETS:
-        cfg = resolve(TrainConfig(env=env, algo=algo, t_max=25, batch_size=1, buffer_size=2, test_nepisode=1,
+        cfg = resolve(TrainConfig(env=env, algo=algo, env_suite="mpe2", t_max=25, batch_size=1, buffer_size=2, test_nepisode=1,
                                   test_interval=25, log_interval=25, save_interval=100, progress=False,
                                   out=str(tmp_path / algo)))
         res = train(cfg, plots=False)

@@ -19,7 +19,7 @@ from typing import Optional, Sequence
 
 from res_core.learn.config import (
     FIELDS, RESUME_OVERRIDABLE, ConfigError, describe_presets, env_names, field_docs, field_type,
-    from_dict, load_json, opponent_names, resolve, validate,
+    from_dict, load_json, opponent_names, resolve, upgrade_saved_config, validate,
 )
 
 
@@ -48,7 +48,8 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def _print_list() -> None:
     print("environments (--env): " + ", ".join(env_names()))
-    print("opponents (--opponent): " + ", ".join(opponent_names()))
+    print("opponents (--opponent): paper suite: " + ", ".join(opponent_names("paper"))
+          + "; mpe2 suite: " + ", ".join(opponent_names("mpe2")))
     print(describe_presets())
 
 
@@ -71,7 +72,7 @@ def build_config(argv: Optional[Sequence[str]] = None):
         cfg_path = Path(resume_dir) / "config.json"
         if not cfg_path.exists():
             raise ConfigError(f"cannot resume: {cfg_path} not found")
-        saved = load_json(str(cfg_path))
+        saved = upgrade_saved_config(load_json(str(cfg_path)))
         saved["out"] = str(resume_dir)
         cfg = from_dict({**saved, **overrides})
         validate(cfg)

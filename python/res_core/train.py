@@ -49,8 +49,11 @@ CHECKPOINT_FORMAT = 1
 
 # Purposes of the derived seeds / generators.
 SEED_TRAIN_ENV, SEED_TEST_ENV, SEED_EXPLORE, SEED_SAMPLE = 0, 1, 2, 3
+# Paper suite: per-episode streams of the opponents and the sticky actions (train / test episodes).
+SEED_OPPONENT, SEED_STICKY, SEED_TEST_OPPONENT = 4, 5, 6
 # Metrics that measure time, not learning (they differ between otherwise identical runs).
-TIMING_KEYS = ("steps_per_s", "update_ms", "time_s")
+TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
+EPISODE_LIMIT = 25  # all four particle tasks (PyMARL's episode_limit)
 
 
 def derive_seed(seed: int, purpose: int, *index: int) -> int:
@@ -127,6 +130,130 @@ def run_episode(env, agent, seed: int, epsilon: float, rng: Optional[np.random.G
 
 def concat_batches(batches: list[EpisodeBatch]) -> EpisodeBatch:
     return EpisodeBatch(**{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in dataclasses.fields(EpisodeBatch)})
+
+
+@dataclass
+class Rollout:
+    """N episodes collected in lockstep (``run_paper_episodes``).
+
+    batch: the first T steps, as the replay buffer stores them, (N, T+1, ...) (learn.buffer).
+    returns: (N,) float64 undiscounted team return of those T steps.
+    continued_reward, continued_mask: (N, T+H) float64 team rewards and real-step mask including the
+        H steps past the time limit (H = 0: just the T steps).
+    """
+    batch: EpisodeBatch
+    returns: np.ndarray
+    continued_reward: np.ndarray
+    continued_mask: np.ndarray
+
+
+@torch.no_grad()
+def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.ndarray], np.ndarray], *,
+                       env_seeds: np.ndarray, opponent_seeds: np.ndarray, n_steps: int, n_extra_steps: int = 0,
+                       epsilon: float = 0.0, explore_seeds: Optional[np.ndarray] = None,
+                       sticky_prob: float = 0.0, sticky_seeds: Optional[np.ndarray] = None,
+                       backend: str = "auto") -> Rollout:
+    """N = len(env_seeds) epsilon-greedy episodes of a PaperVecEnv in lockstep.
+
+    Per step, for all N episodes at once: one DRQN step on (N, n, input_dim), one
+    res_core.greedy_actions on the (N*n, K) stack, one opponent call on (N, nO, dO) float32,
+    ``to_world(learner_actions (N, n), opponent_actions (N, nO)) -> (N, Na)`` (the action order), one
+    ``env.step_world``. The first ``n_steps`` (T) steps are recorded; ``n_extra_steps`` (H) more are
+    taken with the same policy, greedily, and only their rewards kept (the env needs episode_limit
+    None for that). A step cut by the limit is not terminal (PyMARL: bootstrap).
+
+    Randomness, all per episode so that an episode does not depend on the others beside it (N
+    episodes == N runs of one): episode e explores with numpy.random.default_rng([explore_seeds[e], k])
+    (k = 0: the epsilon coin, (T, n) uniforms; k = 1: the random action, argmax of (T, n, K) uniforms
+    over the available actions), sticks with default_rng([sticky_seeds[e], 0]) and its opponent draws
+    from opponent.reset(opponent_seeds). ``explore_seeds`` None: greedy.
+    """
+    from res_core.envs.paper.opponent_policies import draw_per_episode
+
+    seeds = np.asarray(env_seeds, np.int64)  # (N,)
+    N, T, info = len(seeds), int(n_steps), env.info
+    n, K, d, S = info.n_agents, info.n_actions, info.obs_dim, info.state_dim
+    L = T + int(n_extra_steps)
+    env.reset(seeds)
+    opponent.reset(np.asarray(opponent_seeds, np.int64), L)
+    explore = explore_seeds is not None and epsilon > 0.0
+    if explore:
+        coin = draw_per_episode(explore_seeds, T, (n,), 0, lambda g, s: g.random(s))  # (N, T, n)
+        scores = draw_per_episode(explore_seeds, T, (n, K), 1, lambda g, s: g.random(s))  # (N, T, n, K)
+    sticky = sticky_prob > 0.0
+    if sticky:
+        stick = draw_per_episode(sticky_seeds, L, (n,), 0, lambda g, s: g.random(s)) < sticky_prob  # (N, L, n)
+    obs_rec = np.zeros((N, T + 1, n, d), np.float32)
+    state_rec = np.zeros((N, T + 1, S), np.float32)
+    avail_rec = np.ones((N, T + 1, n, K), np.bool_)
+    actions_rec = np.zeros((N, T, n), np.int64)
+    terminated_rec = np.zeros((N, T), np.float32)
+    rewards = np.zeros((N, L), np.float64)  # (N, T+H)
+    real = np.zeros((N, L), np.float64)  # (N, T+H) 1 while the episode runs
+    active = np.ones(N, np.bool_)  # (N,)
+    hidden = agent.init_hidden(N)  # (N, n, H)
+    last_actions = np.full((N, n), -1, np.int64)  # (N, n)
+    executed = last_actions
+    opp_idx = list(env.opponent_world_idx)
+    for t in range(L):
+        obs, avail = env.get_obs(), env.get_avail_actions()  # (N, n, d) float32, (N, n, K) bool
+        if t <= T:  # o_t, s_t, avail_t (t = T: the s' of the last recorded step)
+            obs_rec[:, t], state_rec[:, t], avail_rec[:, t] = obs, env.get_state(), avail
+        inputs = agent.build_inputs(torch.from_numpy(obs), torch.from_numpy(last_actions))  # (N, n, in)
+        qs, hidden = agent.step(inputs, hidden)  # (N, n, K)
+        chosen = res_core.greedy_actions(qs.reshape(N * n, K), torch.from_numpy(avail).reshape(N * n, K),
+                                         backend=backend).numpy().reshape(N, n)  # (N, n)
+        if explore and t < T:
+            random_actions = np.where(avail, scores[:, t], -1.0).argmax(axis=2)  # (N, n)
+            chosen = np.where(coin[:, t] < epsilon, random_actions, chosen)
+        executed = np.where(stick[:, t], executed, chosen) if sticky and t > 0 else chosen  # (N, n)
+        world_obs = env.world_obs()
+        opp_obs = np.stack([world_obs[j] for j in opp_idx], axis=1).astype(np.float32)  # (N, nO, dO)
+        opp_actions = opponent.act(opp_obs, t)  # (N, nO)
+        team_reward, terminated, _limit = env.step_world(to_world(executed, opp_actions))  # (N,) each
+        rewards[:, t] = np.where(active, team_reward, 0.0)
+        real[:, t] = active
+        if t < T:
+            actions_rec[:, t] = chosen
+            terminated_rec[:, t] = active & terminated
+        active = active & ~np.asarray(terminated, np.bool_)
+        last_actions = chosen
+        if not active.any():
+            break
+    if t + 1 <= T:  # the loop ended before recording the s' of its last step
+        obs_rec[:, t + 1], state_rec[:, t + 1], avail_rec[:, t + 1] = env.get_obs(), env.get_state(), env.get_avail_actions()
+    filled = real[:, :T].astype(np.float32)  # (N, T)
+    batch = EpisodeBatch(
+        obs=torch.from_numpy(obs_rec), state=torch.from_numpy(state_rec), avail=torch.from_numpy(avail_rec),
+        actions=torch.from_numpy(actions_rec), reward=torch.from_numpy(rewards[:, :T].astype(np.float32)),
+        terminated=torch.from_numpy(terminated_rec), filled=torch.from_numpy(filled))
+    return Rollout(batch=batch, returns=rewards[:, :T].sum(axis=1), continued_reward=rewards, continued_mask=real)
+
+
+def paper_to_world(cfg: TrainConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """(learner_actions (N, nL), opponent_actions (N, nO)) -> world actions (N, Na), in cfg.action_order."""
+    from res_core.envs.paper import world_actions
+    return lambda learner, opp: world_actions(cfg.env, learner, opp, action_order=cfg.action_order)
+
+
+@torch.no_grad()
+def run_paper_test_round(cfg: TrainConfig, env, learner: Learner, opponent, to_world, test_round_index: int,
+                         episode_limit: int) -> dict[str, Any]:
+    """cfg.test_nepisode greedy episodes in lockstep, continued cfg.true_value_horizon steps past the
+    limit: test returns, q_estimate vs true_return (cut at the limit) and vs true_value (continued)."""
+    E = cfg.test_nepisode
+    ro = run_paper_episodes(
+        env, learner.agent, opponent, to_world,
+        env_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_ENV, test_round_index, i) for i in range(E)]),
+        opponent_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_OPPONENT, test_round_index, i) for i in range(E)]),
+        n_steps=episode_limit, n_extra_steps=cfg.true_value_horizon, backend=cfg.backend)
+    q_tot = learner.chosen_q_tot(ro.batch)  # (E, T)
+    continued = {}
+    if cfg.true_value_horizon > 0:
+        continued = {"continued_reward": torch.from_numpy(ro.continued_reward),
+                     "continued_mask": torch.from_numpy(ro.continued_mask)}
+    est = value_estimates(q_tot, ro.batch.reward, ro.batch.filled, cfg.gamma, cfg.backend, **continued)
+    return {"test_return_mean": float(np.mean(ro.returns)), "test_return_std": float(np.std(ro.returns)), **est}
 
 
 @torch.no_grad()
@@ -220,13 +347,21 @@ def _default_make_env(cfg: TrainConfig, seed: int):
     return make_env(cfg.env, opponent=cfg.opponent, sticky_prob=cfg.sticky_prob, seed=seed)
 
 
+def _default_make_vec_env(cfg: TrainConfig, n_envs: int, episode_limit: Optional[int]):
+    from res_core.envs.paper import PaperVecEnv
+    return PaperVecEnv(cfg.env, n_envs, episode_limit=episode_limit)
+
+
 def train(cfg: TrainConfig, *, resume: bool = False,
           make_env: Optional[Callable[[TrainConfig, int], Any]] = None,
+          make_vec_env: Optional[Callable[[TrainConfig, int, Optional[int]], Any]] = None,
           stop_after_episodes: Optional[int] = None, plots: bool = True,
           learner_cls: type[Learner] = Learner) -> TrainResult:
     """Train with a resolved config (``res_core.learn.resolve``); ``resume`` continues cfg.out.
 
-    ``make_env(cfg, seed)`` builds an environment (default: res_core.envs.make_env).
+    ``make_env(cfg, seed)`` builds an mpe2-suite environment (default: res_core.envs.make_env);
+    ``make_vec_env(cfg, n_envs, episode_limit)`` a paper-suite PaperVecEnv of n_envs environments
+    (episode_limit None: no limit, for the test episodes continued past it).
     ``learner_cls`` is the learner to build: a ``Learner`` subclass with its constructor, e.g. an
     alternative target for a benchmark (bench/update.py).
     ``stop_after_episodes`` simulates a Ctrl-C after that many episodes of this call (tests).
@@ -234,6 +369,8 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     """
     validate(cfg)
     make_env = make_env or _default_make_env
+    make_vec_env = make_vec_env or _default_make_vec_env
+    paper = cfg.env_suite == "paper"
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT
@@ -251,8 +388,16 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     rng_sample = np.random.Generator(np.random.PCG64(np.random.SeedSequence([cfg.seed, SEED_SAMPLE])))
 
     # --- environments, learner, buffer ---
-    env = make_env(cfg, derive_seed(cfg.seed, SEED_TRAIN_ENV))
-    test_env = make_env(cfg, derive_seed(cfg.seed, SEED_TEST_ENV))
+    if paper:
+        from res_core.envs.paper.opponent_policies import make_paper_opponent
+        env = make_vec_env(cfg, cfg.batch_size_run, EPISODE_LIMIT)
+        test_env = (make_vec_env(cfg, cfg.test_nepisode, None if cfg.true_value_horizon > 0 else EPISODE_LIMIT)
+                    if cfg.test_nepisode > 0 else None)
+        opponent, test_opponent = make_paper_opponent(cfg.env, cfg.opponent), make_paper_opponent(cfg.env, cfg.opponent)
+        to_world = paper_to_world(cfg)
+    else:
+        env = make_env(cfg, derive_seed(cfg.seed, SEED_TRAIN_ENV))
+        test_env = make_env(cfg, derive_seed(cfg.seed, SEED_TEST_ENV))
     info = env.info
     learner = learner_cls(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
     buffer = ReplayBuffer(cfg.buffer_size, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
@@ -318,7 +463,8 @@ def train(cfg: TrainConfig, *, resume: bool = False,
             "return_mean": float(np.mean(acc["returns"])) if acc["returns"] else None,
             "return_std": float(np.std(acc["returns"])) if acc["returns"] else None,
             "n_episodes": len(acc["returns"]),
-            **{k: last_test.get(k) for k in ("test_return_mean", "test_return_std", "q_estimate", "true_return", "bias", "normalized_bias")},
+            **{k: last_test.get(k) for k in ("test_return_mean", "test_return_std", "q_estimate", "true_return", "bias", "normalized_bias",
+                                             "true_value", "bias_value", "normalized_bias_value")},
             "test_t_env": last_test.get("t_env"),
             "loss": mean("loss"), "td_error_abs": mean("td_error_abs"), "reg_loss": mean("reg_loss"),
             "q_taken_mean": mean("q_taken_mean"), "target_mean": mean("target_mean"), "grad_norm": mean("grad_norm"),
@@ -326,14 +472,42 @@ def train(cfg: TrainConfig, *, resume: bool = False,
             "epsilon": epsilon_at(cfg, c["t_env"]),
             "steps_per_s": (c["t_env"] - timer["t_env0"]) / elapsed,
             "update_ms": float(np.mean(timer["update_ms"])) if timer["update_ms"] else None,
+            "rollout_ms": float(np.mean(timer["rollout_ms"])) if timer["rollout_ms"] else None,
+            "test_ms": float(np.mean(timer["test_ms"])) if timer["test_ms"] else None,
             "time_s": time.perf_counter() - timer["start"],
             "final": final,
         }
-        timer["t0"], timer["t_env0"], timer["update_ms"] = time.perf_counter(), c["t_env"], []
+        timer["t0"], timer["t_env0"], timer["update_ms"], timer["rollout_ms"], timer["test_ms"] = time.perf_counter(), c["t_env"], [], [], []
         acc["returns"], acc["train_stats"] = [], []
         return row
 
-    timer = {"start": time.perf_counter(), "t0": time.perf_counter(), "t_env0": c["t_env"], "update_ms": []}
+    timer = {"start": time.perf_counter(), "t0": time.perf_counter(), "t_env0": c["t_env"], "update_ms": [], "rollout_ms": [],
+             "test_ms": []}
+
+    def collect(epsilon: float) -> tuple[EpisodeBatch, list[float]]:
+        """The next episodes: one (mpe2 suite) or batch_size_run in lockstep (paper suite)."""
+        if not paper:
+            seed = derive_seed(cfg.seed, SEED_TRAIN_ENV, c["episode"])
+            episode, ep_return = run_episode(env, learner.agent, seed, epsilon, rng_explore, cfg.backend)
+            return episode, [ep_return]
+        idx = range(c["episode"], c["episode"] + cfg.batch_size_run)
+        ro = run_paper_episodes(
+            env, learner.agent, opponent, to_world,
+            env_seeds=np.array([derive_seed(cfg.seed, SEED_TRAIN_ENV, e) for e in idx]),
+            opponent_seeds=np.array([derive_seed(cfg.seed, SEED_OPPONENT, e) for e in idx]),
+            explore_seeds=np.array([derive_seed(cfg.seed, SEED_EXPLORE, e) for e in idx]),
+            sticky_prob=cfg.sticky_prob, sticky_seeds=np.array([derive_seed(cfg.seed, SEED_STICKY, e) for e in idx]),
+            n_steps=EPISODE_LIMIT, epsilon=epsilon, backend=cfg.backend)
+        return ro.batch, ro.returns.tolist()
+
+    def test_round() -> dict[str, Any]:
+        t0 = time.perf_counter()
+        if paper:
+            result = run_paper_test_round(cfg, test_env, learner, test_opponent, to_world, c["test_rounds"], EPISODE_LIMIT)
+        else:
+            result = run_test_round(cfg, test_env, learner, c["test_rounds"])
+        timer["test_ms"].append(1000 * (time.perf_counter() - t0))
+        return {**result, "t_env": c["t_env"]}
     progress = None
     if cfg.progress:
         from tqdm import tqdm
@@ -344,23 +518,32 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     reason, episodes_this_call, row = "t_max", 0, None
     try:
         while c["t_env"] < cfg.t_max:
-            # 1. one epsilon-greedy episode
+            # 1. epsilon-greedy episodes (one, or batch_size_run in lockstep), at the epsilon of their start
             epsilon = epsilon_at(cfg, c["t_env"])
-            seed = derive_seed(cfg.seed, SEED_TRAIN_ENV, c["episode"])
-            episode, ep_return = run_episode(env, learner.agent, seed, epsilon, rng_explore, cfg.backend)
-            steps = int(episode.filled.sum().item())
-            # 2. store it
-            buffer.insert(episode)
+            t_rollout = time.perf_counter()
+            episodes, ep_returns = collect(epsilon)  # (N, T+1, ...), N returns
+            timer["rollout_ms"].append(1000 * (time.perf_counter() - t_rollout))
+            steps = int(episodes.filled.sum().item())
+            # 2. store them
+            buffer.insert(episodes)
+            first_episode = c["episode"]
             c["t_env"] += steps
-            c["episode"] += 1
-            episodes_this_call += 1
-            acc["returns"].append(ep_return)
-            # 3. one learner step
-            if buffer.can_sample(cfg.batch_size):
+            c["episode"] += episodes.batch_size
+            episodes_this_call += episodes.batch_size
+            acc["returns"].extend(ep_returns)
+            ep_return = ep_returns[-1]
+            # 3. learner steps. runner "episode": one per collected episode e, from the episode at which
+            # the buffer would have held batch_size of them (one-env timing); "parallel": one per rollout.
+            if cfg.runner == "parallel":
+                update_episodes = [c["episode"]] if buffer.can_sample(cfg.batch_size) else []
+            else:
+                update_episodes = [e for e in range(first_episode + 1, c["episode"] + 1)
+                                   if min(e, cfg.buffer_size) >= cfg.batch_size]
+            for update_episode in update_episodes:
                 batch = buffer.sample(cfg.batch_size, rng_sample)  # (B, T+1, ...)
                 t0 = time.perf_counter()
                 try:
-                    stats = learner.train(batch, c["episode"])
+                    stats = learner.train(batch, update_episode)
                 except NonFiniteLossError as e:
                     reason = "non_finite_loss"
                     good = f"{ckpt_path} (t_env={load_checkpoint(ckpt_path)['counters']['t_env']})" if ckpt_path.exists() else "none was written yet"
@@ -372,7 +555,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
                 acc["train_stats"].append(stats)
             # 4. greedy test episodes: returns and value estimates
             if cfg.test_nepisode > 0 and c["t_env"] - c["last_test_t"] >= cfg.test_interval:
-                last_test = {**run_test_round(cfg, test_env, learner, c["test_rounds"]), "t_env": c["t_env"]}
+                last_test = test_round()
                 c["test_rounds"] += 1
                 c["last_test_t"] = c["t_env"]
             # 5. metrics line
@@ -397,15 +580,16 @@ def train(cfg: TrainConfig, *, resume: bool = False,
         save_checkpoint()
         if acc["returns"] or c["last_log_t"] != c["t_env"]:
             if cfg.test_nepisode > 0 and c["last_test_t"] != c["t_env"]:
-                last_test = {**run_test_round(cfg, test_env, learner, c["test_rounds"]), "t_env": c["t_env"]}
+                last_test = test_round()
             row = log_row(final=True)
             metrics.write(row)
     finally:
         if progress is not None:
             progress.close()
         metrics.close()
-        env.close()
-        test_env.close()
+        if not paper:
+            env.close()
+            test_env.close()
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
 

@@ -28,6 +28,16 @@ BACKENDS = ("auto", "rust", "torch")
 # The contract of res_core.envs; the real names are taken from the module when it is importable.
 _FALLBACK_ENV_NAMES = ("predator_prey", "physical_deception", "world", "covert_communication")
 _FALLBACK_OPPONENT_NAMES = ("scripted", "random")
+ENV_SUITES = ("paper", "mpe2")
+ACTION_ORDERS = ("by_role", "authors")
+RUNNERS = ("episode", "parallel")
+#: The paper suite's opponents (res_core.envs.paper.opponent_policies.PAPER_OPPONENT_NAMES).
+PAPER_OPPONENT_NAMES = ("maddpg", "scripted", "random")
+#: Default opponent and batch_size_run of each suite.
+SUITE_DEFAULT_OPPONENT = {"paper": "maddpg", "mpe2": "scripted"}
+SUITE_DEFAULT_BATCH_SIZE_RUN = {"paper": 8, "mpe2": 1}
+#: true_value: the neglected tail weight gamma^(H+1) of the last step's continued return is below this.
+TRUE_VALUE_TAIL = 0.01
 
 
 def env_names() -> tuple[str, ...]:
@@ -38,7 +48,9 @@ def env_names() -> tuple[str, ...]:
     return tuple(ENV_NAMES)
 
 
-def opponent_names() -> tuple[str, ...]:
+def opponent_names(env_suite: str = "mpe2") -> tuple[str, ...]:
+    if env_suite == "paper":
+        return PAPER_OPPONENT_NAMES
     try:
         from res_core.envs import OPPONENT_NAMES
     except ImportError:
@@ -103,8 +115,12 @@ class TrainConfig:
     """Task: predator_prey, physical_deception, world or covert_communication (res-train --list)."""
     algo: str = "res_qmix"
     """Preset (res-train --list): mixer + target operator + regularizer."""
-    opponent: str = "scripted"
-    """Policy of the opponents that do not learn: scripted or random."""
+    env_suite: str = "paper"
+    """Task implementation: paper (the authors' MPE fork as they trained it, batched: res_core.envs.paper) or mpe2 (PettingZoo's mpe2, one environment at a time)."""
+    opponent: Optional[str] = None
+    """Policy of the opponents that do not learn. paper suite: maddpg (the authors' pretrained networks, default), scripted or random; mpe2 suite: scripted (default) or random."""
+    action_order: str = "by_role"
+    """paper suite: by_role (each learner drives its own agent) or authors (the published runner's concat(learners, opponents) on world order, which hands the adversary / Eve to the learners in physical_deception and covert_communication; the paper's numbers for those two tasks)."""
     sticky_prob: float = 0.0
     """Sticky actions (appendix E.3): each agent repeats its previous action with this probability."""
     seed: int = 0
@@ -133,6 +149,12 @@ class TrainConfig:
     """Refuse the full-space softmax when K^n exceeds this."""
     backend: str = "auto"
     """res_core operator backend: auto (Rust kernels on CPU), rust or torch (the pure-PyTorch reference)."""
+
+    # ---- runner (PyMARL names) ----
+    runner: str = "episode"
+    """episode: one learner update per collected episode (the paper's update-to-data ratio; PyMARL's episode runner), the batch_size_run episodes still collected in lockstep; parallel: one update per batch_size_run episodes (PyMARL's parallel runner)."""
+    batch_size_run: Optional[int] = None
+    """Episodes collected in lockstep per rollout (one batched agent forward per step for all of them). Default: 8 on the paper suite; the mpe2 suite runs 1."""
 
     # ---- optimisation (PyMARL names) ----
     gamma: float = 0.99
@@ -171,6 +193,8 @@ class TrainConfig:
     """Env steps between greedy test rounds (which also measure q_estimate vs true_return)."""
     test_nepisode: int = 16
     """Greedy test episodes per test round (0 disables testing)."""
+    true_value_horizon: Optional[int] = None
+    """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99)."""
     log_interval: int = 2000
     """Env steps between metrics.jsonl lines."""
     save_interval: int = 200
@@ -259,15 +283,33 @@ def load_json(path: str) -> dict[str, Any]:
     return d
 
 
+def true_value_horizon_for(gamma: float) -> int:
+    """The smallest H >= 0 with gamma^(H+1) < TRUE_VALUE_TAIL (0 when gamma is 0, 1 or not a number in [0, 1)).
+
+    A test episode continued H steps past its limit T measures, from each step t < T, the discounted
+    return over steps t .. T+H-1; the first neglected reward weighs gamma^(T+H-t) <= gamma^(H+1)
+    (t = T-1), which for a constant reward is also the neglected fraction of the infinite-horizon value.
+    """
+    if not isinstance(gamma, (int, float)) or not 0.0 < gamma < 1.0:
+        return 0
+    return max(0, math.ceil(math.log(TRUE_VALUE_TAIL) / math.log(gamma)) - 1)
+
+
 def _check_names(cfg: TrainConfig) -> list[str]:
     errs = []
-    envs, opps = env_names(), opponent_names()
+    if cfg.env_suite not in ENV_SUITES:
+        errs.append(f"unknown env_suite {cfg.env_suite!r}; valid suites: {', '.join(ENV_SUITES)}")
+    envs, opps = env_names(), opponent_names(cfg.env_suite)
     if cfg.env not in envs:
         errs.append(f"unknown env {cfg.env!r}; valid envs: {', '.join(envs)}")
     if cfg.algo not in PRESETS:
         errs.append(f"unknown algo {cfg.algo!r}; valid presets: {', '.join(PRESETS)}")
-    if cfg.opponent not in opps:
-        errs.append(f"unknown opponent {cfg.opponent!r}; valid opponents: {', '.join(opps)}")
+    if cfg.opponent is not None and cfg.opponent not in opps:
+        errs.append(f"unknown opponent {cfg.opponent!r} for env_suite {cfg.env_suite!r}; valid opponents: {', '.join(opps)}")
+    if cfg.action_order not in ACTION_ORDERS:
+        errs.append(f"unknown action_order {cfg.action_order!r}; valid orders: {', '.join(ACTION_ORDERS)}")
+    if cfg.runner not in RUNNERS:
+        errs.append(f"unknown runner {cfg.runner!r}; valid runners: {', '.join(RUNNERS)}")
     return errs
 
 
@@ -282,6 +324,13 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     p = PRESETS[cfg.algo]
     task = TASK_DEFAULTS.get(cfg.env, _GENERIC_TASK_DEFAULTS)
     r = dataclasses.replace(cfg)
+    suite = cfg.env_suite if cfg.env_suite in ENV_SUITES else "paper"
+    if cfg.opponent is None:
+        r.opponent = SUITE_DEFAULT_OPPONENT[suite]
+    if cfg.batch_size_run is None:
+        r.batch_size_run = SUITE_DEFAULT_BATCH_SIZE_RUN[suite]
+    if cfg.true_value_horizon is None:
+        r.true_value_horizon = true_value_horizon_for(cfg.gamma) if suite == "paper" else 0
     r.mixer = p.mixer if cfg.mixer is None else cfg.mixer
     r.target = p.target if cfg.target is None else cfg.target
     r.regularizer = p.regularizer if cfg.regularizer is None else cfg.regularizer
@@ -362,6 +411,17 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("rnn_hidden_dim", "mixing_embed_dim", "hypernet_embed", "test_interval", "log_interval", "save_interval"):
         check(name, lambda v: v >= 1, "must be >= 1")
     check("test_nepisode", lambda v: v >= 0, "must be >= 0")
+    check("batch_size_run", lambda v: v >= 1, "must be >= 1 (episodes)")
+    check("true_value_horizon", lambda v: v >= 0, "must be >= 0 (steps)")
+    if cfg.opponent is None:
+        errs.append("opponent is unresolved (None)")
+    if cfg.env_suite == "mpe2":
+        if cfg.action_order != "by_role":
+            errs.append(f"action_order {cfg.action_order!r} exists only on the paper suite (mpe2 maps actions by role)")
+        if isinstance(cfg.batch_size_run, int) and cfg.batch_size_run != 1:
+            errs.append(f"batch_size_run must be 1 on the mpe2 suite (one environment at a time), got {cfg.batch_size_run}")
+        if isinstance(cfg.true_value_horizon, int) and cfg.true_value_horizon != 0:
+            errs.append("true_value_horizon needs the paper suite (mpe2 episodes cannot run past their limit)")
     if isinstance(cfg.batch_size, int) and isinstance(cfg.buffer_size, int) and cfg.batch_size > cfg.buffer_size:
         errs.append(f"batch_size ({cfg.batch_size}) must not exceed buffer_size ({cfg.buffer_size})")
     if cfg.regularizer == "none" and isinstance(cfg.res_lambda, (int, float)) and cfg.res_lambda > 0:
@@ -370,6 +430,15 @@ def validate(cfg: TrainConfig) -> None:
         errs.append("out must be a directory path")
     if errs:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+
+
+def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
+    """A config.json written before the paper suite existed (no env_suite) describes an mpe2 run:
+    fill the settings it predates with the values that run used."""
+    if "env_suite" in d:
+        return d
+    return {**d, "env_suite": "mpe2", "batch_size_run": 1, "runner": "episode", "action_order": "by_role",
+            "true_value_horizon": 0}
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:

@@ -27,7 +27,8 @@ from res_core.envs.opponents import ARENA_SOFT_EDGE, EVADER_DANGER_RADIUS, EVADE
 
 __all__ = [
     "OPPONENT_DATA_DIR", "PAPER_OPPONENT_NAMES", "PAPER_TASKS", "OPPONENT_WORLD_IDX",
-    "MaddpgOpponents", "RandomOpponents", "ScriptedOpponents", "load_opponents", "make_paper_opponent",
+    "MaddpgOpponents", "RandomOpponents", "ScriptedOpponents", "draw_per_episode", "load_opponents",
+    "make_paper_opponent",
 ]
 
 #: The shipped opponent files (package data): four .pt files, NOTICE and LICENSE.
@@ -149,7 +150,7 @@ def load_opponents(task: str) -> MaddpgOpponents:
     return MaddpgOpponents(task, [params[j]["policy"] for j in OPPONENT_WORLD_IDX[task]])
 
 
-def _draw_per_env(stream_seeds: np.ndarray, n_steps: int, shape: tuple[int, ...], kind: int, draw) -> np.ndarray:
+def draw_per_episode(stream_seeds: np.ndarray, n_steps: int, shape: tuple[int, ...], kind: int, draw) -> np.ndarray:
     """(N, n_steps, *shape): env e's block from numpy.random.default_rng([stream_seeds[e], kind]).
 
     One generator per episode (drawn once at reset, not per step), so an episode's draws do not
@@ -167,7 +168,7 @@ class RandomOpponents:
         self._actions = np.zeros((0, 0, self.n_opponents), np.int64)  # (N, n_steps, nO)
 
     def reset(self, stream_seeds: np.ndarray, n_steps: int) -> None:
-        self._actions = _draw_per_env(stream_seeds, n_steps, (self.n_opponents,), 0,
+        self._actions = draw_per_episode(stream_seeds, n_steps, (self.n_opponents,), 0,
                                       lambda g, s: g.integers(self.n_actions, size=s))  # (N, n_steps, nO)
 
     def act(self, obs: ObsArray, t: int) -> np.ndarray:
@@ -222,9 +223,9 @@ class ScriptedOpponents:
         self._random = np.zeros((0, 0, self.n_opponents), np.int64)  # (N, n_steps, nO) random actions
 
     def reset(self, stream_seeds: np.ndarray, n_steps: int) -> None:
-        self._coin = _draw_per_env(stream_seeds, n_steps, (self.n_opponents,), 1, lambda g, s: g.random(s))
+        self._coin = draw_per_episode(stream_seeds, n_steps, (self.n_opponents,), 1, lambda g, s: g.random(s))
         k = 2 if self.task == "covert_communication" else self.n_actions  # Eve's guess is a bit
-        self._random = _draw_per_env(stream_seeds, n_steps, (self.n_opponents,), 2, lambda g, s: g.integers(k, size=s))
+        self._random = draw_per_episode(stream_seeds, n_steps, (self.n_opponents,), 2, lambda g, s: g.integers(k, size=s))
 
     def act(self, obs: ObsArray, t: int) -> np.ndarray:
         """obs (N, nO, dO) float32 -> (N, nO) int64 fork actions."""
