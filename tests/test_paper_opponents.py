@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.envs.paper.opponent_policies import (
-    OPPONENT_DATA_DIR, OPPONENT_WORLD_IDX, PAPER_TASKS, RandomOpponents, ScriptedOpponents, load_opponents,
-    make_paper_opponent,
-)
+from res_core.envs.paper import PaperVecEnv, get_task, load_opponents, make_paper_opponent
+from res_core.envs.paper.opponent_policies import OPPONENT_DATA_DIR, PAPER_TASKS, RandomOpponents, ScriptedOpponents
 
 DATA = Path(__file__).resolve().parent / "data" / "paper_mpe"
 SETS = [(task, f"{PAPER_TASKS[task]}_opponent.npz") for task in PAPER_TASKS] + [
@@ -26,7 +24,7 @@ def test_maddpg_logits_and_actions_match_the_authors_networks(task, fname):
     """opp_logits / opp_actions were computed by the authors' own loader (one sample at a time)."""
     z = np.load(DATA / fname)
     opp = load_opponents(task)
-    assert list(z["opp_param_idx"]) == list(OPPONENT_WORLD_IDX[task]) == list(z["opponent_world_idx"])
+    assert list(z["opp_param_idx"]) == list(get_task(task).opponent_world_idx) == list(z["opponent_world_idx"])
     logits = opp.logits(z["opp_obs"])  # (E, T, nO, K)
     assert logits.dtype == np.float32 and logits.shape == z["opp_logits"].shape
     np.testing.assert_allclose(logits, z["opp_logits"], rtol=0, atol=1e-5)
@@ -35,6 +33,29 @@ def test_maddpg_logits_and_actions_match_the_authors_networks(task, fname):
     flat = torch.from_numpy(z["opp_obs"].reshape(-1, *z["opp_obs"].shape[2:]))  # (E*T, nO, dO)
     np.testing.assert_array_equal(opp.logits(flat).numpy(), logits.reshape(-1, *logits.shape[2:]))
     np.testing.assert_array_equal(opp.act(z["opp_obs"][0, 0]), z["opp_actions"][0, 0])
+
+
+@pytest.mark.parametrize("task,fname", SETS)
+def test_opponents_in_the_env_reproduce_the_recorded_episodes(task, fname):
+    """Step PaperVecEnv with the recorded learner actions, the opponents acting on the env's own obs
+    and world_actions placing them in the set's action order: the opponent inputs, actions and the
+    team rewards are the recorded ones."""
+    from res_core.envs.paper import world_actions
+    z = np.load(DATA / fname)
+    order = "authors" if str(z["mode"]) == "opp_authors" else "by_role"
+    E, T = z["learner_actions"].shape[:2]
+    env, opp = PaperVecEnv(task, E), load_opponents(task)
+    env.reset(z["seeds"])
+    for t in range(T):
+        world_obs = env.world_obs()
+        opp_obs = np.stack([world_obs[j] for j in env.opponent_world_idx], axis=1).astype(np.float32)  # (E, nO, dO)
+        np.testing.assert_array_equal(opp_obs, z["opp_obs"][:, t])
+        acts = opp.act(opp_obs)  # (E, nO)
+        np.testing.assert_array_equal(acts, z["opp_actions"][:, t])
+        wa = world_actions(task, z["learner_actions"][:, t], acts, action_order=order)
+        np.testing.assert_array_equal(wa, z["actions"][:, t])
+        team_reward, _, _ = env.step_world(wa)
+        np.testing.assert_allclose(team_reward, z["team_reward"][:, t], rtol=0, atol=1e-9)
 
 
 def test_eve_always_says_symbol_1():

@@ -22,6 +22,7 @@ from res_core.envs.paper.actions import ACTION_ORDERS, world_actions
 from res_core.envs.paper.replay import replay
 from res_core.envs.paper.tasks import SCENARIO_OF, TASK_NAMES, PaperTask, get_task
 from res_core.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
+from res_core.envs.paper.opponent_policies import PAPER_OPPONENT_NAMES, load_opponents, make_paper_opponent
 
 __all__ = [
     "ACTION_ORDERS",
@@ -29,8 +30,11 @@ __all__ = [
     "SCENARIO_OF",
     "TASK_NAMES",
     "PaperTask",
+    "PAPER_OPPONENT_NAMES",
     "PaperVecEnv",
     "get_task",
+    "load_opponents",
+    "make_paper_opponent",
     "replay",
     "world_actions",
 ]

@@ -3,7 +3,7 @@ and scripted policies ported to the fork's observation layouts and action encodi
 
 Spec: ``paper-particle-tasks.md`` section 5 (MADDPG) and section 2 (encoding). Every policy acts on
 the opponents' own raw observations, stacked as ``obs (N, nO, dO) float32`` (opponent k is world
-agent ``OPPONENT_WORLD_IDX[task][k]``), and returns env action indices ``(N, nO) int64`` in the
+agent ``get_task(task).opponent_world_idx[k]``), and returns env action indices ``(N, nO) int64`` in the
 fork encoding (0 no-op, 1 +x, 2 -x, 3 +y, 4 -y; crypto: the message symbol). One interface:
 
     policy.reset(stream_seeds (N,) int, n_steps)    # start N episodes (draws any randomness)
@@ -23,10 +23,11 @@ from typing import Optional, Union
 import numpy as np
 import torch
 
+from res_core.envs.paper.tasks import SCENARIO_OF, get_task
 from res_core.envs.opponents import ARENA_SOFT_EDGE, EVADER_DANGER_RADIUS, EVADER_SCRIPTED_PROB, PREY_FLEE_PROB
 
 __all__ = [
-    "OPPONENT_DATA_DIR", "PAPER_OPPONENT_NAMES", "PAPER_TASKS", "OPPONENT_WORLD_IDX",
+    "OPPONENT_DATA_DIR", "PAPER_OPPONENT_NAMES", "PAPER_TASKS",
     "MaddpgOpponents", "RandomOpponents", "ScriptedOpponents", "draw_per_episode", "load_opponents",
     "make_paper_opponent",
 ]
@@ -36,20 +37,16 @@ OPPONENT_DATA_DIR: Path = Path(__file__).resolve().parent / "opponents"
 
 PAPER_OPPONENT_NAMES: tuple[str, ...] = ("maddpg", "scripted", "random")
 
-#: our task name -> the authors' scenario name (the .pt file prefix).
-PAPER_TASKS: dict[str, str] = {
-    "predator_prey": "simple_tag",
-    "physical_deception": "simple_adversary",
-    "world": "simple_world",
-    "covert_communication": "simple_crypto",
-}
-#: World indices of the opponents, in opponent order (spec 4.1 / 5.1); also their agent_params index.
-OPPONENT_WORLD_IDX: dict[str, tuple[int, ...]] = {
-    "predator_prey": (3,), "world": (4, 5), "physical_deception": (0,), "covert_communication": (0,),
-}
-#: Each task's opponent observation length dO and action count K (spec 3, 5.2).
-OPPONENT_OBS_DIM: dict[str, int] = {"predator_prey": 14, "world": 32, "physical_deception": 8, "covert_communication": 4}
-OPPONENT_N_ACTIONS: dict[str, int] = {"predator_prey": 5, "world": 5, "physical_deception": 5, "covert_communication": 4}
+#: our task name -> the authors' scenario name (the .pt file prefix); owned by envs.paper.tasks.
+PAPER_TASKS: dict[str, str] = SCENARIO_OF
+
+
+def _opponent_shape(task: str) -> tuple[np.ndarray, int, int]:
+    """(opponent world indices (nO,) = their agent_params indices, obs length dO, action count K)."""
+    spec = get_task(task)
+    idx = spec.opponent_world_idx
+    return idx, int(spec.obs_dims[idx[0]]), int(spec.n_actions)
+
 
 BATCHNORM_EPS = 1e-5  # PyTorch's default, what the authors' BatchNorm1d used (spec 5.2)
 
@@ -60,14 +57,14 @@ ObsArray = Union[np.ndarray, torch.Tensor]
 
 
 def _check_task(task: str) -> str:
-    if task not in PAPER_TASKS:
-        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(PAPER_TASKS)}")
+    get_task(task)  # ValueError naming the valid tasks
     return task
 
 
 def _check_obs(task: str, obs: ObsArray, *, leading: Optional[int] = None) -> None:
     """obs must be float32 of shape (..., nO, dO) (or exactly (N, nO, dO) when ``leading`` is 1)."""
-    n_opp, d = len(OPPONENT_WORLD_IDX[task]), OPPONENT_OBS_DIM[task]
+    idx, d, _ = _opponent_shape(task)
+    n_opp = len(idx)
     if not isinstance(obs, (np.ndarray, torch.Tensor)):
         raise TypeError(f"obs must be a numpy array or torch tensor, got {type(obs).__name__}")
     if obs.dtype not in (np.float32, torch.float32):
@@ -82,7 +79,7 @@ def _check_obs(task: str, obs: ObsArray, *, leading: Optional[int] = None) -> No
 class MaddpgOpponents:
     """The authors' pretrained MADDPG policies of one task, batched over any leading dims.
 
-    For opponent k (parameters ``agent_params[OPPONENT_WORLD_IDX[task][k]]["policy"]``), all float32:
+    For opponent k (parameters ``agent_params[opponent_world_idx[k]]["policy"]``), all float32:
 
         z      = (x - running_mean) / sqrt(running_var + 1e-5) * bn.weight + bn.bias   (eval BatchNorm)
         h1     = relu(W1 z + b1);  h2 = relu(W2 h1 + b2);  logits = W3 h2 + b3          (d -> 64 -> 64 -> K)
@@ -98,8 +95,9 @@ class MaddpgOpponents:
 
     def __init__(self, task: str, policies: list[dict[str, torch.Tensor]]):
         self.task = _check_task(task)
-        self.opponent_world_idx = np.asarray(OPPONENT_WORLD_IDX[task], np.int64)  # (nO,)
-        self.n_opponents, self.obs_dim, self.n_actions = len(policies), OPPONENT_OBS_DIM[task], OPPONENT_N_ACTIONS[task]
+        idx, self.obs_dim, self.n_actions = _opponent_shape(task)
+        self.opponent_world_idx = np.asarray(idx, np.int64)  # (nO,)
+        self.n_opponents = len(policies)
 
         def stack(key: str) -> torch.Tensor:
             return torch.stack([p[key].to(torch.float64) for p in policies])  # (nO, ...) float64
@@ -147,7 +145,7 @@ def load_opponents(task: str) -> MaddpgOpponents:
         raise FileNotFoundError(f"{path} is missing: the package was installed without its opponent data")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     params = ckpt["agent_params"]
-    return MaddpgOpponents(task, [params[j]["policy"] for j in OPPONENT_WORLD_IDX[task]])
+    return MaddpgOpponents(task, [params[int(j)]["policy"] for j in _opponent_shape(task)[0]])
 
 
 def draw_per_episode(stream_seeds: np.ndarray, n_steps: int, shape: tuple[int, ...], kind: int, draw) -> np.ndarray:
@@ -164,7 +162,8 @@ class RandomOpponents:
 
     def __init__(self, task: str):
         self.task = _check_task(task)
-        self.n_opponents, self.n_actions = len(OPPONENT_WORLD_IDX[task]), OPPONENT_N_ACTIONS[task]
+        idx, _, self.n_actions = _opponent_shape(task)
+        self.n_opponents = len(idx)
         self._actions = np.zeros((0, 0, self.n_opponents), np.int64)  # (N, n_steps, nO)
 
     def reset(self, stream_seeds: np.ndarray, n_steps: int) -> None:
@@ -218,7 +217,8 @@ class ScriptedOpponents:
 
     def __init__(self, task: str):
         self.task = _check_task(task)
-        self.n_opponents, self.n_actions = len(OPPONENT_WORLD_IDX[task]), OPPONENT_N_ACTIONS[task]
+        idx, _, self.n_actions = _opponent_shape(task)
+        self.n_opponents = len(idx)
         self._coin = np.zeros((0, 0, self.n_opponents))  # (N, n_steps, nO) uniforms: script vs random
         self._random = np.zeros((0, 0, self.n_opponents), np.int64)  # (N, n_steps, nO) random actions
 
