@@ -129,7 +129,7 @@ def test_true_value_on_a_constant_reward_task(tmp_path):
     torch.manual_seed(0)
     learner = Learner(cfg, 1, 2, 3, 4)
     env = ConstantRewardVecEnv(3)
-    got = run_paper_test_round(cfg, env, learner, SilentOpponent(), lambda a, o: np.concatenate([a, o], 1), 0, T)
+    got = run_paper_test_round(cfg, env, learner, SilentOpponent(), lambda a, o: np.concatenate([a, o], 1), 0, T, H)
     assert env.steps == T + H
     cut = np.mean([(1 - g ** (T - t)) / (1 - g) for t in range(T)])
     continued = np.mean([(1 - g ** (T + H - t)) / (1 - g) for t in range(T)])
@@ -179,14 +179,15 @@ def test_res_train_smoke_on_every_paper_task(task, tmp_path):
 
 
 def test_resume_equals_uninterrupted_on_the_paper_suite(tmp_path):
-    full = train(tiny_paper_cfg(tmp_path, "full"), plots=False)
-    cfg = tiny_paper_cfg(tmp_path, "parts")
+    full = train(tiny_paper_cfg(tmp_path, "full", true_value_interval=2), plots=False)
+    cfg = tiny_paper_cfg(tmp_path, "parts", true_value_interval=2)
     first = train(cfg, plots=False, stop_after_episodes=6)
     assert first.reason == "signal" and first.episode == 6
     second = train(cfg, resume=True, plots=False)
     assert second.t_env == full.t_env == 300 and second.reason == "t_max"
     rows = read_metrics(full.out)
-    assert rows[-1]["true_value"] is not None
+    # test rounds at t_env 100, 200, 300: true_value in rounds 0 and 2 (interval 2) and the final line
+    assert [r["true_value"] is not None for r in rows] == [True, False, True]
     assert strip_timing(read_metrics(cfg.out)) == strip_timing(rows)
     sd_a = torch.load(Path(full.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
     sd_b = torch.load(Path(cfg.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]

@@ -238,18 +238,19 @@ def paper_to_world(cfg: TrainConfig) -> Callable[[np.ndarray, np.ndarray], np.nd
 
 @torch.no_grad()
 def run_paper_test_round(cfg: TrainConfig, env, learner: Learner, opponent, to_world, test_round_index: int,
-                         episode_limit: int) -> dict[str, Any]:
-    """cfg.test_nepisode greedy episodes in lockstep, continued cfg.true_value_horizon steps past the
-    limit: test returns, q_estimate vs true_return (cut at the limit) and vs true_value (continued)."""
+                         episode_limit: int, true_value_horizon: int) -> dict[str, Any]:
+    """cfg.test_nepisode greedy episodes in lockstep, continued true_value_horizon steps past the
+    limit (0: not continued, true_value None): test returns, q_estimate vs true_return (cut at the
+    limit) and vs true_value (continued)."""
     E = cfg.test_nepisode
     ro = run_paper_episodes(
         env, learner.agent, opponent, to_world,
         env_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_ENV, test_round_index, i) for i in range(E)]),
         opponent_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_OPPONENT, test_round_index, i) for i in range(E)]),
-        n_steps=episode_limit, n_extra_steps=cfg.true_value_horizon, backend=cfg.backend)
+        n_steps=episode_limit, n_extra_steps=true_value_horizon, backend=cfg.backend)
     q_tot = learner.chosen_q_tot(ro.batch)  # (E, T)
     continued = {}
-    if cfg.true_value_horizon > 0:
+    if true_value_horizon > 0:
         continued = {"continued_reward": torch.from_numpy(ro.continued_reward),
                      "continued_mask": torch.from_numpy(ro.continued_mask)}
     est = value_estimates(q_tot, ro.batch.reward, ro.batch.filled, cfg.gamma, cfg.backend, **continued)
@@ -500,10 +501,13 @@ def train(cfg: TrainConfig, *, resume: bool = False,
             n_steps=EPISODE_LIMIT, epsilon=epsilon, backend=cfg.backend)
         return ro.batch, ro.returns.tolist()
 
-    def test_round() -> dict[str, Any]:
+    def test_round(final: bool = False) -> dict[str, Any]:
         t0 = time.perf_counter()
         if paper:
-            result = run_paper_test_round(cfg, test_env, learner, test_opponent, to_world, c["test_rounds"], EPISODE_LIMIT)
+            measure_value = final or c["test_rounds"] % cfg.true_value_interval == 0
+            horizon = cfg.true_value_horizon if measure_value else 0
+            result = run_paper_test_round(cfg, test_env, learner, test_opponent, to_world, c["test_rounds"],
+                                          EPISODE_LIMIT, horizon)
         else:
             result = run_test_round(cfg, test_env, learner, c["test_rounds"])
         timer["test_ms"].append(1000 * (time.perf_counter() - t0))
@@ -580,7 +584,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
         save_checkpoint()
         if acc["returns"] or c["last_log_t"] != c["t_env"]:
             if cfg.test_nepisode > 0 and c["last_test_t"] != c["t_env"]:
-                last_test = test_round()
+                last_test = test_round(final=True)
             row = log_row(final=True)
             metrics.write(row)
     finally:

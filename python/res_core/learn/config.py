@@ -195,6 +195,8 @@ class TrainConfig:
     """Greedy test episodes per test round (0 disables testing)."""
     true_value_horizon: Optional[int] = None
     """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99)."""
+    true_value_interval: int = 5
+    """Measure true_value in every this many-th test round (and the final one); the other rounds log it as null. A continued round of 16 episodes costs about 20 plain ones (bench/train_speed.py)."""
     log_interval: int = 2000
     """Env steps between metrics.jsonl lines."""
     save_interval: int = 200
@@ -413,6 +415,7 @@ def validate(cfg: TrainConfig) -> None:
     check("test_nepisode", lambda v: v >= 0, "must be >= 0")
     check("batch_size_run", lambda v: v >= 1, "must be >= 1 (episodes)")
     check("true_value_horizon", lambda v: v >= 0, "must be >= 0 (steps)")
+    check("true_value_interval", lambda v: v >= 1, "must be >= 1 (test rounds)")
     if cfg.opponent is None:
         errs.append("opponent is unresolved (None)")
     if cfg.env_suite == "mpe2":

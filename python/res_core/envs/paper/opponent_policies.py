@@ -99,31 +99,30 @@ class MaddpgOpponents:
         self.opponent_world_idx = np.asarray(idx, np.int64)  # (nO,)
         self.n_opponents = len(policies)
 
-        def stack(key: str) -> torch.Tensor:
-            return torch.stack([p[key].to(torch.float64) for p in policies])  # (nO, ...) float64
+        def stack(key: str) -> np.ndarray:
+            return np.stack([p[key].to(torch.float64).numpy() for p in policies])  # (nO, ...) float64
 
-        self.bn_scale = stack("in_fn.weight") / torch.sqrt(stack("in_fn.running_var") + BATCHNORM_EPS)  # (nO, d)
+        self.bn_scale = stack("in_fn.weight") / np.sqrt(stack("in_fn.running_var") + BATCHNORM_EPS)  # (nO, d)
         self.bn_mean, self.bn_bias = stack("in_fn.running_mean"), stack("in_fn.bias")  # (nO, d)
-        self.w1_t, self.b1 = stack("fc1.weight").transpose(1, 2).contiguous(), stack("fc1.bias")  # (nO, d, 64), (nO, 64)
-        self.w2_t, self.b2 = stack("fc2.weight").transpose(1, 2).contiguous(), stack("fc2.bias")  # (nO, 64, 64), (nO, 64)
-        self.w3_t, self.b3 = stack("fc3.weight").transpose(1, 2).contiguous(), stack("fc3.bias")  # (nO, 64, K), (nO, K)
+        self.w1_t, self.b1 = stack("fc1.weight").transpose(0, 2, 1).copy(), stack("fc1.bias")  # (nO, d, 64), (nO, 64)
+        self.w2_t, self.b2 = stack("fc2.weight").transpose(0, 2, 1).copy(), stack("fc2.bias")  # (nO, 64, 64), (nO, 64)
+        self.w3_t, self.b3 = stack("fc3.weight").transpose(0, 2, 1).copy(), stack("fc3.bias")  # (nO, 64, K), (nO, K)
         if self.w1_t.shape[1] != self.obs_dim or self.w3_t.shape[2] != self.n_actions:
             raise ValueError(f"{task}: opponent network is {self.w1_t.shape[1]} -> {self.w3_t.shape[2]}, "
                              f"expected {self.obs_dim} -> {self.n_actions}")
 
-    @torch.no_grad()
     def logits(self, obs: ObsArray) -> ObsArray:
         """obs (..., nO, dO) float32 -> logits (..., nO, K) float32 (numpy in, numpy out; torch in, torch out)."""
         _check_obs(self.task, obs)
-        x = (torch.from_numpy(obs) if isinstance(obs, np.ndarray) else obs).to(torch.float64)  # (..., nO, d)
+        x = (obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else obs).astype(np.float64)  # (..., nO, d)
         lead = x.shape[:-2]
-        x = x.reshape(-1, self.n_opponents, self.obs_dim).transpose(0, 1)  # (nO, M, d)
+        x = x.reshape(-1, self.n_opponents, self.obs_dim).transpose(1, 0, 2)  # (nO, M, d)
         z = (x - self.bn_mean[:, None]) * self.bn_scale[:, None] + self.bn_bias[:, None]  # (nO, M, d)
-        h1 = torch.relu(torch.baddbmm(self.b1[:, None], z, self.w1_t))  # (nO, M, 64)
-        h2 = torch.relu(torch.baddbmm(self.b2[:, None], h1, self.w2_t))  # (nO, M, 64)
-        out = torch.baddbmm(self.b3[:, None], h2, self.w3_t)  # (nO, M, K)
-        out = out.transpose(0, 1).reshape(*lead, self.n_opponents, self.n_actions).to(torch.float32)  # (..., nO, K)
-        return out.numpy() if isinstance(obs, np.ndarray) else out
+        h1 = np.maximum(z @ self.w1_t + self.b1[:, None], 0.0)  # (nO, M, 64)
+        h2 = np.maximum(h1 @ self.w2_t + self.b2[:, None], 0.0)  # (nO, M, 64)
+        out = h2 @ self.w3_t + self.b3[:, None]  # (nO, M, K)
+        out = out.transpose(1, 0, 2).reshape(*lead, self.n_opponents, self.n_actions).astype(np.float32)  # (..., nO, K)
+        return torch.from_numpy(out) if isinstance(obs, torch.Tensor) else out
 
     def act(self, obs: ObsArray, t: Optional[int] = None) -> np.ndarray:
         """obs (..., nO, dO) float32 -> env actions (..., nO) int64: argmax of ``logits`` (first on ties).
