@@ -13,10 +13,10 @@ during the measured interval. Variants (each a full res_core.train.train run):
   * paper, episode N=1  the same, one episode at a time (the lockstep's own gain)
   * paper, parallel N=8 PyMARL's parallel runner: one update per 8 episodes
 
-Each run first fills the buffer with 32 episodes (no updates: the first metrics line), then the
-measured interval of ``--episodes`` episodes with updates (the second line): steps/s from the
-metrics' steps_per_s, and the share of that interval's wall time spent in rollouts (env +
-opponents + acting: rollout_ms) and in learner updates (update_ms). Rounds rotate the variant
+Each run first fills the buffer with 32 episodes (no updates), then is resumed for the measured
+interval of ``--episodes`` episodes with updates: steps/s from the
+resumed call's wall-clock and process CPU time, and the share of its wall time spent in rollouts
+(env + opponents + acting: rollout_ms) and in learner updates (update_ms). Rounds rotate the variant
 order; medians over rounds.
 
 Part 2 profiles one learner update at B = 32 (paper predator_prey shapes): cProfile by learner
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import dataclasses
 import json
 import os
 import pstats
@@ -61,27 +62,32 @@ VARIANTS = {
 
 
 def run_variant(name: str, episodes: int, tmp: str, round_index: int) -> dict:
+    """Fill the buffer (a run to 32 episodes, no updates), then resume it for ``episodes`` more:
+    that resumed call is the measured interval, timed in wall-clock and in process CPU seconds (one
+    thread: robust to other processes on a shared machine)."""
     settings = VARIANTS[name]
-    t_max = 25 * (WARMUP_EPISODES + episodes)
-    cfg = resolve(TrainConfig(env=ENV, algo=ALGO, t_max=t_max, threads=1, test_nepisode=0, log_interval=25 * WARMUP_EPISODES,
+    t_warm, t_max = 25 * WARMUP_EPISODES, 25 * (WARMUP_EPISODES + episodes)
+    cfg = resolve(TrainConfig(env=ENV, algo=ALGO, t_max=t_warm, threads=1, test_nepisode=0, log_interval=t_max,
                               save_interval=10**9, progress=False, epsilon_anneal_time=t_max,
                               out=os.path.join(tmp, f"{name.replace(' ', '_').replace(',', '')}-r{round_index}"), **settings))
-    t0 = time.perf_counter()
-    res = train(cfg, plots=False)
-    wall = time.perf_counter() - t0
+    warm = train(cfg, plots=False)
+    warm_updates = warm.last_metrics["n_updates"]  # the update at episode 32 (the buffer just filled)
+    more = dataclasses.replace(cfg, t_max=t_max)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    res = train(more, resume=True, plots=False)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     rows = [json.loads(line) for line in open(os.path.join(cfg.out, "metrics.jsonl"))]
-    warm, measured = rows[0], rows[-1]
-    steps = measured["t_env"] - warm["t_env"]
-    interval_s = steps / measured["steps_per_s"]
-    n_rollouts = (measured["episode"] - warm["episode"]) / cfg.batch_size_run
-    n_updates = measured["n_updates"] - warm["n_updates"]
+    measured = rows[-1]  # the resumed call's one line (log_interval = t_max)
+    steps = res.t_env - t_warm
+    n_episodes = res.episode - WARMUP_EPISODES
+    n_rollouts = n_episodes / cfg.batch_size_run
+    n_updates = measured["n_updates"] - warm_updates
     rollout_s = n_rollouts * measured["rollout_ms"] / 1000
-    update_s = n_updates * (measured["update_ms"] or 0.0) / 1000
-    return {"steps_per_s": measured["steps_per_s"], "rollout_share": rollout_s / interval_s,
-            "update_share": update_s / interval_s, "update_ms": measured["update_ms"],
+    update_s = n_updates * measured["update_ms"] / 1000  # update_ms: the mean over the resumed call's updates
+    return {"steps_per_s": steps / wall, "steps_per_cpu_s": steps / cpu, "rollout_share": rollout_s / wall,
+            "update_share": update_s / wall, "update_ms": measured["update_ms"],
             "rollout_ms_per_episode": measured["rollout_ms"] / cfg.batch_size_run,
-            "updates_per_episode": n_updates / (measured["episode"] - warm["episode"]),
-            "warmup_steps_per_s": warm["steps_per_s"], "total_wall_s": wall, "t_env": res.t_env}
+            "updates_per_episode": n_updates / n_episodes, "wall_s": wall, "cpu_s": cpu}
 
 
 def profile_update(n_updates: int) -> dict:
@@ -175,12 +181,14 @@ def main() -> None:
                 print(f"round {r} {name}: {results[name][-1]['steps_per_s']:.0f} steps/s", file=sys.stderr)
     med = {n: {k: statistics.median(x[k] for x in rs) for k in rs[0]} for n, rs in results.items()}
     base = med["mpe2 (today)"]["steps_per_s"]
-    rows = [[n, f"{m['steps_per_s']:.0f}", f"{m['steps_per_s'] / base:.1f}x", f"{m['updates_per_episode']:.3f}",
+    base_cpu = med["mpe2 (today)"]["steps_per_cpu_s"]
+    rows = [[n, f"{m['steps_per_s']:.0f}", f"{m['steps_per_s'] / base:.1f}x", f"{m['steps_per_cpu_s']:.0f}",
+             f"{m['steps_per_cpu_s'] / base_cpu:.1f}x", f"{m['updates_per_episode']:.3f}",
              f"{m['rollout_ms_per_episode']:.1f}", f"{m['update_ms']:.1f}" if m["update_ms"] else "-",
              f"{100 * m['rollout_share']:.0f} %", f"{100 * m['update_share']:.0f} %"] for n, m in med.items()]
     print(f"\nres-train, {ENV}, {ALGO}, 1 thread, batch_size 32; {episodes} measured episodes after {WARMUP_EPISODES} "
           f"warm-up ones; median of {rounds} round(s)\n")
-    print_table(["variant", "env steps/s", "vs today", "updates/episode", "rollout ms/episode", "update ms",
+    print_table(["variant", "env steps/s (wall)", "vs today", "steps per CPU s", "vs today", "updates/episode", "rollout ms/episode", "update ms",
                  "rollouts", "updates"], rows)
     prof = profile_update(20 if args.quick else 50)
     print(f"\nlearner update at B = 32 (paper predator_prey): median {prof['update_ms_median']:.1f} ms; "
