@@ -4,20 +4,27 @@
     from res_core.train import train
     train(resolve(TrainConfig(env="predator_prey", algo="res_qmix", t_max=20_000, out="runs/pp")))
 
-The loop, per episode (PyMARL's episode runner, one episode per training step):
-  1. roll out one epsilon-greedy episode with the current DRQN, environment seed f(run seed, episode);
-  2. store it in the episode replay buffer;
-  3. once the buffer holds batch_size episodes: sample a batch, one learner step (targets through the
-     res_core operators; hard target update every target_update_interval episodes);
-  4. every test_interval steps: greedy test episodes, their returns, and q_estimate vs true_return;
+The loop, per rollout:
+  1. roll out epsilon-greedy episodes with the current DRQN: one (env_suite mpe2) or batch_size_run
+     in lockstep (env_suite paper: one batched DRQN step, greedy call and opponent call per step for
+     all of them); environment seed f(run seed, episode index);
+  2. store them in the episode replay buffer;
+  3. learner steps once the buffer holds batch_size episodes (targets through the res_core operators;
+     hard target update every target_update_interval episodes): runner "episode", one per collected
+     episode (the paper's update-to-data ratio); runner "parallel", one per rollout (PyMARL's
+     parallel runner);
+  4. every test_interval steps: greedy test episodes, their returns, and q_estimate vs true_return
+     (cut at the limit) and, on the paper suite, vs true_value (the episodes continued
+     true_value_horizon steps past the limit, every true_value_interval-th round);
   5. every log_interval steps: one line of metrics.jsonl (appended and flushed);
   6. every save_interval episodes: checkpoint.pt, replaced atomically.
 On t_max, Ctrl-C or SIGTERM: a final checkpoint, a final metrics line (marked "final", dropped on
 resume), the plots. A non-finite loss stops the run and keeps the last good checkpoint.
 
 Reproducibility: torch.manual_seed(seed) before the networks are built, and one numpy Generator per
-purpose (exploration, batch sampling), derived from the seed; each episode's environment seed is
-derived from (seed, purpose, episode index). All of it is saved in the checkpoint, so a resumed run
+purpose (exploration on the mpe2 suite, batch sampling), derived from the seed; each episode's
+environment seed is derived from (seed, purpose, episode index), and on the paper suite so are its
+exploration, sticky-action and opponent streams (so N episodes in lockstep equal N runs of one). All of it is saved in the checkpoint, so a resumed run
 continues exactly like one that was never stopped (same seed, machine and thread count).
 """
 from __future__ import annotations
