@@ -99,12 +99,17 @@ def test_presets_and_task_defaults():
         assert name in PRESETS
 
 
-def test_short_budget_scaling_is_resolved_once():
-    cfg = resolve(TrainConfig(t_max=20_000))
-    assert cfg.epsilon_anneal_time == 10_000  # min(50000, t_max // 2)
-    assert cfg.target_update_interval == 80  # min(800, t_max // 250)
-    explicit = resolve(TrainConfig(t_max=20_000, epsilon_anneal_time=50_000, target_update_interval=800))
-    assert explicit.epsilon_anneal_time == 50_000 and explicit.target_update_interval == 800
+def test_no_setting_depends_on_the_budget():
+    """Extending a run must equal a fresh run to the new budget: nothing is resolved from t_max.
+    Appendix E.1: epsilon anneals over 50000 steps; targets update every 800 (QMIX) / 200 (VDN) episodes."""
+    for algo, tui in (("res_qmix", 800), ("vdn", 200)):
+        resolved = [dataclasses.asdict(resolve(TrainConfig(algo=algo, t_max=t))) for t in (1_000, 3_000, 20_000, 10**7)]
+        for r in resolved:
+            assert (r["epsilon_anneal_time"], r["target_update_interval"]) == (50_000, tui)
+            r.pop("t_max")
+        assert all(r == resolved[0] for r in resolved)
+    explicit = resolve(TrainConfig(t_max=20_000, epsilon_anneal_time=20_000, target_update_interval=160))
+    assert explicit.epsilon_anneal_time == 20_000 and explicit.target_update_interval == 160
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -165,7 +170,7 @@ def test_cli_resume_restrictions(tmp_path):
     cfg = resolve(TrainConfig(t_max=1000, out=str(run)))
     (run / "config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "_meta": {"versions": {}}}))
     got, resume = build_config(["--resume", str(run), "--t-max", "5000"])
-    assert resume and got.t_max == 5000 and got.epsilon_anneal_time == cfg.epsilon_anneal_time == 500
+    assert resume and got.t_max == 5000 and dataclasses.replace(got, t_max=1000) == cfg
     with pytest.raises(ConfigError, match="only --t-max"):
         build_config(["--resume", str(run), "--lr", "0.1"])
     with pytest.raises(ConfigError, match="not found"):

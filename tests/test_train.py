@@ -17,6 +17,7 @@ import torch
 
 import res_core
 from res_core.learn import PRESETS, Learner, TrainConfig, resolve
+from res_core.rundir import RunDirError
 from res_core.train import (
     TIMING_KEYS, StopTraining, derive_seed, epsilon_at, run_episode, run_test_round, train,
 )
@@ -130,7 +131,7 @@ def test_outputs_config_checkpoint_plots(tmp_path):
     assert not list(out.glob("*.tmp"))
     assert [p.name for p in res.plots] == ["returns.png", "value_estimates.png"]
     assert all(p.stat().st_size > 1000 for p in res.plots)
-    with pytest.raises(StopTraining, match="already exists"):
+    with pytest.raises(RunDirError, match="already exists"):
         train(cfg, make_env=fake_make_env)
 
 
@@ -142,7 +143,7 @@ def test_res_plot_overlays_runs(tmp_path):
     train(b, make_env=fake_make_env, plots=False)
     assert res_plot_main([a.out, b.out, "--out", str(tmp_path / "cmp"), "--log-scale"]) == 0
     assert (tmp_path / "cmp" / "returns.png").exists() and (tmp_path / "cmp" / "value_estimates.png").exists()
-    assert res_plot_main([str(tmp_path / "nothing")]) == 1
+    assert res_plot_main([str(tmp_path / "nothing")]) == 2  # bad input
 
 
 # ----------------------------------------------------------------------------- reproducibility

@@ -12,19 +12,69 @@ documentation. Also runnable as ``python -m res_core.cli``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+import warnings
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Iterator, NoReturn, Optional, Sequence
 
+from res_core import rundir
 from res_core.learn.config import (
-    FIELDS, RESUME_OVERRIDABLE, ConfigError, describe_presets, env_names, field_docs, field_type,
-    from_dict, load_json, opponent_names, resolve, validate,
+    FIELDS, ConfigError, describe_presets, env_names, field_docs, field_type, from_dict, load_json,
+    opponent_names, resolve, validate,
 )
+from res_core.rundir import RESUME_OVERRIDABLE, RunDirError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage of res-train is one line per setting)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _int_arg(text: str) -> int:
+    """An integer option: 200000, 2e5 or 1e8 (a float literal with an integral value)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid integer {text!r}") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"invalid integer {text!r} (not a whole number)")
+    return int(value)
+
+
+def _float_arg(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number {text!r}") from None
+
+
+@contextlib.contextmanager
+def _one_line_warnings(prog: str) -> Iterator[None]:
+    """Show RunDirWarnings (a torn metrics line, ...) as one line 'prog: warning: ...' on stderr."""
+    old = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
+        if issubclass(category, rundir.RunDirWarning):
+            print(f"{prog}: warning: {message}", file=sys.stderr)
+        else:
+            old(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():  # restores showwarning and the filters on exit
+        warnings.simplefilter("always", rundir.RunDirWarning)
+        warnings.showwarning = show
+        yield
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="res-train",
         description="Train RES (Regularized Softmax deep multi-agent Q-learning) and its baselines on the multi-agent particle tasks.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -42,8 +92,28 @@ def _train_parser() -> argparse.ArgumentParser:
         if typ is bool:
             p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, help=help_)
         else:
-            p.add_argument(flag, dest=name, type=typ, metavar=typ.__name__.upper(), help=help_)
+            parse = {int: _int_arg, float: _float_arg}.get(typ, typ)
+            p.add_argument(flag, dest=name, type=parse, metavar=typ.__name__.upper(), help=help_)
     return p
+
+
+def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
+    """The TrainConfig settings given by res-train options (e.g. a sweep's pass-through options),
+    as {field name: value}. argparse errors exit with code 2, like res-train."""
+    args = vars(_train_parser().parse_args(list(argv)))
+    return {k: v for k, v in args.items() if k in FIELDS}
+
+
+def to_argv(settings: dict[str, Any]) -> list[str]:
+    """res-train options that set ``settings`` ({field name: value}); the inverse of parse_overrides."""
+    argv: list[str] = []
+    for name, value in settings.items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            argv.append(flag if value else "--no-" + name.replace("_", "-"))
+        else:
+            argv += [flag, str(value)]
+    return argv
 
 
 def _print_list() -> None:
@@ -68,10 +138,12 @@ def build_config(argv: Optional[Sequence[str]] = None):
             raise ConfigError(
                 "with --resume only " + ", ".join("--" + k.replace("_", "-") for k in RESUME_OVERRIDABLE)
                 + " may change; got " + ", ".join("--" + k.replace("_", "-") for k in bad))
-        cfg_path = Path(resume_dir) / "config.json"
-        if not cfg_path.exists():
-            raise ConfigError(f"cannot resume: {cfg_path} not found")
-        saved = load_json(str(cfg_path))
+        if not Path(resume_dir).is_dir():
+            raise ConfigError(f"cannot resume: {resume_dir} " + ("is not a directory" if Path(resume_dir).exists() else "not found"))
+        try:
+            saved = rundir.read_config(Path(resume_dir))
+        except RunDirError as e:
+            raise ConfigError(f"cannot resume: {e}") from None
         saved["out"] = str(resume_dir)
         cfg = from_dict({**saved, **overrides})
         validate(cfg)
@@ -82,6 +154,14 @@ def build_config(argv: Optional[Sequence[str]] = None):
 
 
 def res_train_main(argv: Optional[Sequence[str]] = None) -> int:
+    """res-train. Exit codes: 0 done or interrupted cleanly (checkpoint saved), 1 stopped by a
+    non-finite loss, 2 bad input (settings, --out, --resume, --config, a locked or unusable run
+    directory, a full disk), each with a one-line message on stderr."""
+    with _one_line_warnings("res-train"):
+        return _res_train(argv)
+
+
+def _res_train(argv: Optional[Sequence[str]]) -> int:
     try:
         cfg, resume = build_config(argv)
     except ConfigError as e:
@@ -101,6 +181,9 @@ def res_train_main(argv: Optional[Sequence[str]] = None) -> int:
     except StopTraining as e:
         print(f"res-train: {e}", file=sys.stderr)
         return 1
+    except (ConfigError, RunDirError) as e:
+        print(f"res-train: {e}", file=sys.stderr)
+        return 2
     row = result.last_metrics or {}
     summary = {k: row.get(k) for k in ("t_env", "return_mean", "test_return_mean", "q_estimate", "true_return")}
     print(f"res-train: {result.reason} after {result.t_env} steps, {result.episode} episodes: {json.dumps(summary)}")
@@ -113,7 +196,14 @@ def res_train_main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def res_plot_main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="res-plot", description="Plot (and overlay) res-train runs: returns.png and value_estimates.png.")
+    """res-plot. Exit codes: 0 plots written, 2 bad input (a missing or malformed run directory,
+    an unwritable --out), with a one-line message; skipped metrics lines are warned about."""
+    with _one_line_warnings("res-plot"):
+        return _res_plot(argv)
+
+
+def _res_plot(argv: Optional[Sequence[str]]) -> int:
+    p = _Parser(prog="res-plot", description="Plot (and overlay) res-train runs: returns.png and value_estimates.png.")
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories written by res-train")
     p.add_argument("--out", help="output directory (default: RUN_DIR/plots for one run, ./plots for several)")
     p.add_argument("--log-scale", action="store_true", help="symmetric log scale for the value estimates")
@@ -126,9 +216,9 @@ def res_plot_main(argv: Optional[Sequence[str]] = None) -> int:
     from res_core.plots import plot_runs
     try:
         paths = plot_runs(args.runs, out, log_scale=args.log_scale, labels=args.labels)
-    except FileNotFoundError as e:
+    except RunDirError as e:
         print(f"res-plot: {e}", file=sys.stderr)
-        return 1
+        return 2
     print("res-plot: wrote " + ", ".join(str(x) for x in paths))
     return 0
 

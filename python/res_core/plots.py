@@ -10,39 +10,46 @@ Several runs overlay in one figure, one colour each, labelled ``algo env sN`` fr
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Iterable, Optional
 
+from res_core import rundir
+
 
 def read_metrics(run_dir: Path) -> list[dict]:
-    path = Path(run_dir) / "metrics.jsonl"
-    rows = []
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found (is {run_dir} a res-train run directory?)")
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if line:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill: ignore it
-    return rows
+    """The rows of RUN_DIR/metrics.jsonl (res_core.rundir.read_metrics; RunDirError if missing)."""
+    return rundir.read_metrics(run_dir, missing_ok=False)
 
 
 def run_label(run_dir: Path) -> str:
-    try:
-        cfg = json.loads((Path(run_dir) / "config.json").read_text())
-        return f"{cfg['algo']} {cfg['env']} s{cfg['seed']}"
-    except (OSError, KeyError, json.JSONDecodeError):
+    """``algo env sSEED`` from RUN_DIR/config.json (the directory name without one); RunDirError if
+    config.json exists but is malformed."""
+    if not (Path(run_dir) / rundir.CONFIG).exists():
         return Path(run_dir).name
+    cfg = rundir.read_config(run_dir)
+    try:
+        return f"{cfg['algo']} {cfg['env']} s{cfg['seed']}"
+    except KeyError as e:
+        raise rundir.RunDirError(f"run config {Path(run_dir) / rundir.CONFIG} has no {e.args[0]!r}") from None
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.savefig(path, dpi=120)
+    except OSError as e:
+        Path(path).unlink(missing_ok=True)
+        raise rundir.RunDirError(f"cannot write {path}: {e.strerror}") from None
+    finally:
+        plt.close(fig)
 
 
 def _series(rows: list[dict], key: str) -> tuple[list, list]:
     xs, ys = [], []
     for r in rows:
         v = r.get(key)
-        if v is not None:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):  # null (non-finite) or foreign: skipped
             x = r.get("test_t_env") if key in ("test_return_mean", "q_estimate", "true_return") and r.get("test_t_env") is not None else r["t_env"]
             if xs and x == xs[-1]:
                 continue  # the same test round repeated on consecutive lines
@@ -62,7 +69,10 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     labels = labels or [run_label(d) for d in run_dirs]
     data = [read_metrics(d) for d in run_dirs]
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise rundir.RunDirError(f"cannot create plot directory {out_dir}: {e.strerror}") from None
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -79,8 +89,7 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     ax.legend(fontsize=8)
     fig.tight_layout()
     returns_png = out_dir / "returns.png"
-    fig.savefig(returns_png, dpi=120)
-    plt.close(fig)
+    _save(fig, returns_png)
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for i, (rows, label) in enumerate(zip(data, labels)):
@@ -98,6 +107,5 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     ax.legend(fontsize=8)
     fig.tight_layout()
     values_png = out_dir / "value_estimates.png"
-    fig.savefig(values_png, dpi=120)
-    plt.close(fig)
+    _save(fig, values_png)
     return [returns_png, values_png]

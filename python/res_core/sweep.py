@@ -11,11 +11,15 @@ cores (``--num-cpus`` to use fewer); ``--address`` joins an existing cluster (``
 on one node, ``ray start --address=HEAD:6379`` on the others, then ``--address HEAD:6379`` or
 ``--address auto`` on the head). On a cluster ``--out`` must be on a filesystem every node sees.
 
-Re-running the same command is how a sweep is continued: a run is *finished* when its last
-metrics line has ``t_env >= t_max`` (and it has a checkpoint) and is skipped; a run with a
-checkpoint that is not finished is continued with ``res-train --resume RUN_DIR --t-max N``; a run
-directory without a checkpoint (killed before its first checkpoint) is started afresh. Raising
-``--t-max`` and re-running extends every run.
+Re-running the same command is how a sweep is continued: a run is *finished* when it reached
+t_max (``res_core.rundir.is_finished``) and is skipped; a run with a checkpoint that is not finished
+is continued with ``res-train --resume RUN_DIR --t-max N``; a run directory without a checkpoint
+(killed before its first checkpoint) is started afresh. Raising ``--t-max`` and re-running extends
+every run (exactly: an extended run equals a fresh run to the new budget); the change is printed and
+recorded in ``sweep.json``. A re-run whose pass-through options would give an existing run other
+settings than its ``config.json`` is refused (exit code 2), naming the runs and settings: a sweep
+never mixes settings across invocations. Only the resume-overridable options
+(``res_core.rundir.RESUME_OVERRIDABLE``) may change.
 
 While it runs, a summary of the runs done / running / queued / failed with their latest returns is
 printed every ``--refresh`` seconds and written to ``OUT/sweep_status.json``. A failed run is
@@ -39,19 +43,20 @@ import subprocess
 import sys
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+from res_core import rundir
+from res_core.rundir import (  # noqa: F401 - the run directory's names and readers, re-exported
+    ATTEMPT, CHECKPOINT, CONFIG, METRICS, TRAIN_LOG, RunDirError, is_finished, last_metrics, read_metrics, run_state,
+)
+
 INSTALL_HINT = "res-sweep needs Ray: pip install res_core[sweep]   (or: pip install 'ray>=2.9')"
-MANIFEST = "sweep.json"
+MANIFEST = rundir.SWEEP_SPEC
 STATUS = "sweep_status.json"
-ATTEMPT = "sweep_attempt.json"  # written in each run directory by the task running it
-TRAIN_LOG = "train.log"
-METRICS = "metrics.jsonl"
-CHECKPOINT = "checkpoint.pt"
-CONFIG = "config.json"
-DONE_MARKER = "done.json"  # honoured if res-train writes one (see is_finished)
+DONE_MARKER = rundir.DONE
 
 # res-train options the sweep sets itself (per run); they cannot be passed through.
 RESERVED = ("--env", "--algo", "--seed", "--seeds", "--out", "--t-max", "--resume", "--list", "--config")
@@ -101,100 +106,62 @@ class RunSpec:
         return self.dir.name
 
 
-def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
-    """The parseable lines of RUN_DIR/metrics.jsonl (a torn last line of a killed run is ignored)."""
-    path = Path(run_dir) / METRICS
-    rows: list[dict[str, Any]] = []
-    try:
-        text = path.read_text()
-    except (FileNotFoundError, OSError):
-        return rows
-    for line in text.splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict):
-            rows.append(row)
-    return rows
-
-
-def last_metrics(run_dir: Path) -> Optional[dict[str, Any]]:
-    rows = read_metrics(run_dir)
-    return rows[-1] if rows else None
-
-
-def is_finished(run_dir: Path, t_max: int) -> bool:
-    """A run is finished when it has a checkpoint and its last metrics line reached t_max.
-
-    res-train writes a final metrics line both at t_max and when stopped by a signal, and saves the
-    checkpoint before that line; so "last t_env >= t_max" is what tells a completed run from an
-    interrupted one. If res-train writes a done marker (done.json with t_env), it is used as well.
-    """
-    run_dir = Path(run_dir)
-    if not (run_dir / CHECKPOINT).exists():
-        return False
-    marker = run_dir / DONE_MARKER
-    if marker.exists():
-        try:
-            if int(json.loads(marker.read_text()).get("t_env", -1)) >= t_max:
-                return True
-        except (ValueError, json.JSONDecodeError, OSError, AttributeError):
-            pass
-    row = last_metrics(run_dir)
-    return row is not None and isinstance(row.get("t_env"), (int, float)) and row["t_env"] >= t_max
-
-
-def run_state(run_dir: Path, t_max: int) -> str:
-    """'finished', 'resume' (has a checkpoint) or 'new' (nothing usable yet)."""
-    if is_finished(run_dir, t_max):
-        return "finished"
-    if (Path(run_dir) / CHECKPOINT).exists():
-        return "resume"
-    return "new"
-
-
 def train_args(spec: RunSpec, t_max: int, extra: Sequence[str], state: str) -> list[str]:
     """The res-train arguments for one run (without the program)."""
     if state == "resume":
-        # Only t_max (and progress/save_interval) may change on resume; the rest comes from config.json.
-        keep = _resume_passthrough(extra)
-        return ["--resume", str(spec.dir), "--t-max", str(t_max), *keep]
+        # The rest comes from config.json (check_existing_runs made sure it equals what extra gives).
+        from res_core.cli import parse_overrides, to_argv
+
+        keep = {k: v for k, v in parse_overrides(extra).items() if k in rundir.RESUME_OVERRIDABLE and k != "t_max"}
+        return ["--resume", str(spec.dir), "--t-max", str(t_max), *to_argv(keep)]
+    return fresh_args(spec, t_max, extra)
+
+
+def fresh_args(spec: RunSpec, t_max: int, extra: Sequence[str]) -> list[str]:
+    """The res-train arguments that start ``spec`` afresh."""
     return ["--env", spec.env, "--algo", spec.algo, "--seed", str(spec.seed), "--t-max", str(t_max),
             "--out", str(spec.dir), *extra]
 
 
-def _resume_passthrough(extra: Sequence[str]) -> list[str]:
-    """From the pass-through options, those res-train accepts with --resume."""
-    keep: list[str] = []
-    i = 0
-    extra = list(extra)
-    while i < len(extra):
-        a = extra[i]
-        flag = a.split("=", 1)[0]
-        if flag in ("--progress", "--no-progress"):
-            keep.append(a)
-        elif flag == "--save-interval":
-            if "=" in a:
-                keep.append(a)
-            elif i + 1 < len(extra):
-                keep += [a, extra[i + 1]]
-                i += 1
-        i += 1
-    return keep
+def check_existing_runs(specs: Sequence[RunSpec], t_max: int, extra: Sequence[str]) -> tuple[list[str], dict[str, list[int]]]:
+    """Compare each existing run (one with a checkpoint) with what this invocation would start.
+
+    Returns (problems, t_max changes): a problem per run whose config.json differs from the resolved
+    config of ``res-train`` with this invocation's options in a setting that a resume cannot change
+    (the message names the settings), or whose config.json is unreadable; and {run name: [old t_max,
+    new t_max]} for the runs this invocation extends (or whose t_max it lowers).
+    """
+    from res_core.cli import build_config
+    from res_core.learn.config import ConfigError
+
+    problems: list[str] = []
+    t_changes: dict[str, list[int]] = {}
+    for spec in specs:
+        if not (spec.dir / CHECKPOINT).exists():
+            continue  # nothing to keep: started afresh with this invocation's options
+        try:
+            saved = rundir.read_config(spec.dir)
+        except RunDirError as e:
+            problems.append(f"{spec.name}: {e}")
+            continue
+        try:
+            wanted, _ = build_config(fresh_args(spec, t_max, extra))
+        except ConfigError as e:
+            problems.append(f"{spec.name}: {e}")
+            continue
+        diffs = rundir.config_differences(saved, dataclasses.asdict(wanted))
+        if diffs:
+            problems.append(f"{spec.name}: config.json != this invocation: " + "; ".join(diffs))
+        if saved.get("t_max") != t_max:
+            t_changes[spec.name] = [saved.get("t_max"), t_max]
+    return problems, t_changes
 
 
 def _now() -> str:
     return _dt.datetime.now().isoformat(timespec="seconds")
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+_write_json = rundir.write_json_atomic  # RunDirError on failure
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -340,20 +307,18 @@ def _validate_names(envs: list[str], algos: list[str]) -> Optional[str]:
     return "; ".join(errs) or None
 
 
-def _update_manifest(out: Path, args, extra: list[str], specs: list[RunSpec], argv: list[str]) -> None:
-    path = out / MANIFEST
+def _update_manifest(out: Path, args, extra: list[str], specs: list[RunSpec], argv: list[str],
+                     t_changes: Optional[dict[str, list[int]]] = None) -> None:
     old: dict[str, Any] = {}
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except (json.JSONDecodeError, OSError):
-            old = {}
+    if (out / MANIFEST).exists():
+        old = rundir.read_sweep_spec(out)  # malformed: RunDirError (never silently replaced)
     runs = {r["dir"]: r for r in old.get("runs", []) if isinstance(r, dict) and "dir" in r}
     for s in specs:
         runs[s.name] = {"env": s.env, "algo": s.algo, "seed": s.seed, "dir": s.name, "t_max": args.t_max}
     invocations = old.get("invocations", [])
     invocations.append({"time": _now(), "argv": argv, "t_max": args.t_max,
-                        "envs": args.envs, "algos": args.algos, "seeds": args.seeds, "extra": extra})
+                        "envs": args.envs, "algos": args.algos, "seeds": args.seeds, "extra": extra,
+                        "t_max_changed": t_changes or {}})
     manifest = {
         "envs": list(dict.fromkeys(old.get("envs", []) + args.envs)),
         "algos": list(dict.fromkeys(old.get("algos", []) + args.algos)),
@@ -363,7 +328,7 @@ def _update_manifest(out: Path, args, extra: list[str], specs: list[RunSpec], ar
         "runs": sorted(runs.values(), key=lambda r: (r["env"], r["algo"], r["seed"])),
         "invocations": invocations[-50:],
     }
-    _write_json(path, manifest)
+    rundir.write_json_atomic(out / MANIFEST, manifest)
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
@@ -399,7 +364,7 @@ def _summary(records: list[RunRecord], t_max: int, out: Path, t0: float, final: 
                             "error": r.error})
     try:
         _write_json(out / STATUS, {"time": _now(), "t_max": t_max, "counts": counts, "runs": status_rows})
-    except OSError:
+    except RunDirError:
         pass
     return "\n".join(lines)
 
@@ -438,6 +403,17 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
     if niceness is None and hasattr(os, "getpriority"):
         niceness = os.getpriority(os.PRIO_PROCESS, 0)
 
+    problems, t_changes = check_existing_runs(specs, args.t_max, extra)
+    if problems:
+        print(f"res-sweep: refusing to mix settings across invocations in {out}: "
+              + " | ".join(problems) + " (re-run with the options these runs were started with, or use a new --out)",
+              file=sys.stderr)
+        return 2
+    if t_changes:
+        olds = sorted({str(v[0]) for v in t_changes.values()})
+        print(f"res-sweep: t_max of {len(t_changes)} existing run(s) changes from {', '.join(olds)} to {args.t_max} "
+              f"(recorded in {out / MANIFEST})", file=sys.stderr)
+
     if args.dry_run:
         for r in records:
             what = "skip (finished)" if r.state == "finished" else \
@@ -445,9 +421,15 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"{r.spec.name}: {what}")
         return 0
 
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if (out / MANIFEST).exists():
+            rundir.read_sweep_spec(out)
+    except (OSError, RunDirError) as e:
+        print(f"res-sweep: {e}", file=sys.stderr)
+        return 2
     if all(r.state == "finished" for r in records):
-        _update_manifest(out, args, extra, specs, argv_list)
+        _update_manifest(out, args, extra, specs, argv_list, t_changes)
         for r in records:
             r.status = "skipped"
         print(_summary(records, args.t_max, out, time.time(), final=True))
@@ -459,8 +441,7 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
         print(INSTALL_HINT, file=sys.stderr)
         return 3
 
-    out.mkdir(parents=True, exist_ok=True)
-    _update_manifest(out, args, extra, specs, argv_list)
+    _update_manifest(out, args, extra, specs, argv_list, t_changes)
 
     started_ray = False
     if not ray.is_initialized():
@@ -482,13 +463,14 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
         if r.state == "finished":
             r.status = "skipped"
             continue
-        if r.state == "new" and r.spec.dir.exists():
+        if r.state == "new" and r.spec.dir.is_dir():
             # Killed before its first checkpoint: nothing to resume; keep the log, start afresh.
-            for name in (METRICS, CONFIG, CHECKPOINT + ".tmp", METRICS + ".tmp"):
-                try:
-                    (r.spec.dir / name).unlink()
-                except FileNotFoundError:
-                    pass
+            try:
+                rundir.reset_unstarted(r.spec.dir)
+            except RunDirError as e:  # being written by another process (another sweep?)
+                r.status, r.error = "failed", str(e)
+                print(f"res-sweep: {r.spec.name} failed: {e}", file=sys.stderr, flush=True)
+                continue
         futures[remote_run.remote(train_args(r.spec, args.t_max, extra, r.state), str(r.spec.dir), args.t_max,
                                   train_cmd, niceness)] = r
 

@@ -15,6 +15,10 @@ The loop, per episode (PyMARL's episode runner, one episode per training step):
 On t_max, Ctrl-C or SIGTERM: a final checkpoint, a final metrics line (marked "final", dropped on
 resume), the plots. A non-finite loss stops the run and keeps the last good checkpoint.
 
+The run directory (its files, the writer's lock, the resume checks) is owned by res_core.rundir:
+one process at a time writes it, a fresh run refuses a directory that is not a run of ours, and a
+resume refuses a checkpoint whose config differs from the run's.
+
 Reproducibility: torch.manual_seed(seed) before the networks are built, and one numpy Generator per
 purpose (exploration, batch sampling), derived from the seed; each episode's environment seed is
 derived from (seed, purpose, episode index). All of it is saved in the checkpoint, so a resumed run
@@ -23,8 +27,6 @@ continues exactly like one that was never stopped (same seed, machine and thread
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import platform
 import signal
 import sys
@@ -37,21 +39,16 @@ import numpy as np
 import torch
 
 import res_core
+from res_core import rundir
 from res_core.learn.buffer import EpisodeBatch, EpisodeRecorder, ReplayBuffer
-from res_core.learn.config import TrainConfig, validate
+from res_core.learn.config import TrainConfig, check_memory, validate
 from res_core.learn.learner import Learner, NonFiniteLossError, value_estimates
-
-CHECKPOINT = "checkpoint.pt"
-METRICS = "metrics.jsonl"
-CONFIG = "config.json"
-DONE = "done.json"  # written only when a run reaches t_max: how res-sweep tells finished from interrupted
-CHECKPOINT_FORMAT = 1
+from res_core.rundir import (  # noqa: F401 - re-exported under their old names
+    CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, DONE, METRICS, TIMING_KEYS, MetricsWriter, RunDirError,
+)
 
 # Purposes of the derived seeds / generators.
 SEED_TRAIN_ENV, SEED_TEST_ENV, SEED_EXPLORE, SEED_SAMPLE = 0, 1, 2, 3
-# Metrics that measure time, not learning (they differ between otherwise identical runs).
-TIMING_KEYS = ("steps_per_s", "update_ms", "time_s")
-
 
 def derive_seed(seed: int, purpose: int, *index: int) -> int:
     """A 31-bit seed that depends on (run seed, purpose, index...) only."""
@@ -146,52 +143,14 @@ def run_test_round(cfg: TrainConfig, env, learner: Learner, test_round_index: in
 
 
 # ----------------------------------------------------------------------------- files
-def _finite_or_none(v: Any) -> Any:
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    return v
-
-
-class MetricsWriter:
-    """metrics.jsonl: one JSON object per line, appended and flushed as it goes."""
-
-    def __init__(self, path: Path, keep_lines: Optional[int]):
-        self.path = path
-        lines: list[str] = []
-        if path.exists():
-            lines = path.read_text().splitlines()
-        if keep_lines is not None and len(lines) != keep_lines:
-            # Resume: drop what was logged after the checkpoint, so nothing is counted twice.
-            lines = lines[:keep_lines]
-            tmp = path.with_suffix(".jsonl.tmp")
-            tmp.write_text("".join(line + "\n" for line in lines))
-            os.replace(tmp, path)
-        elif keep_lines is None and lines:
-            raise StopTraining(f"{path} already exists (a run without a checkpoint?): delete it or choose a new --out")
-        self.n_lines = len(lines)
-        self.f = open(path, "a")
-
-    def write(self, row: dict[str, Any]) -> None:
-        self.f.write(json.dumps({k: _finite_or_none(v) for k, v in row.items()}) + "\n")
-        self.f.flush()
-        self.n_lines += 1
-
-    def close(self) -> None:
-        self.f.close()
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """Write to a temporary file in the same directory, fsync, then rename over ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write a checkpoint atomically (res_core.rundir.save_checkpoint: tmp + fsync + os.replace)."""
+    rundir.save_checkpoint(obj, path)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    return torch.load(path, map_location="cpu", weights_only=True)
+    """A checked res-train checkpoint (res_core.rundir.load_checkpoint); RunDirError if unusable."""
+    return rundir.load_checkpoint(path)
 
 
 def versions() -> dict[str, str]:
@@ -206,12 +165,9 @@ def versions() -> dict[str, str]:
 
 
 def write_config(out: Path, cfg: TrainConfig) -> None:
-    d = dataclasses.asdict(cfg)
-    d["_meta"] = {"versions": versions(), "seed": cfg.seed, "platform": platform.platform(),
-                  "torch_threads": torch.get_num_threads()}
-    tmp = out / (CONFIG + ".tmp")
-    tmp.write_text(json.dumps(d, indent=2) + "\n")
-    os.replace(tmp, out / CONFIG)
+    """RUN_DIR/config.json: the resolved config and the versions it ran with."""
+    rundir.write_config(out, dataclasses.asdict(cfg), {
+        "versions": versions(), "seed": cfg.seed, "platform": platform.platform(), "torch_threads": torch.get_num_threads()})
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -231,16 +187,15 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     alternative target for a benchmark (bench/update.py).
     ``stop_after_episodes`` simulates a Ctrl-C after that many episodes of this call (tests).
     ``plots`` False skips the plots at the end (res-plot draws them later).
+
+    Raises ConfigError (bad settings, sizes beyond this machine's memory), RunDirError (cfg.out
+    cannot be written: a file, a foreign directory, another writer, an unusable checkpoint, a full
+    disk) or StopTraining (a non-finite loss).
     """
     validate(cfg)
     make_env = make_env or _default_make_env
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT
-    if resume and not ckpt_path.exists():
-        raise StopTraining(f"cannot resume: {ckpt_path} not found")
-    if not resume and ckpt_path.exists():
-        raise StopTraining(f"{ckpt_path} already exists; use --resume {out} or a new --out")
 
     # --- seeding (before any network is built) ---
     torch.manual_seed(cfg.seed)
@@ -254,6 +209,25 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     env = make_env(cfg, derive_seed(cfg.seed, SEED_TRAIN_ENV))
     test_env = make_env(cfg, derive_seed(cfg.seed, SEED_TEST_ENV))
     info = env.info
+    try:
+        check_memory(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
+        lock = rundir.claim(out, resume=resume)  # the one writer of out from here on
+    except BaseException:
+        env.close()
+        test_env.close()
+        raise
+    try:
+        return _train_locked(cfg, resume, out, ckpt_path, env, test_env, rng_explore, rng_sample,
+                             stop_after_episodes, plots, learner_cls)
+    finally:
+        lock.release()
+
+
+def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, env, test_env,
+                  rng_explore: np.random.Generator, rng_sample: np.random.Generator,
+                  stop_after_episodes: Optional[int], plots: bool, learner_cls: type[Learner]) -> TrainResult:
+    """The body of ``train`` once ``out`` is locked."""
+    info = env.info
     learner = learner_cls(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
     buffer = ReplayBuffer(cfg.buffer_size, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
 
@@ -262,20 +236,30 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     acc: dict[str, Any] = {"returns": [], "train_stats": []}
     last_test: dict[str, Any] = {}
 
-    if resume:
-        ck = load_checkpoint(ckpt_path)
-        learner.load_state_dict(ck["learner"])
-        buffer.load_state_dict(ck["buffer"])
-        torch.set_rng_state(ck["rng"]["torch"])
-        rng_explore.bit_generator.state = ck["rng"]["explore"]
-        rng_sample.bit_generator.state = ck["rng"]["sample"]
-        c.update(ck["counters"])
-        acc = ck["acc"]
-        last_test = ck["last_test"]
-        metrics = MetricsWriter(out / METRICS, keep_lines=int(ck["metrics_lines"]))
-    else:
-        metrics = MetricsWriter(out / METRICS, keep_lines=None)
-    write_config(out, cfg)
+    try:
+        if resume:
+            ck = rundir.load_checkpoint(ckpt_path)
+            rundir.check_checkpoint_matches(ck, dataclasses.asdict(cfg), ckpt_path)
+            try:
+                learner.load_state_dict(ck["learner"])
+                buffer.load_state_dict(ck["buffer"])
+                torch.set_rng_state(ck["rng"]["torch"])
+                rng_explore.bit_generator.state = ck["rng"]["explore"]
+                rng_sample.bit_generator.state = ck["rng"]["sample"]
+            except (KeyError, ValueError, RuntimeError, TypeError) as e:
+                first = (str(e).splitlines() or [type(e).__name__])[0][:160]
+                raise RunDirError(f"{ckpt_path} does not fit this run ({cfg.algo} on {cfg.env}): {first}") from None
+            c.update(ck["counters"])
+            acc = ck["acc"]
+            last_test = ck["last_test"]
+            metrics = MetricsWriter(out / METRICS, keep_rows=int(ck["metrics_lines"]))
+        else:
+            metrics = MetricsWriter(out / METRICS, keep_rows=None)
+        write_config(out, cfg)
+    except BaseException:
+        env.close()
+        test_env.close()
+        raise
 
     def save_checkpoint() -> None:
         c["last_save_episode"] = c["episode"]
@@ -289,7 +273,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
             "counters": dict(c),
             "acc": {"returns": list(acc["returns"]), "train_stats": [dict(s) for s in acc["train_stats"]]},
             "last_test": dict(last_test),
-            "metrics_lines": metrics.n_lines,
+            "metrics_lines": metrics.n_rows,
         }, ckpt_path)
 
     # --- Ctrl-C / SIGTERM: finish the current episode, checkpoint, exit cleanly ---
@@ -340,7 +324,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
         progress = tqdm(total=cfg.t_max, initial=min(c["t_env"], cfg.t_max), unit="step", dynamic_ncols=True,
                         desc=f"{cfg.algo} {cfg.env}", file=sys.stderr)
 
-    (out / DONE).unlink(missing_ok=True)  # a resumed run is unfinished until it reaches its new t_max
+    rundir.clear_done(out)  # a resumed run is unfinished until it reaches its new t_max
     reason, episodes_this_call, row = "t_max", 0, None
     try:
         while c["t_env"] < cfg.t_max:
@@ -363,7 +347,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
                     stats = learner.train(batch, c["episode"])
                 except NonFiniteLossError as e:
                     reason = "non_finite_loss"
-                    good = f"{ckpt_path} (t_env={load_checkpoint(ckpt_path)['counters']['t_env']})" if ckpt_path.exists() else "none was written yet"
+                    good = f"{ckpt_path} ({rundir.describe_checkpoint(ckpt_path)})" if ckpt_path.exists() else "none was written yet"
                     raise StopTraining(
                         f"stopping: {e} at t_env={c['t_env']}, episode={c['episode']}. "
                         f"Nothing was saved after it; the last good checkpoint is {good}. "
@@ -413,11 +397,11 @@ def train(cfg: TrainConfig, *, resume: bool = False,
     if plots:
         try:
             from res_core.plots import plot_runs
-            plot_paths = plot_runs([out], out / "plots")
+            plot_paths = plot_runs([out], out / rundir.PLOTS)
         except ImportError as e:  # matplotlib missing: training results are still complete
             print(f"res-train: no plots ({e}); install matplotlib and run res-plot {out}", file=sys.stderr)
+        except (OSError, RunDirError) as e:  # the run itself is complete and checkpointed
+            print(f"res-train: warning: no plots ({e}); run res-plot {out} later", file=sys.stderr)
     if reason == "t_max":
-        tmp = out / (DONE + ".tmp")
-        tmp.write_text(json.dumps({"reason": reason, "t_env": c["t_env"], "episode": c["episode"], "time": time.time()}) + "\n")
-        os.replace(tmp, out / DONE)
+        rundir.write_done(out, {"reason": reason, "t_env": c["t_env"], "episode": c["episode"], "time": time.time()})
     return TrainResult(out=out, t_env=c["t_env"], episode=c["episode"], reason=reason, plots=plot_paths, last_metrics=row)

@@ -18,6 +18,7 @@ saved in a ``torch.load(weights_only=True)`` checkpoint.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,23 +98,37 @@ class EpisodeRecorder:
         return EpisodeBatch(**{f: torch.from_numpy(getattr(self, f).copy()).unsqueeze(0) for f in FIELDS})
 
 
+def episode_layout(n_agents: int, n_actions: int, obs_dim: int, state_dim: int, episode_limit: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Per-episode (shape, dtype) of each stored field, T = episode_limit."""
+    T = episode_limit
+    return {
+        "obs": ((T + 1, n_agents, obs_dim), torch.float32),
+        "state": ((T + 1, state_dim), torch.float32),
+        "avail": ((T + 1, n_agents, n_actions), torch.bool),
+        "actions": ((T, n_agents), torch.int64),
+        "reward": ((T,), torch.float32),
+        "terminated": ((T,), torch.float32),
+        "filled": ((T,), torch.float32),
+    }
+
+
+def replay_buffer_bytes(buffer_size: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int, episode_limit: int) -> int:
+    """Bytes a ReplayBuffer of ``buffer_size`` episodes preallocates: buffer_size x sum over the
+    fields of prod(shape) x itemsize."""
+    per_episode = sum(math.prod(shape) * torch.empty((), dtype=dt).element_size()
+                      for shape, dt in episode_layout(n_agents, n_actions, obs_dim, state_dim, episode_limit).values())
+    return buffer_size * per_episode
+
+
 class ReplayBuffer:
     """First-in-first-out store of ``buffer_size`` episodes, preallocated as tensors."""
 
     def __init__(self, buffer_size: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int, episode_limit: int):
         if buffer_size <= 0:
             raise ValueError(f"buffer_size must be positive, got {buffer_size}")
-        N, T = buffer_size, episode_limit
+        N = buffer_size
         self.buffer_size = N
-        self.shapes = {
-            "obs": ((T + 1, n_agents, obs_dim), torch.float32),
-            "state": ((T + 1, state_dim), torch.float32),
-            "avail": ((T + 1, n_agents, n_actions), torch.bool),
-            "actions": ((T, n_agents), torch.int64),
-            "reward": ((T,), torch.float32),
-            "terminated": ((T,), torch.float32),
-            "filled": ((T,), torch.float32),
-        }
+        self.shapes = episode_layout(n_agents, n_actions, obs_dim, state_dim, episode_limit)
         self.data = {f: torch.zeros((N, *shape), dtype=dt) for f, (shape, dt) in self.shapes.items()}
         self.index = 0  # next slot to write
         self.size = 0  # episodes stored

@@ -1,10 +1,11 @@
 """Training configuration: one typed dataclass, the presets of the paper's ablation, per-task defaults.
 
 Resolution order (later wins): dataclass defaults < preset < per-task defaults (appendix E.1)
-< JSON config file < command line. ``resolve`` fills every ``None`` ("from the preset / task /
-budget") with a concrete value, and ``validate`` refuses bad values with one message listing every
+< JSON config file < command line. ``resolve`` fills every ``None`` ("from the preset / task")
+with a concrete value, and ``validate`` refuses bad values with one message listing every
 problem, before anything is created. The resolved configuration is what ``config.json`` records,
-and what ``--resume`` reloads, so a resumed run uses exactly the settings it started with.
+and what ``--resume`` reloads, so a resumed run uses exactly the settings it started with. No
+setting is derived from ``t_max``: a run extended with ``--resume --t-max Y`` equals a fresh run to Y.
 
 Field names follow PyMARL where PyMARL has the setting. Each field's docstring (the string right
 after it) is its ``--help`` text.
@@ -14,11 +15,13 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
-import json
 import math
+import os
 import textwrap
 from dataclasses import dataclass
 from typing import Any, Optional
+
+from res_core import rundir
 
 MIXERS = ("qmix", "vdn")
 TARGETS = ("max", "subspace", "full", "agentwise")
@@ -91,9 +94,8 @@ TASK_DEFAULTS: dict[str, dict[str, float]] = {
 }
 _GENERIC_TASK_DEFAULTS = {"res_beta": 0.05, "res_lambda": 0.05}
 
-# Paper values that are long relative to a short run (see ``resolve``).
+# Appendix E.1: epsilon anneals over 50000 steps (the paper's "warmup").
 PAPER_EPSILON_ANNEAL_TIME = 50_000
-EPISODE_LIMIT_GUESS = 25  # all four MPE tasks
 
 
 @dataclass
@@ -154,9 +156,9 @@ class TrainConfig:
     epsilon_finish: float = 0.05
     """Final exploration epsilon."""
     epsilon_anneal_time: Optional[int] = None
-    """Steps of the linear epsilon anneal. Default: the paper's 50000, capped at t_max // 2 so that short runs also exploit (resolved once at the start and kept on resume)."""
+    """Steps of the linear epsilon anneal. Default: the paper's 50000 (appendix E.1), whatever t_max is; a short run that should also exploit sets it explicitly (make train uses 20000)."""
     target_update_interval: Optional[int] = None
-    """Episodes between hard target-network updates. Default: the preset's (800 QMIX, 200 VDN; appendix E.1), capped at a tenth of the run's episodes (t_max // 250) so that short runs update their targets (resolved once, kept on resume)."""
+    """Episodes between hard target-network updates. Default: the preset's (800 QMIX, 200 VDN; appendix E.1), whatever t_max is; a short run sets it explicitly (make train uses 160)."""
 
     # ---- networks ----
     rnn_hidden_dim: int = 64
@@ -181,8 +183,8 @@ class TrainConfig:
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(TrainConfig)}
 
-# Settings that may change on --resume (they do not affect the results).
-RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval")
+# Settings that may change on --resume: one definition, owned by the run directory's module.
+RESUME_OVERRIDABLE = rundir.RESUME_OVERRIDABLE
 
 
 def field_docs() -> dict[str, str]:
@@ -246,15 +248,13 @@ def from_dict(d: dict[str, Any], base: Optional[TrainConfig] = None) -> TrainCon
 
 
 def load_json(path: str) -> dict[str, Any]:
+    """The settings in a JSON config file (``--config``; a run's config.json works too, its "_meta"
+    is dropped). ConfigError naming the file if it is missing, a directory, unreadable, not UTF-8,
+    not JSON or not an object."""
     try:
-        with open(path) as f:
-            d = json.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path!r} not found") from None
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"config file {path!r} is not valid JSON: {e}") from None
-    if not isinstance(d, dict):
-        raise ConfigError(f"config file {path!r} must hold a JSON object of settings")
+        d = rundir.read_json_object(path, "config file")
+    except rundir.RunDirError as e:
+        raise ConfigError(str(e)) from None
     d.pop("_meta", None)  # config.json written by a run carries versions there
     return d
 
@@ -272,7 +272,9 @@ def _check_names(cfg: TrainConfig) -> list[str]:
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-    """Fill every None from the preset, the task defaults and the budget; then validate.
+    """Fill every None from the preset and the task defaults; then validate.
+
+    Nothing depends on t_max (so extending a run with a larger t_max equals a fresh run to it).
 
     Raises ConfigError listing every problem.
     """
@@ -289,11 +291,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     r.res_beta = task["res_beta"] if cfg.res_beta is None else cfg.res_beta
     if cfg.res_lambda is None:
         r.res_lambda = 0.0 if r.regularizer == "none" else task["res_lambda"]
-    t_max = cfg.t_max if isinstance(cfg.t_max, int) and cfg.t_max > 0 else 1
     if cfg.epsilon_anneal_time is None:
-        r.epsilon_anneal_time = min(PAPER_EPSILON_ANNEAL_TIME, t_max // 2)
+        r.epsilon_anneal_time = PAPER_EPSILON_ANNEAL_TIME
     if cfg.target_update_interval is None:
-        r.target_update_interval = max(1, min(p.target_update_interval, t_max // (10 * EPISODE_LIMIT_GUESS)))
+        r.target_update_interval = p.target_update_interval
     if r.out is None:
         r.out = f"runs/{r.env}-{r.algo}-s{r.seed}"
     validate(r)
@@ -370,6 +371,59 @@ def validate(cfg: TrainConfig) -> None:
         errs.append("out must be a directory path")
     if errs:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+
+
+def physical_memory_bytes() -> Optional[int]:
+    """Total physical memory of this machine (os.sysconf), None where unknown."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def check_memory(cfg: TrainConfig, n_agents: int, n_actions: int, obs_dim: int, state_dim: int,
+                 episode_limit: int, memory_bytes: Optional[int] = None) -> None:
+    """Refuse sizes this machine cannot hold, before anything is allocated (ConfigError).
+
+    Rule: the replay buffer (preallocated, ``replay_buffer_bytes``) is held twice while a
+    checkpoint is written (its state_dict is a copy), so 2 x buffer + the networks (current and
+    target agent and mixer, gradients and RMSprop state: 4 copies of their float32 parameters,
+    ``network_parameter_count``) must fit in ``memory_bytes`` (default: this machine's memory).
+    """
+    from res_core.learn.buffer import replay_buffer_bytes
+
+    memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
+    if memory is None:
+        return
+    per_episode = replay_buffer_bytes(1, n_agents, n_actions, obs_dim, state_dim, episode_limit)
+    buffer_bytes = cfg.buffer_size * per_episode
+    net_bytes = 4 * 4 * network_parameter_count(cfg, n_agents, n_actions, obs_dim, state_dim)
+    need = 2 * buffer_bytes + net_bytes
+    if need > memory:
+        raise ConfigError(
+            f"invalid configuration: buffer_size={cfg.buffer_size} episodes ({_gib(per_episode * 1.0)} each on {cfg.env}: "
+            f"{_gib(buffer_bytes)}, held twice while checkpointing) and the networks (rnn_hidden_dim={cfg.rnn_hidden_dim}, "
+            f"mixing_embed_dim={cfg.mixing_embed_dim}, hypernet_embed={cfg.hypernet_embed}: {_gib(net_bytes)}) need about "
+            f"{_gib(need)}, more than this machine's {_gib(memory)} of memory: lower --buffer-size or the network sizes")
+
+
+def network_parameter_count(cfg: TrainConfig, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> int:
+    """Parameters of one DRQN agent + one mixer (res_core.nn layout): agent fc(in, H), GRU(H, H)
+    (3 gates of H x H input and recurrent weights + biases), fc(H, K), in = obs + K + n; QMIX
+    two-layer hypernetworks state -> hypernet_embed -> n x E (w1) and E (w_final), biases
+    state -> E and state -> E -> 1; VDN has none."""
+    H, E, Y = cfg.rnn_hidden_dim, cfg.mixing_embed_dim, cfg.hypernet_embed
+    n_in = obs_dim + n_actions + n_agents
+    agent = (n_in * H + H) + 2 * (3 * H * H + 3 * H) + (H * n_actions + n_actions)
+    mixer = 0
+    if cfg.mixer == "qmix":
+        mixer = (state_dim * Y + Y + Y * n_agents * E + n_agents * E) + (state_dim * Y + Y + Y * E + E) \
+            + (state_dim * E + E) + (state_dim * E + E + E + 1)
+    return agent + mixer
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
