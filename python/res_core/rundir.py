@@ -384,18 +384,19 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise RunDirError(f"cannot resume: {path} not found")
     try:
-        if path.stat().st_size == 0:
-            raise RunDirError(f"{path} is empty (not a res-train checkpoint)")
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except RunDirError:
-        raise
+        f = open(path, "rb")
     except IsADirectoryError:
         raise RunDirError(f"{path} is a directory, not a checkpoint") from None
     except OSError as e:
         raise RunDirError(f"cannot read {path}: {_os_reason(e)}") from None
-    except Exception as e:  # noqa: BLE001 - torch.load raises many types for a corrupt file
-        first = (str(e).splitlines() or [type(e).__name__])[0][:120]
-        raise RunDirError(f"{path} is not a readable res-train checkpoint ({type(e).__name__}: {first})") from None
+    with f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise RunDirError(f"{path} is empty (not a res-train checkpoint)")
+        try:
+            ck = torch.load(f, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - torch.load raises many types (and OSError) for a corrupt file
+            first = (str(e).splitlines() or [type(e).__name__])[0][:120]
+            raise RunDirError(f"{path} is not a readable res-train checkpoint ({type(e).__name__}: {first})") from None
     required = ("format", "config", "learner", "buffer", "rng", "counters", "acc", "last_test", "metrics_lines")
     if not isinstance(ck, dict) or any(k not in ck for k in required):
         have = sorted(ck)[:8] if isinstance(ck, dict) else type(ck).__name__
@@ -469,11 +470,34 @@ def _is_ours(name: str) -> bool:
     return base in _OURS
 
 
+def _looks_like_ours(path: Path) -> bool:
+    """Whether an entry named like one of ours holds what we would write there (config.json: a
+    TrainConfig object; metrics.jsonl: its first line a metrics row; done.json: an object with
+    t_env). Other names (checkpoint, logs, the lock) are judged by name."""
+    try:
+        if path.name == CONFIG:
+            cfg = read_json_object(path, "run config")
+            return all(k in cfg for k in ("env", "algo", "seed", "t_max"))
+        if path.name == DONE:
+            return "t_env" in read_json_object(path, "done marker")
+        if path.name == METRICS:
+            with open(path, "rb") as f:
+                first = f.readline()
+            return not first.strip() or _parse_line(first.rstrip(b"\n"))[0] is not None
+        if path.name == PLOTS:
+            return path.is_dir()
+    except (RunDirError, OSError):
+        return False
+    return True
+
+
 def foreign_entries(run_dir: Path) -> list[str]:
-    """The entries of an existing directory that a run directory of ours would not hold; all of them
-    when it holds none of our files (an empty list: empty, or a run of ours)."""
-    names = sorted(p.name for p in Path(run_dir).iterdir())
-    foreign = [n for n in names if not _is_ours(n)]
+    """The entries of an existing directory that a run directory of ours would not hold (by name, and
+    by content for config.json, metrics.jsonl and done.json); all of them when it holds none of our
+    marker files (plots/ alone is not a run). An empty list: empty, or a run directory of ours."""
+    entries = sorted(Path(run_dir).iterdir(), key=lambda p: p.name)
+    names = [p.name for p in entries]
+    foreign = [p.name for p in entries if not _is_ours(p.name) or not _looks_like_ours(p)]
     if names and not any(n in _MARKERS for n in names):
         return names
     return foreign
