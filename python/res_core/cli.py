@@ -57,7 +57,7 @@ def _float_arg(text: str) -> float:
 
 
 @contextlib.contextmanager
-def _one_line_warnings(prog: str) -> Iterator[None]:
+def one_line_warnings(prog: str) -> Iterator[None]:
     """Show RunDirWarnings (a torn metrics line, ...) as one line 'prog: warning: ...' on stderr."""
     old = warnings.showwarning
 
@@ -157,7 +157,7 @@ def res_train_main(argv: Optional[Sequence[str]] = None) -> int:
     """res-train. Exit codes: 0 done or interrupted cleanly (checkpoint saved), 1 stopped by a
     non-finite loss, 2 bad input (settings, --out, --resume, --config, a locked or unusable run
     directory, a full disk), each with a one-line message on stderr."""
-    with _one_line_warnings("res-train"):
+    with one_line_warnings("res-train"):
         return _res_train(argv)
 
 
@@ -198,7 +198,7 @@ def _res_train(argv: Optional[Sequence[str]]) -> int:
 def res_plot_main(argv: Optional[Sequence[str]] = None) -> int:
     """res-plot. Exit codes: 0 plots written, 2 bad input (a missing or malformed run directory,
     an unwritable --out), with a one-line message; skipped metrics lines are warned about."""
-    with _one_line_warnings("res-plot"):
+    with one_line_warnings("res-plot"):
         return _res_plot(argv)
 
 
