@@ -20,7 +20,7 @@ from res_core.learn.buffer import ReplayBuffer, replay_buffer_bytes
 from res_core.learn.config import ConfigError, check_memory, network_parameter_count
 from res_core.rundir import RunDirError, RunDirWarning
 from res_core.train import train
-from test_train import FakeEnv, fake_make_env, strip_timing, tiny_cfg
+from test_train import fake_make_env, strip_timing, tiny_cfg
 
 
 def lines(out) -> list[str]:

@@ -214,7 +214,9 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
 
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     out = tmp_path / "sig"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # PYTHONPATH made absolute: the child runs in tmp_path and must import this checkout's res_core
+    pythonpath = os.pathsep.join([str(REPO / "python"), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": pythonpath}
     proc = subprocess.Popen(
         [sys.executable, "-m", "res_core.cli", "--env", "predator_prey", "--algo", "res_qmix", "--t-max", "1000000",
          "--batch-size", "2", "--log-interval", "25", "--test-interval", "100000", "--test-nepisode", "1", "--save-interval", "100000",
