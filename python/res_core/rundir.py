@@ -561,7 +561,7 @@ def claim(run_dir: Path, *, resume: bool) -> RunLock:
     """
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
-        raise RunDirError(f"--out {run_dir} is a file, not a directory")
+        raise RunDirError(f"{'--resume' if resume else '--out'} {run_dir} is a file, not a directory")
     if resume:
         if not run_dir.is_dir():
             raise RunDirError(f"cannot resume: {run_dir} is not a directory")
