@@ -374,11 +374,20 @@ def validate(cfg: TrainConfig) -> None:
 
 
 def physical_memory_bytes() -> Optional[int]:
-    """Total physical memory of this machine (os.sysconf), None where unknown."""
+    """Memory this process may use: the machine's physical memory (os.sysconf), or the cgroup v2
+    limit (/sys/fs/cgroup/memory.max, containers) when that is lower; None where unknown."""
     try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+        total = int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):
         return None
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            limit = f.read().strip()
+        if limit.isdigit():
+            total = min(total, int(limit))
+    except OSError:
+        pass
+    return total
 
 
 def _gib(n: float) -> str:
