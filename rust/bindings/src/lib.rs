@@ -3,14 +3,17 @@
 //! This layer only converts arrays, checks everything memory safety depends on (dtype, ndim,
 //! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
 //! and runs the kernels with the GIL released on the calling thread, joined by res_core's rayon
-//! pool for jobs large enough to be worth it (see `run`). Python callers reach it through
+//! pool for jobs large enough to be worth it (see `run`; the pool is rebuilt in a `fork()`ed
+//! child, see `pool`). Outputs are allocated fallibly (`output`): a refused allocation is a
+//! `MemoryError`, never an abort. Python callers reach it through
 //! `res_core.ops`, which flattens leading batch dimensions first, so every array here has a
 //! fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and w2 (S, E), b2 (S).
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, RwLock};
 
 use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::{ThreadPool, ThreadPoolBuilder};
 use res_core_kernels as kernels;
@@ -25,7 +28,35 @@ const THREADS_ENV: &str = "RES_CORE_NUM_THREADS";
 /// More threads than this is a typo, not a machine: refuse rather than spawn them.
 const MAX_THREADS: usize = 1024;
 
-static POOL: RwLock<Option<Arc<ThreadPool>>> = RwLock::new(None);
+/// The pool, with the fork generation it was built in (see `FORK_GENERATION`).
+static POOL: RwLock<Option<(Arc<ThreadPool>, usize)>> = RwLock::new(None);
+
+/// How many times this process is a `fork()`ed child of the process that loaded the module:
+/// incremented in the child by a `pthread_atfork` handler. A pool built in an earlier
+/// generation belongs to the parent: its worker threads do not exist in the child (fork copies
+/// only the calling thread), so a job handed to it would wait forever.
+static FORK_GENERATION: AtomicUsize = AtomicUsize::new(0);
+
+/// The `pthread_atfork` child handler: only an atomic increment (async-signal-safe).
+#[cfg(unix)]
+extern "C" fn after_fork_in_child() {
+    FORK_GENERATION.fetch_add(1, Ordering::SeqCst);
+}
+
+/// Registers [`after_fork_in_child`] once, when the module is initialized.
+fn register_fork_handler() -> PyResult<()> {
+    #[cfg(unix)]
+    {
+        static REGISTERED: std::sync::Once = std::sync::Once::new();
+        let mut rc = 0;
+        // SAFETY: registers a handler that only touches an atomic; no other preconditions.
+        REGISTERED.call_once(|| rc = unsafe { libc::pthread_atfork(None, None, Some(after_fork_in_child)) });
+        if rc != 0 {
+            return Err(PyValueError::new_err(format!("res_core: pthread_atfork failed with error {rc}")));
+        }
+    }
+    Ok(())
+}
 
 fn build_pool(threads: usize) -> PyResult<Arc<ThreadPool>> {
     ThreadPoolBuilder::new()
@@ -46,15 +77,27 @@ fn default_threads() -> PyResult<usize> {
     }
 }
 
+/// The pool of this process: built on first use, and rebuilt with the same number of threads
+/// in a `fork()`ed child, whose copy of the parent's pool has no workers. The parent's pool is
+/// leaked in the child, not dropped: dropping it would signal threads that do not exist, through
+/// locks a parent thread may have held at the fork.
 fn pool() -> PyResult<Arc<ThreadPool>> {
-    if let Some(p) = POOL.read().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?.as_ref() {
-        return Ok(p.clone());
+    let generation = FORK_GENERATION.load(Ordering::SeqCst);
+    if let Some((p, built_in)) = POOL.read().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?.as_ref() {
+        if *built_in == generation {
+            return Ok(p.clone());
+        }
     }
     let mut slot = POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?;
-    if slot.is_none() {
-        *slot = Some(build_pool(default_threads()?)?);
+    let threads = match slot.as_ref() {
+        Some((p, built_in)) if *built_in == generation => return Ok(p.clone()),
+        Some((p, _)) => p.current_num_threads(), // the parent's setting, kept in the child
+        None => default_threads()?,
+    };
+    if let Some(stale) = slot.replace((build_pool(threads)?, generation)) {
+        std::mem::forget(stale);
     }
-    Ok(slot.as_ref().expect("just set").clone())
+    Ok(slot.as_ref().expect("just set").0.clone())
 }
 
 /// Sets the number of threads the kernels use (default: RES_CORE_NUM_THREADS, else all cores).
@@ -64,7 +107,13 @@ fn set_num_threads(threads: usize) -> PyResult<()> {
         return Err(PyValueError::new_err(format!("set_num_threads: threads must be in [1, {MAX_THREADS}], got {threads}")));
     }
     let new = build_pool(threads)?;
-    *POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))? = Some(new);
+    let generation = FORK_GENERATION.load(Ordering::SeqCst);
+    let mut slot = POOL.write().map_err(|_| PyValueError::new_err("thread pool lock poisoned"))?;
+    match slot.replace((new, generation)) {
+        // a pool of the parent (this is a forked child): leak it, as in `pool`
+        Some(stale) if stale.1 != generation => std::mem::forget(stale),
+        _ => {}
+    }
     Ok(())
 }
 
@@ -85,7 +134,10 @@ fn run<R: Send>(py: Python<'_>, share: bool, work: impl FnOnce() -> Result<R, Ke
     } else {
         py.detach(|| kernels::tasks::sharing_with(&pool, work))
     };
-    result.map_err(|e| PyValueError::new_err(e.to_string()))
+    result.map_err(|e| match e {
+        KernelError::Alloc(message) => PyMemoryError::new_err(message),
+        other => PyValueError::new_err(other.to_string()),
+    })
 }
 
 /// Jobs of fewer tasks than this stay on the calling thread. A second thread saves at most half
@@ -102,6 +154,26 @@ fn worth_sharing_states(states: usize) -> bool {
 /// Whether a job over `steps` time steps (B·T) of the return kernels is worth sharing.
 fn worth_sharing_steps(steps: usize) -> bool {
     steps.div_ceil(STEPS_PER_TASK) >= MIN_TASKS_TO_SHARE
+}
+
+// ---------------------------------------------------------------------------------------------
+// Output buffers
+
+/// A zero-filled output buffer of `shape` (row-major) for `what` (the function and, when a
+/// size argument alone decides it, that argument), allocated fallibly: a size whose byte count
+/// overflows the address space is a `ValueError`, an allocation the system refuses a
+/// `MemoryError` (instead of Rust's abort on allocation failure). Sizes depend on user input
+/// (`subspace_mask`'s `n_actions` on nothing else), so every output goes through here.
+fn output<T: Clone>(what: &str, shape: &[usize], zero: T) -> PyResult<Vec<T>> {
+    let too_big = || PyValueError::new_err(format!("{what}: an output of shape {shape:?} exceeds the address space"));
+    let len = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(too_big)?;
+    let bytes = len.checked_mul(std::mem::size_of::<T>()).filter(|&b| b <= isize::MAX as usize).ok_or_else(too_big)?;
+    let mut buffer = Vec::new();
+    buffer
+        .try_reserve_exact(len)
+        .map_err(|_| PyMemoryError::new_err(format!("{what}: cannot allocate the output of shape {shape:?} ({bytes} bytes)")))?;
+    buffer.resize(len, zero);
+    Ok(buffer)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -253,7 +325,7 @@ fn greedy_actions_impl<'py, T: Real + Element>(
     let (qv, dims) = agent_view::<T>(q, "agent_qs")?;
     let av = avail_view(avail, dims)?;
     let (qs, avs) = (slice(&qv, "agent_qs")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
-    let mut out = vec![0i64; dims.states * dims.agents];
+    let mut out = output("greedy_actions", &[dims.states, dims.agents], 0i64)?;
     run(py, worth_sharing_states(dims.states), || kernels::greedy_actions(qs, avs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -287,7 +359,7 @@ fn subspace_mask<'py>(
     let dims = Dims::new(g.shape()[0], g.shape()[1], n_actions).map_err(|e| PyValueError::new_err(format!("greedy: {e}")))?;
     let av = avail_view(avail_actions, dims)?;
     let (gs, avs) = (slice(&g, "greedy")?, av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?);
-    let mut out = vec![false; dims.states * dims.per_state()];
+    let mut out = output(&format!("subspace_mask (n_actions = {n_actions})"), &[dims.states, dims.agents, dims.actions], false)?;
     run(py, worth_sharing_states(dims.states), || kernels::subspace_mask(gs, avs, dims, dedup, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -301,7 +373,7 @@ fn subspace_utilities_impl<'py, T: Real + Element>(
     let g = greedy_view(greedy)?;
     expect_shape(&g, "greedy", &[dims.states, dims.agents])?;
     let (qs, gs) = (slice(&qv, "agent_qs")?, slice(&g, "greedy")?);
-    let mut out = vec![T::zero(); dims.states * dims.per_state() * dims.agents];
+    let mut out = output("subspace_utilities", &[dims.states, dims.agents, dims.actions, dims.agents], T::zero())?;
     run(py, worth_sharing_states(dims.states), || kernels::subspace_utilities(qs, gs, dims, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -331,7 +403,7 @@ fn softmax_value_impl<'py, T: Real + Element>(
         expect_shape(m, "mask", &shape)?;
     }
     let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
-    let mut out = vec![T::zero(); shape[0]];
+    let mut out = output("softmax_value", &[shape[0]], T::zero())?;
     run(py, worth_sharing_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -371,8 +443,8 @@ fn qmix_subspace_target_impl<'py, T: Real + Element>(
     let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
     let (mw, mtw) = (m.weights()?, mt.weights()?);
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-    let mut out = vec![T::zero(); dims.states];
-    let mut greedy = vec![0i64; dims.states * dims.agents];
+    let mut out = output("qmix_subspace_target", &[dims.states], T::zero())?;
+    let mut greedy = output("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
     run(py, worth_sharing_states(dims.states), || {
         kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
     })?;
@@ -410,8 +482,8 @@ fn vdn_subspace_target_impl<'py, T: Real + Element>(
     let av = avail_view(avail, dims)?;
     let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
     let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-    let mut out = vec![T::zero(); dims.states];
-    let mut greedy = vec![0i64; dims.states * dims.agents];
+    let mut out = output("vdn_subspace_target", &[dims.states], T::zero())?;
+    let mut greedy = output("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
     run(py, worth_sharing_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
     Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
 }
@@ -446,7 +518,7 @@ fn full_space_target_impl<'py, T: Real + Element>(
     let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
     let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
     let (mw, mtw) = (m.weights()?, mt.weights()?);
-    let mut out = vec![T::zero(); dims.states];
+    let mut out = output("full_space_target", &[dims.states], T::zero())?;
     run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -491,7 +563,7 @@ fn discounted_returns_impl<'py, T: Real + Element>(
     let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
-    let mut out = vec![T::zero(); b * t];
+    let mut out = output("discounted_returns", &[b, t], T::zero())?;
     run(py, worth_sharing_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -523,7 +595,7 @@ fn td_lambda_targets_impl<'py, T: Real + Element>(
     let width = q.shape()[2];
     expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
     let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
-    let mut out = vec![T::zero(); b * steps * width];
+    let mut out = output("td_lambda_targets", &[b, steps, width], T::zero())?;
     run(py, worth_sharing_steps(b * steps * width), || {
         kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
     })?;
@@ -557,7 +629,7 @@ fn lambda_returns_impl<'py, T: Real + Element>(
     let v = same_shape_views::<T>(&[(rewards, "rewards"), (next_values, "next_values"), (terminated, "terminated"), (mask, "mask")])?;
     let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
     let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
-    let mut out = vec![T::zero(); b * t];
+    let mut out = output("lambda_returns", &[b, t], T::zero())?;
     run(py, worth_sharing_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
     Ok(PyArray1::from_vec(py, out))
 }
@@ -578,6 +650,7 @@ fn lambda_returns<'py>(
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    register_fork_handler()?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(greedy_actions, m)?)?;

@@ -2,6 +2,8 @@
 
 use thiserror::Error;
 
+use crate::real::Real;
+
 /// An input the kernels refuse. The bindings map `Shape` and `Value` to Python `ValueError`.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum KernelError {
@@ -17,6 +19,9 @@ pub enum KernelError {
     /// `mask` excludes every entry of a row of `softmax_value`.
     #[error("mask: row {row} excludes every entry, its softmax is undefined")]
     EmptyRow { row: usize },
+    /// The system refused a scratch buffer (the bindings map this to Python `MemoryError`).
+    #[error("{0}")]
+    Alloc(String),
 }
 
 pub type Result<T> = std::result::Result<T, KernelError>;
@@ -43,4 +48,29 @@ pub(crate) fn check_beta(beta: f64) -> Result<()> {
         return Err(KernelError::Value(format!("beta must be finite and >= 0, got {beta}")));
     }
     Ok(())
+}
+
+/// beta as the kernel's float type, checked: finite and >= 0 ([`check_beta`]) and finite in T
+/// (1e39 is a fine f64 but infinite as f32). Any such beta is safe: the softmaxes compute
+/// beta·(logit - max logit) <= 0, never beta·logit, which may overflow.
+pub(crate) fn beta_as<T: Real>(beta: f64) -> Result<T> {
+    check_beta(beta)?;
+    let b = T::of(beta);
+    if !b.is_finite() {
+        return Err(KernelError::Value(format!(
+            "beta = {beta} is not finite in {} (at most {:e})",
+            std::any::type_name::<T>(),
+            <T as num_traits::Float>::max_value().to_f64().unwrap_or(f64::MAX)
+        )));
+    }
+    Ok(b)
+}
+
+/// A buffer of `len` copies of `fill`, or [`KernelError::Alloc`] (naming `what`) if the system
+/// refuses the memory, instead of Rust's abort on allocation failure.
+pub(crate) fn try_filled<T: Clone>(what: &str, len: usize, fill: T) -> Result<Vec<T>> {
+    let mut buffer = Vec::new();
+    buffer.try_reserve_exact(len).map_err(|_| KernelError::Alloc(format!("{what}: cannot allocate {len} elements of scratch")))?;
+    buffer.resize(len, fill);
+    Ok(buffer)
 }

@@ -7,7 +7,7 @@
 
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::error::{check_beta, check_len, KernelError, Result};
+use crate::error::{beta_as, check_len, try_filled, KernelError, Result};
 #[cfg(target_arch = "x86_64")]
 use crate::packed;
 use crate::real::{elu, elu_fast, reduce_lanes, simd_dispatch, softmax_mean, OnlineSoftmax, Real, LANES};
@@ -385,6 +385,49 @@ impl<T: Real, const EF: usize> SubspaceQTot<T> for LanesQTot<T, EF> {
     }
 }
 
+/// Q_tot at the joint action (k for agent a, g for the others), from its full utility vector:
+/// sum_j elu(b1_j + sum_b u_b·w1[b, j])·w2_j + b2, b in order (one fused multiply-add per term).
+fn q_tot_of_entry<T: Real>(q: &[T], g: &[usize], k: usize, a: usize, action: usize, mix: &StateMix<'_, T>) -> T {
+    let e = mix.b1.len();
+    let mut total = T::zero();
+    for j in 0..e {
+        let mut h = mix.b1[j];
+        for (b, &gb) in g.iter().enumerate() {
+            let u = if b == a { q[a * k + action] } else { q[b * k + gb] };
+            h = u.mul_add(mix.w1[b * e + j], h);
+        }
+        total = elu_fast(h).mul_add(mix.w2[j], total);
+    }
+    total + mix.b2
+}
+
+/// Recomputes, from the full utility vectors, the Q_tot of the counted entries (in `out`, in
+/// entry order) of every agent a whose greedy utility q[a, g_a] is not finite. The rank-one
+/// update h(g) + (q[a, k] - q[a, g_a])·w1[a] of the fast paths holds only for a finite q[a, g_a]:
+/// a row of -inf utilities gives -inf - (-inf) = NaN where the joint action's own hidden layer
+/// is -inf, whose elu is -1 (what the torch reference computes). Costs one test per agent when
+/// every greedy utility is finite (always, but for such rows).
+#[inline(always)]
+fn at_infinite_greedy<T: Real>(q: &[T], g: &[usize], k: usize, mix: &StateMix<'_, T>, entries: &Entries, out: &mut [T]) {
+    if g.iter().enumerate().all(|(a, &ga)| q[a * k + ga].is_finite()) {
+        return;
+    }
+    recompute_infinite_greedy(q, g, k, mix, entries, out);
+}
+
+#[cold]
+#[inline(never)]
+fn recompute_infinite_greedy<T: Real>(q: &[T], g: &[usize], k: usize, mix: &StateMix<'_, T>, entries: &Entries, out: &mut [T]) {
+    let mut slot = 0;
+    for (i, _) in entries.counted[..g.len() * k].iter().enumerate().filter(|(_, &c)| c) {
+        let (a, action) = (i / k, i % k);
+        if !q[a * k + g[a]].is_finite() {
+            out[slot] = q_tot_of_entry(q, g, k, a, action, mix);
+        }
+        slot += 1;
+    }
+}
+
 /// The states `first..first + out.len()`, one after the other (the body of one task): greedy
 /// actions, the counted entries, Q_tot at them for the current network (logits) and the target
 /// network (values), and the softmax-weighted mean. Scratch is allocated once per task, none
@@ -408,14 +451,13 @@ fn fused_states<T: Real, Q: SubspaceQTot<T>>(args: &FusedArgs<'_, T>, first: usi
         entries.fill(&g, k, av, args.dedup);
         let (m, mt) = (args.mix.state(s, n), args.target_mix.state(s, n));
         let greedy_logit = eval.q_tot(q, &g, &m, &entries, &mut logits);
+        at_infinite_greedy(q, &g, k, &m, &entries, &mut logits);
         let greedy_value = eval.q_tot(qt, &g, &mt, &entries, &mut values);
+        at_infinite_greedy(qt, &g, k, &mt, &entries, &mut values);
         let (len, total) = (entries.len, entries.len + entries.greedy_copies);
         logits[len..total].fill(greedy_logit);
         values[len..total].fill(greedy_value);
-        for z in logits[..total].iter_mut() {
-            *z = args.beta * *z;
-        }
-        *o = softmax_mean(&logits[..total], &values[..total], &every[..total]);
+        *o = softmax_mean(&logits[..total], args.beta, &values[..total], &every[..total]);
         for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
             *dst = src as i64;
         }
@@ -565,7 +607,7 @@ pub fn qmix_subspace_target<T: Real>(
     out: &mut [T],
     greedy_out: &mut [i64],
 ) -> Result<()> {
-    check_beta(beta)?;
+    let beta = beta_as::<T>(beta)?;
     validate_subspace_buffers(agent_qs, target_agent_qs, avail, dims, out, greedy_out)?;
     mix.validate("mix", dims)?;
     target_mix.validate("target_mix", dims)?;
@@ -573,7 +615,7 @@ pub fn qmix_subspace_target<T: Real>(
         // Allowed in principle, but the scratch layout below assumes one E; say so clearly.
         return Err(KernelError::Shape(format!("target_mix.w1: embedding size {} differs from mix.w1's {}", target_mix.embed, mix.embed)));
     }
-    let args = FusedArgs { agent_qs, target_agent_qs, mix, target_mix, avail, dims, beta: T::of(beta), dedup };
+    let args = FusedArgs { agent_qs, target_agent_qs, mix, target_mix, avail, dims, beta, dedup };
     let n = dims.agents;
     tasks::for_each_task_pair(out, STATES_PER_TASK, greedy_out, STATES_PER_TASK * n, |task, out, greedy_out| {
         fused_task(&args, task * STATES_PER_TASK, out, greedy_out);
@@ -630,7 +672,7 @@ pub fn full_space_target<T: Real>(
     max_joint_actions: usize,
     out: &mut [T],
 ) -> Result<()> {
-    check_beta(beta)?;
+    let beta = beta_as::<T>(beta)?;
     let joint = joint_action_count(dims, max_joint_actions)?;
     let per = dims.per_state();
     check_len("agent_qs", agent_qs.len(), dims.states * per)?;
@@ -639,21 +681,32 @@ pub fn full_space_target<T: Real>(
     target_mix.validate("target_mix", dims)?;
     check_len("out", out.len(), dims.states)?;
     let (n, k) = (dims.agents, dims.actions);
-    let beta = T::of(beta);
+    // scratch of one state: blocks of at most JOINT_BLOCK joint actions (fewer if K**n is
+    // smaller); E comes from the caller, so the hidden block is allocated fallibly
+    let block = JOINT_BLOCK.min(joint);
+    let hidden_len = block
+        .checked_mul(mix.embed.max(target_mix.embed))
+        .ok_or_else(|| KernelError::Value(format!("mix.w1: embedding size {} overflows the scratch", mix.embed)))?;
+    let refused = std::sync::Mutex::new(None);
     // One task per state: a state is K**n joint actions, enough work to schedule on its own.
     tasks::for_each_item(out, 1, 1, |s, o| {
         let o = &mut o[0];
         let q = &agent_qs[s * per..(s + 1) * per];
         let qt = &target_agent_qs[s * per..(s + 1) * per];
         let (m, mt) = (mix.state(s, n), target_mix.state(s, n));
-        let mut u = vec![T::zero(); JOINT_BLOCK * n];
-        let mut ut = vec![T::zero(); JOINT_BLOCK * n];
-        let mut hidden = vec![T::zero(); JOINT_BLOCK * mix.embed.max(target_mix.embed)];
-        let (mut logits, mut values) = (vec![T::zero(); JOINT_BLOCK], vec![T::zero(); JOINT_BLOCK]);
-        let mut acc = OnlineSoftmax::new();
+        let scratch = |len| try_filled("full_space_target", len, T::zero());
+        let (mut u, mut ut, mut hidden) = match (scratch(block * n), scratch(block * n), scratch(hidden_len)) {
+            (Ok(u), Ok(ut), Ok(hidden)) => (u, ut, hidden),
+            (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
+                *refused.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                return;
+            }
+        };
+        let (mut logits, mut values) = (vec![T::zero(); block], vec![T::zero(); block]);
+        let mut acc = OnlineSoftmax::new(beta);
         let mut start = 0;
         while start < joint {
-            let rows = JOINT_BLOCK.min(joint - start);
+            let rows = block.min(joint - start);
             for r in 0..rows {
                 // Joint action index in row-major order over agents: agent n-1 varies fastest.
                 let mut code = start + r;
@@ -667,13 +720,16 @@ pub fn full_space_target<T: Real>(
             mix_block(&u, rows, n, &m, &mut hidden, &mut logits);
             mix_block(&ut, rows, n, &mt, &mut hidden, &mut values);
             for r in 0..rows {
-                acc.push(beta * logits[r], values[r]);
+                acc.push(logits[r], values[r]);
             }
             start += rows;
         }
         *o = acc.value();
     });
-    Ok(())
+    match refused.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
 }
 
 #[cfg(test)]
@@ -839,6 +895,58 @@ mod tests {
                 let want = naive(&q, &tq, &w, &tw, avail, s, n, k, e, beta, dedup);
                 for (i, (a, b)) in out.iter().zip(&want).enumerate() {
                     assert!((a - b).abs() <= 1e-11 * (1.0 + b.abs()), "n={n} K={k} E={e} state {i}: {a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn infinite_greedy_utilities_are_computed_from_the_joint_action() {
+        // a whole agent row of -inf (current side, target side), a target row that is -inf at
+        // the greedy action only, and +inf: the plain computation (every entry's hidden layer
+        // from its full utility vector, elu(-inf) = -1) is finite where the rank-one update
+        // alone gives -inf - (-inf) = NaN. K = 5 and 20 (8- and 16-lane layouts), E = 32 and 7.
+        for &(n, k, e) in &[(3, 5, 32), (4, 20, 7)] {
+            let s = 6;
+            let mut q: Vec<f64> = noise(41, s * n * k).iter().map(|x| 3.0 * x).collect();
+            let mut tq: Vec<f64> = noise(42, s * n * k).iter().map(|x| 3.0 * x).collect();
+            let (w, tw) = (weights(43, s, n, e), weights(44, s, n, e));
+            let row = |state: usize, agent: usize| (state * n + agent) * k..(state * n + agent + 1) * k;
+            q[row(0, 1)].fill(f64::NEG_INFINITY); // state 0: current side
+            tq[row(1, 2)].fill(f64::NEG_INFINITY); // state 1: target side
+            q[row(2, 0)].fill(f64::NEG_INFINITY); // state 2: both sides, two agents
+            tq[row(2, 1)].fill(f64::NEG_INFINITY);
+            let greedy_of = |qs: &[f64]| (0..k).fold(0, |b, kk| if qs[kk] > qs[b] { kk } else { b });
+            let g3 = greedy_of(&q[row(3, 0)]);
+            tq[row(3, 0).start + g3] = f64::NEG_INFINITY; // state 3: target -inf at the greedy action only
+            let g4 = greedy_of(&q[row(4, 1)]);
+            tq[row(4, 1).start + g4] = f64::INFINITY; // state 4: +inf at the greedy action, target side
+            let mix = QMixWeights { w1: &w[0], b1: &w[1], w2: &w[2], b2: &w[3], embed: e };
+            let tmix = QMixWeights { w1: &tw[0], b1: &tw[1], w2: &tw[2], b2: &tw[3], embed: e };
+            let dims = Dims::new(s, n, k).unwrap();
+            for (dedup, beta) in [(false, 0.05), (true, 5.0)] {
+                let (mut out, mut g) = (vec![0.0; s], vec![0i64; s * n]);
+                qmix_subspace_target(&q, &tq, mix, tmix, None, dims, beta, dedup, &mut out, &mut g).unwrap();
+                let want = naive(&q, &tq, &w, &tw, None, s, n, k, e, beta, dedup);
+                for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                    // states 0-3 are finite (elu(-inf) = -1); state 4's greedy target is +inf
+                    assert_eq!(b.is_finite(), i != 4, "the plain computation, state {i}: {b}");
+                    assert!(a == b || (a - b).abs() <= 1e-11 * (1.0 + b.abs()), "n={n} K={k} E={e} state {i}: {a} vs {b}");
+                }
+                // f32 takes the packed path where the CPU has AVX-512: same cases, same rule
+                let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+                let (q32, tq32, w32, tw32) = (f(&q), f(&tq), w.clone().map(|v| f(&v)), tw.clone().map(|v| f(&v)));
+                let mix32 = QMixWeights { w1: &w32[0], b1: &w32[1], w2: &w32[2], b2: &w32[3], embed: e };
+                let tmix32 = QMixWeights { w1: &tw32[0], b1: &tw32[1], w2: &tw32[2], b2: &tw32[3], embed: e };
+                let (mut out32, mut g32) = (vec![0f32; s], vec![0i64; s * n]);
+                qmix_subspace_target(&q32, &tq32, mix32, tmix32, None, dims, beta, dedup, &mut out32, &mut g32).unwrap();
+                // (not state 4: a weight that underflows to 0 in f32 times a value of +inf is NaN,
+                // in torch as here)
+                for (i, (a, b)) in out32.iter().zip(&want).enumerate().filter(|(i, _)| *i != 4) {
+                    assert!(
+                        *a as f64 == *b || (*a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                        "f32 n={n} K={k} E={e} state {i}: {a} vs {b}"
+                    );
                 }
             }
         }

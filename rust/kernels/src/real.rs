@@ -231,33 +231,43 @@ pub(crate) fn has_avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("bmi2")
 }
 
-/// Online max-shifted accumulation of sum_i exp(z_i) v_i / sum_i exp(z_i).
+/// Online max-shifted accumulation of sum_i exp(beta·(l_i - m)) v_i / sum_i exp(beta·(l_i - m)),
+/// m = max_i l_i.
 ///
-/// One pass, no buffer: when a larger z arrives, the running sums are rescaled by
-/// exp(m_old - m_new), so no exponent is ever positive. NaN in z or v poisons the result.
+/// One pass, no buffer: when a larger logit arrives, the running sums are rescaled by
+/// exp(beta·(m_old - m_new)), so no exponent is ever positive. The shift is taken on the logits,
+/// before the product with beta: beta·l may overflow (beta = 1e38 in f32), beta·(l - m) <= 0
+/// never does, and a huge beta gives the limit, the mean value at the largest logits. NaN in l
+/// or v poisons the result.
 #[derive(Clone, Copy, Debug)]
 pub struct OnlineSoftmax<T> {
+    beta: T,
     max: T,
     weight_sum: T,
     weighted_values: T,
+    empty: bool,
 }
 
 impl<T: Real> OnlineSoftmax<T> {
+    /// An empty accumulator for inverse temperature `beta` (finite, >= 0).
     #[inline(always)]
-    pub fn new() -> Self {
-        Self { max: T::neg_infinity(), weight_sum: T::zero(), weighted_values: T::zero() }
+    pub fn new(beta: T) -> Self {
+        Self { beta, max: T::neg_infinity(), weight_sum: T::zero(), weighted_values: T::zero(), empty: true }
     }
 
-    /// Adds the entry with logit `z` (already multiplied by beta) and value `v`.
+    /// Adds the entry with logit `l` (not multiplied by beta) and value `v`.
     #[inline(always)]
-    pub fn push(&mut self, z: T, v: T) {
-        if z > self.max {
-            let scale = (self.max - z).exp();
+    pub fn push(&mut self, l: T, v: T) {
+        if self.empty {
+            // the first entry is the maximum so far, whatever it is (-inf included)
+            (self.max, self.weight_sum, self.weighted_values, self.empty) = (l, T::one(), v, false);
+        } else if l > self.max {
+            let scale = (self.beta * (self.max - l)).exp();
             self.weight_sum = self.weight_sum * scale + T::one();
             self.weighted_values = self.weighted_values * scale + v;
-            self.max = z;
+            self.max = l;
         } else {
-            let w = (z - self.max).exp();
+            let w = (self.beta * (l - self.max)).exp();
             self.weight_sum += w;
             self.weighted_values += w * v;
         }
@@ -270,19 +280,16 @@ impl<T: Real> OnlineSoftmax<T> {
     }
 }
 
-impl<T: Real> Default for OnlineSoftmax<T> {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
 /// Two-pass max-shifted softmax-weighted mean over the entries with `keep[i]`:
-/// sum exp(z_i - m) v_i / sum exp(z_i - m), m = max z_i; `z` holds beta·logits. Branch-free and
+/// sum exp(beta·(l_i - m)) v_i / sum exp(beta·(l_i - m)), m = max l_i over the kept entries.
+/// The shift is taken on the logits, before the product with beta, so no finite beta overflows
+/// (beta·l may, beta·(l - m) <= 0 does not; see [`OnlineSoftmax`]). Branch-free and
 /// vectorizable: lane-wise maxima, exps and sums over `LANES` accumulators (a fixed order), entries not kept replaced by 0 after the product, so
-/// whatever they hold (stale numbers, inf, NaN) never reaches the result. NaN in a kept z or v
-/// poisons the result (exp(NaN - m) is NaN).
+/// whatever they hold (stale numbers, inf, NaN) never reaches the result. NaN in a kept l or v
+/// poisons the result (exp(NaN) is NaN).
 #[inline(always)]
-pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool]) -> T {
+pub(crate) fn softmax_mean<T: Real>(l: &[T], beta: T, v: &[T], keep: &[bool]) -> T {
+    let z = l;
     let len = z.len();
     let (v, keep) = (&v[..len], &keep[..len]);
     // full chunks of LANES entries, then the last partial one padded (not kept) to a full chunk,
@@ -318,7 +325,7 @@ pub(crate) fn softmax_mean<T: Real>(z: &[T], v: &[T], keep: &[bool]) -> T {
     let (mut ws, mut wv) = ([T::zero(); LANES], [T::zero(); LANES]);
     let mut sum_step = |zz: &[T; LANES], vv: &[T; LANES], kk: &[bool; LANES]| {
         for l in 0..LANES {
-            let e = T::exp_nonpositive(zz[l] - m);
+            let e = T::exp_nonpositive(beta * (zz[l] - m));
             let (wl, wvl) = if kk[l] { (e, e * vv[l]) } else { (T::zero(), T::zero()) };
             ws[l] += wl;
             wv[l] += wvl;
@@ -397,10 +404,28 @@ mod tests {
     fn softmax_mean_two_pass() {
         let z = [0.0, 3f64.ln(), 5.0];
         let v = [10.0, 20.0, f64::NAN];
-        let got = softmax_mean(&z, &v, &[true, true, false]);
+        let got = softmax_mean(&z, 1.0, &v, &[true, true, false]);
         assert!((got - 17.5).abs() < 1e-14);
-        assert!(softmax_mean(&z, &v, &[true, true, true]).is_nan());
+        assert!(softmax_mean(&z, 1.0, &v, &[true, true, true]).is_nan());
         let z = [f64::NAN, 0.0];
-        assert!(softmax_mean(&z, &[1.0, 1.0], &[true, true]).is_nan());
+        assert!(softmax_mean(&z, 1.0, &[1.0, 1.0], &[true, true]).is_nan());
+    }
+
+    #[test]
+    fn overflowing_beta_gives_the_mean_at_the_largest_logits() {
+        // beta·l overflows f32 (1e38·4 = inf); the limit beta -> inf is the mean of the values at
+        // the maximal logits: (2 + 6) / 2 = 4
+        let (l, v) = ([4.0f32, 4.0, 3.0, -2.0], [2.0f32, 6.0, 100.0, -100.0]);
+        assert_eq!(softmax_mean(&l, 1e38, &v, &[true; 4]), 4.0);
+        let mut acc = OnlineSoftmax::new(1e38f32);
+        for (&li, &vi) in l.iter().zip(&v) {
+            acc.push(li, vi);
+        }
+        assert_eq!(acc.value(), 4.0);
+        // a first logit of -inf does not poison the online sums (its weight becomes 0)
+        let mut acc = OnlineSoftmax::new(1.0f64);
+        acc.push(f64::NEG_INFINITY, 7.0);
+        acc.push(0.0, 1.0);
+        assert_eq!(acc.value(), 1.0);
     }
 }

@@ -1,6 +1,6 @@
 //! Max-shifted softmax-weighted sums over the last axis (Eq. 19 with precomputed Q_tot values).
 
-use crate::error::{check_beta, check_len, KernelError, Result};
+use crate::error::{beta_as, check_len, KernelError, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
 use crate::tasks::{self, STATES_PER_TASK};
 
@@ -13,24 +13,21 @@ struct SoftmaxArgs<'a, T> {
     beta: T,
 }
 
-/// Rows `first..first + out.len()`: beta·logits of a row into scratch, then the two-pass
-/// max-shifted softmax (vectorized exps). Scratch is allocated once per task.
+/// Rows `first..first + out.len()`: the two-pass max-shifted softmax of each row (vectorized
+/// exps). The mask scratch is allocated once per task.
 #[inline(always)]
 fn softmax_task_body<T: Real>(args: &SoftmaxArgs<'_, T>, first: usize, out: &mut [T]) {
     let m = args.width;
-    let (mut z, mut keep) = (vec![T::zero(); m], vec![true; m]);
+    let mut keep = vec![true; m];
     for (i, o) in out.iter_mut().enumerate() {
         let r = first + i;
         let (lg, vs) = (&args.logits[r * m..(r + 1) * m], &args.values[r * m..(r + 1) * m]);
-        for (zj, &l) in z.iter_mut().zip(lg) {
-            *zj = args.beta * l;
-        }
         if let Some(mask) = args.mask {
             for (kj, &b) in keep.iter_mut().zip(&mask[r * m..(r + 1) * m]) {
                 *kj = b != 0;
             }
         }
-        *o = softmax_mean(&z, vs, &keep);
+        *o = softmax_mean(lg, args.beta, vs, &keep);
     }
 }
 
@@ -38,8 +35,8 @@ simd_dispatch!(fn softmax_task<T>(args: &SoftmaxArgs<'_, T>, first: usize, out: 
 
 /// `out[r] = sum_j softmax(beta·logits[r, :])_j · values[r, j]` over the entries with `mask[r, j] != 0`.
 ///
-/// Shapes: logits, values, mask (R, M) row-major; out (R). The softmax is max-shifted, so any
-/// finite beta·logit is safe. A row whose mask excludes every entry is an error.
+/// Shapes: logits, values, mask (R, M) row-major; out (R). The softmax is max-shifted on the
+/// logits (beta·(l - max l)), so any beta finite in T is safe, even where beta·l overflows. A row whose mask excludes every entry is an error.
 pub fn softmax_value<T: Real>(
     logits: &[T],
     values: &[T],
@@ -49,7 +46,7 @@ pub fn softmax_value<T: Real>(
     beta: f64,
     out: &mut [T],
 ) -> Result<()> {
-    check_beta(beta)?;
+    let beta = beta_as::<T>(beta)?;
     check_len("logits", logits.len(), rows * width)?;
     check_len("values", values.len(), rows * width)?;
     check_len("out", out.len(), rows)?;
@@ -64,7 +61,7 @@ pub fn softmax_value<T: Real>(
     if width == 0 && rows > 0 {
         return Err(KernelError::Shape("logits: the last axis is empty, its softmax is undefined".into()));
     }
-    let args = SoftmaxArgs { logits, values, mask, width, beta: T::of(beta) };
+    let args = SoftmaxArgs { logits, values, mask, width, beta };
     tasks::for_each_task(out, STATES_PER_TASK, |task, out| softmax_task(&args, task * STATES_PER_TASK, out));
     Ok(())
 }

@@ -21,6 +21,10 @@ impl Dims {
         if agents == 0 || actions == 0 {
             return Err(KernelError::Shape(format!("agent_qs: need at least one agent and one action, got n={agents}, K={actions}")));
         }
+        // every buffer index is below S·n·K·n (subspace_utilities' output): it must not wrap
+        if states.checked_mul(agents).and_then(|x| x.checked_mul(actions)).and_then(|x| x.checked_mul(agents)).is_none() {
+            return Err(KernelError::Value(format!("S·n·K·n = {states}·{agents}·{actions}·{agents} overflows the address space")));
+        }
         Ok(Self { states, agents, actions })
     }
 

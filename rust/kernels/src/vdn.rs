@@ -1,6 +1,6 @@
 //! The RES target for VDN (Q_tot = sum of utilities) over the greedy subspace.
 
-use crate::error::{check_beta, Result};
+use crate::error::{beta_as, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
 use crate::subspace::{counts, greedy_of_state, validate_subspace_buffers, Dims};
 use crate::tasks::{self, STATES_PER_TASK};
@@ -37,14 +37,31 @@ fn vdn_task_body<T: Real>(args: &VdnArgs<'_, T>, first: usize, out: &mut [T], gr
             for kk in 0..k {
                 let j = a * k + kk;
                 keep[j] = counts(av, &g, a, kk, k, args.dedup);
-                z[j] = args.beta * (greedy_sum + (q[j] - qg));
+                z[j] = greedy_sum + (q[j] - qg);
                 v[j] = target_greedy_sum + (qt[j] - qtg);
             }
+            // greedy_sum + (q[j] - qg) is the joint action's sum only for a finite qg (a row of
+            // -inf would give -inf - -inf = NaN): then sum the utilities themselves, as torch does
+            if !qg.is_finite() {
+                direct_sums(q, &g, a, k, &mut z[a * k..(a + 1) * k]);
+            }
+            if !qtg.is_finite() {
+                direct_sums(qt, &g, a, k, &mut v[a * k..(a + 1) * k]);
+            }
         }
-        *o = softmax_mean(&z, &v, &keep);
+        *o = softmax_mean(&z, args.beta, &v, &keep);
         for (dst, &src) in greedy_out[i * n..(i + 1) * n].iter_mut().zip(&g) {
             *dst = src as i64;
         }
+    }
+}
+
+/// out[k] = sum_b q[b, g_b] with agent a's term replaced by q[a, k]: the VDN Q_tot of agent a's
+/// K subspace entries, summed from the utilities (for a non-finite q[a, g_a]; rare).
+#[cold]
+fn direct_sums<T: Real>(q: &[T], g: &[usize], a: usize, k: usize, out: &mut [T]) {
+    for (kk, o) in out.iter_mut().enumerate() {
+        *o = g.iter().enumerate().fold(T::zero(), |acc, (b, &gb)| acc + if b == a { q[a * k + kk] } else { q[b * k + gb] });
     }
 }
 
@@ -65,9 +82,9 @@ pub fn vdn_subspace_target<T: Real>(
     out: &mut [T],
     greedy_out: &mut [i64],
 ) -> Result<()> {
-    check_beta(beta)?;
+    let beta = beta_as::<T>(beta)?;
     validate_subspace_buffers(agent_qs, target_agent_qs, avail, dims, out, greedy_out)?;
-    let args = VdnArgs { agent_qs, target_agent_qs, avail, dims, beta: T::of(beta), dedup };
+    let args = VdnArgs { agent_qs, target_agent_qs, avail, dims, beta, dedup };
     let n = dims.agents;
     tasks::for_each_task_pair(out, STATES_PER_TASK, greedy_out, STATES_PER_TASK * n, |task, out, greedy_out| {
         vdn_task(&args, task * STATES_PER_TASK, out, greedy_out)
@@ -91,5 +108,26 @@ mod tests {
         // dedup: (1,0) is the greedy copy of agent 1 -> mean of 1, 3, 3
         vdn_subspace_target(&q, &q, None, Dims::new(1, 2, 2).unwrap(), 0.0, true, &mut out, &mut g).unwrap();
         assert!((out[0] - 7.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn target_row_of_minus_inf_sums_to_minus_inf() {
+        // target agent 1 all -inf: every joint action's target sum is -inf (not -inf - -inf = NaN)
+        let q = [0.0, 2.0, 1.0, 0.5f64];
+        let tq = [1.0, 1.0, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        let (mut out, mut g) = ([0.0], [0i64; 2]);
+        vdn_subspace_target(&q, &tq, None, Dims::new(1, 2, 2).unwrap(), 1.0, false, &mut out, &mut g).unwrap();
+        assert_eq!(out[0], f64::NEG_INFINITY);
+        // -inf only at the greedy action of target agent 1 (g = (1, 0)): the entry (1, 1) is finite,
+        // 1 + 3 = 4, and holds all the weight at a huge beta... of the current logits, which
+        // prefer (0, 1), (1, 0) (2 + 1 = 3) over (1, 1) (2.5) and (0, 0) (1): values -inf there
+        let tq = [1.0, 1.0, f64::NEG_INFINITY, 3.0];
+        vdn_subspace_target(&q, &tq, None, Dims::new(1, 2, 2).unwrap(), 0.0, true, &mut out, &mut g).unwrap();
+        assert_eq!(out[0], f64::NEG_INFINITY, "the greedy entry's target is -inf");
+        let mask_free = [1u8, 1, 0, 1]; // drop (1, 0): the greedy copy of agent 1 counts via agent 0 only
+        vdn_subspace_target(&q, &tq, Some(&mask_free), Dims::new(1, 2, 2).unwrap(), 0.0, false, &mut out, &mut g).unwrap();
+        assert_eq!(g, [1, 1]);
+        // g = (1, 1) now: entries (0, 0): 1 + 3 = 4, (0, 1) greedy: 1 + 3 = 4, (1, 1) greedy: 4 -> mean 4
+        assert!((out[0] - 4.0).abs() < 1e-12, "{}", out[0]);
     }
 }
