@@ -137,10 +137,17 @@ def scalar(value: object, name: str) -> float:
     return float(value)
 
 
-def check_beta(beta: object) -> float:
+def check_beta(beta: object, dtype: Optional[torch.dtype] = None) -> float:
+    """beta, finite and >= 0, and finite in `dtype` if given (1e39 is infinite in float32).
+
+    Any such beta is safe: both backends compute softmax(beta·l) as exp(beta·(l - max l)), never
+    beta·l, which may overflow; a huge beta gives the limit, the mean value at the largest logits.
+    """
     value = scalar(beta, "beta")
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"beta: expected a finite number >= 0, got {value}")
+    if dtype is not None and value > torch.finfo(dtype).max:
+        raise ValueError(f"beta: {value} is not finite in {dtype} (at most {torch.finfo(dtype).max})")
     return value
 
 

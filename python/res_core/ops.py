@@ -173,11 +173,13 @@ def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = 
         greedy: int64 (..., n).
         avail_actions: (..., n, K) bool, or None (then give K as `n_actions`).
         dedup: count the greedy joint action once.
+        n_actions: K, an integer >= 1 (a float or bool is a TypeError), when avail_actions is None.
     Returns:
         bool (..., n, K).
     """
     k = ref._mask_actions(avail_actions, n_actions)
     g = ref.check_greedy(greedy, k)
+    ref.check_mask_size(g, k)
     avail = ref._mask_avail(avail_actions, g, k)
     if v.backend_for(backend, *[t for t in (g, avail) if t is not None]) == "torch":
         return ref._subspace_mask(g, k, avail, bool(dedup))
@@ -202,7 +204,9 @@ def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask:
 
     Args:
         logits, values: (..., M) float32/float64, same shape and dtype.
-        beta: inverse temperature, finite and >= 0 (0: plain mean; large: the max).
+        beta: inverse temperature, finite and >= 0 (0: plain mean; large: the max). Computed as
+            exp(beta·(l - max l)), so any beta finite in the dtype is safe, even where beta·l
+            overflows (the result is then the mean value at the largest logits).
         mask: (..., M) bool or None; every row needs one True entry.
     Returns:
         (...), the input dtype.
@@ -286,7 +290,10 @@ def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix
     For small problems, ablations, and the approximation gap of Theorem 1 (appendix B.1).
 
     Args:
-        as `qmix_subspace_target` (no avail_actions); max_joint_actions: refuse K**n above it.
+        as `qmix_subspace_target` (no avail_actions); max_joint_actions: refuse K**n above it
+        (ValueError). The limit is per state: the batch adds time, not memory (the Rust kernel
+        streams 512 joint actions at a time per state; the torch backend evaluates the states
+        in chunks of about `reference.FULL_SPACE_CHUNK_ELEMENTS` elements).
     Returns:
         (...), the input dtype.
     """

@@ -11,6 +11,9 @@ an autograd graph. Functions prefixed `_` take already validated tensors.
 
 from __future__ import annotations
 
+import math
+import numbers
+import sys
 from typing import Optional
 
 import torch
@@ -89,11 +92,11 @@ def _subspace_mask(greedy: torch.Tensor, k: int, avail: Optional[torch.Tensor], 
 
 
 def _softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask: Optional[torch.Tensor]) -> torch.Tensor:
-    z = beta * logits
-    if mask is not None:
-        z = z.masked_fill(~mask, float("-inf"))
-    shift = z.amax(dim=-1, keepdim=True)  # max-shift: no positive exponent
-    weights = torch.exp(z - shift)
+    counted = logits if mask is None else logits.masked_fill(~mask, float("-inf"))  # (..., M)
+    shift = counted.amax(dim=-1, keepdim=True)  # (..., 1), the largest counted logit
+    # shifted on the logits, then scaled: beta·(l - max l) <= 0 for any finite beta, where
+    # beta·l itself may overflow (1e38·4 in float32); masked entries are dropped below
+    weights = torch.exp(beta * (logits - shift))  # (..., M)
     weighted = weights * values
     if mask is not None:
         weights = weights.masked_fill(~mask, 0.0)
@@ -132,18 +135,40 @@ def _joint_actions(n: int, k: int, device: torch.device) -> torch.Tensor:
     return torch.stack(grids, dim=-1).reshape(-1, n)
 
 
+FULL_SPACE_CHUNK_ELEMENTS = 2**24
+"""Elements of intermediate tensors `_full_space_target` holds at a time (about 64 MB in
+float32): it evaluates the states in chunks, so that the batch adds time, not memory."""
+
+
+def full_space_chunk_states(n: int, k: int, e: int) -> int:
+    """States per chunk of `_full_space_target`: the joint-action utilities (J, n), hidden layer
+    (J, E) and its elu, and a few (J) vectors of a state, J = K**n, within FULL_SPACE_CHUNK_ELEMENTS."""
+    per_state = k**n * (n + 2 * e + 4)
+    return max(1, FULL_SPACE_CHUNK_ELEMENTS // per_state)
+
+
 def _full_space_target(agent_qs, target_agent_qs, mix, target_mix, beta):
-    n, k = agent_qs.shape[-2:]
+    lead, (n, k), e = agent_qs.shape[:-2], agent_qs.shape[-2:], mix.w1.shape[-1]
+    states = math.prod(lead)
     joint = _joint_actions(n, k, agent_qs.device)  # (J, n)
     agents = torch.arange(n, device=agent_qs.device)
-    logits = mix_q_tot(agent_qs[..., agents, joint], mix)  # (..., J)
-    values = mix_q_tot(target_agent_qs[..., agents, joint], target_mix)  # (..., J)
-    return _softmax_value(logits, values, beta, None)
+    q, tq = agent_qs.reshape(states, n, k), target_agent_qs.reshape(states, n, k)  # (S, n, K)
+    flat = [QMixWeights(w.w1.reshape(states, n, e), w.b1.reshape(states, e), w.w2.reshape(states, e), w.b2.reshape(states))
+            for w in (mix, target_mix)]  # w1 (S, n, E), b1 (S, E), w2 (S, E), b2 (S)
+    chunk = full_space_chunk_states(n, k, e)
+    out = []
+    for first in range(0, states, chunk):
+        part = slice(first, first + chunk)
+        m, tm = (QMixWeights(*(x[part] for x in w)) for w in flat)
+        logits = mix_q_tot(q[part][:, agents, joint], m)  # (chunk, J)
+        values = mix_q_tot(tq[part][:, agents, joint], tm)  # (chunk, J)
+        out.append(_softmax_value(logits, values, beta, None))  # (chunk,)
+    return (torch.cat(out) if out else agent_qs.new_zeros(0)).reshape(lead)  # (...)
 
 
 def _discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
-    out = torch.zeros_like(rewards)  # (B, T)
-    running = torch.zeros_like(rewards[:, 0])  # (B,)
+    out = torch.zeros_like(rewards)  # (B, T); T = 0 gives the empty (B, 0)
+    running = rewards.new_zeros(rewards.shape[0])  # (B,)
     valid = mask != 0
     for t in range(rewards.shape[1] - 1, -1, -1):
         running = torch.where(valid[:, t], rewards[:, t] + gamma * running, torch.zeros_like(running))
@@ -165,8 +190,8 @@ def _td_lambda_targets(rewards, terminated, mask, target_qs, gamma, td_lambda):
 def _lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
     out = torch.zeros_like(rewards)  # (B, T)
     valid = mask != 0
-    next_return = torch.zeros_like(rewards[:, 0])  # (B,)
-    next_valid = torch.zeros_like(valid[:, 0])
+    next_return = rewards.new_zeros(rewards.shape[0])  # (B,); T = 0 gives the empty (B, 0)
+    next_valid = valid.new_zeros(valid.shape[0])  # (B,)
     for t in range(rewards.shape[1] - 1, -1, -1):
         tail = torch.where(next_valid, next_return, next_values[:, t])  # bootstrap at the cut
         g = rewards[:, t] + gamma * (1 - terminated[:, t]) * ((1 - td_lambda) * next_values[:, t] + td_lambda * tail)
@@ -188,7 +213,7 @@ def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_
     tm = v.mix_weights(target_mix, "target_mix", q) if target_mix is not None else None
     if m is not None and tm is not None and m.w1.shape[-1] != tm.w1.shape[-1]:
         raise ValueError(f"target_mix.w1: embedding size {tm.w1.shape[-1]} differs from mix.w1's {m.w1.shape[-1]}")
-    return q, tq, m, tm, v.check_beta(beta), v.avail_tensor(avail_actions, q, each_agent=each_agent)
+    return q, tq, m, tm, v.check_beta(beta, q.dtype), v.avail_tensor(avail_actions, q, each_agent=each_agent)
 
 
 def check_greedy(greedy: object, k: Optional[int] = None, lead: Optional[tuple] = None) -> torch.Tensor:
@@ -223,7 +248,7 @@ def check_softmax_args(logits, values, beta, mask, *, each_row=True):
             mk = mk != 0
         if each_row:
             check_mask_rows(mk)
-    return lg, vs, v.check_beta(beta), mk
+    return lg, vs, v.check_beta(beta, lg.dtype), mk
 
 
 def check_mask_rows(mask: Optional[torch.Tensor]) -> None:
@@ -289,20 +314,35 @@ def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = 
     """Which entries (..., n, K) of the greedy subspace count; see `res_core.subspace_mask`."""
     k = _mask_actions(avail_actions, n_actions)
     g = check_greedy(greedy, k)
+    check_mask_size(g, k)
     avail = _mask_avail(avail_actions, g, k)
     return _subspace_mask(g, k, avail, bool(dedup))
 
 
 def _mask_actions(avail_actions, n_actions) -> int:
+    """K of `subspace_mask`: avail_actions' last dimension, else `n_actions`, an integer >= 1
+    (not a float, which would be truncated, nor a bool)."""
     if avail_actions is not None:
         if not isinstance(avail_actions, torch.Tensor) or avail_actions.dim() < 2:
             raise ValueError("avail_actions: expected a tensor of shape (..., n, K)")
         return int(avail_actions.shape[-1])
     if n_actions is None:
         raise ValueError("subspace_mask: pass avail_actions or n_actions to give K")
-    if int(n_actions) < 1:
+    if isinstance(n_actions, bool) or not isinstance(n_actions, numbers.Integral):
+        raise TypeError(f"n_actions: expected an integer K >= 1, got {n_actions!r} ({type(n_actions).__name__})")
+    if n_actions < 1:
         raise ValueError(f"n_actions: expected K >= 1, got {n_actions}")
     return int(n_actions)
+
+
+def check_mask_size(greedy: torch.Tensor, k: int) -> None:
+    """Refuses a mask (..., n, K) of more bytes than an address space holds (from a huge
+    `n_actions`): ValueError, where an allocation that is merely too large for this machine is
+    left to fail as it does (MemoryError on the Rust backend, RuntimeError from torch)."""
+    elements = greedy.numel() * k
+    if elements > sys.maxsize:
+        raise ValueError(f"n_actions: K = {k} makes the mask {tuple(greedy.shape) + (k,)} ({elements} elements) "
+                         "larger than the address space")
 
 
 def _mask_avail(avail_actions, greedy, k):
@@ -329,16 +369,34 @@ def vdn_subspace_target(agent_qs, target_agent_qs, beta, *, avail_actions=None, 
     return _vdn_subspace_target(q, tq, b, avail, bool(dedup))
 
 
+def _count_str(count: int) -> str:
+    """An integer for a message: exact when short, else its order of magnitude (str() of a
+    huge int raises past Python's 4300-digit limit)."""
+    return str(count) if count < 10**18 else f"about 10**{math.log10(count):.1f}"
+
+
 def check_joint_actions(agent_qs: torch.Tensor, max_joint_actions: int) -> int:
-    """The number of joint actions K**n, refused above `max_joint_actions`."""
+    """The number of joint actions K**n of one state, refused above `max_joint_actions`.
+
+    Compared as n·log2(K) against log2(max_joint_actions) first, so that K**n is computed only
+    when it is close to the limit (2**20000 would be a 6000-digit integer). The limit is per
+    state: the batch adds time, not memory (the Rust kernel streams blocks of 512 joint actions
+    per state, the torch reference evaluates the states in chunks, `full_space_chunk_states`).
+    """
     if isinstance(max_joint_actions, bool) or not isinstance(max_joint_actions, int) or max_joint_actions < 1:
         raise ValueError(f"max_joint_actions: expected an integer >= 1, got {max_joint_actions!r}")
     n, k = agent_qs.shape[-2:]
-    if k**n > max_joint_actions:
+    # clearly above the limit: refused without the exact power; else K**n <= 4·max_joint_actions
+    if n * math.log2(k) > math.log2(max_joint_actions) + 1 or k**n > max_joint_actions:
         raise ValueError(
-            f"full_space_target: K**n = {k}**{n} = {k**n} joint actions exceeds max_joint_actions={max_joint_actions}; "
-            "use qmix_subspace_target or raise max_joint_actions")
+            f"full_space_target: K**n = {k}**{n} ({_count_str_power(k, n)}) joint actions exceeds "
+            f"max_joint_actions={_count_str(max_joint_actions)}; use qmix_subspace_target or raise max_joint_actions")
     return k**n
+
+
+def _count_str_power(k: int, n: int) -> str:
+    """K**n for a message, without computing it when it is huge."""
+    return str(k**n) if n * math.log10(k) < 18 else f"about 10**{n * math.log10(k):.1f}"
 
 
 def full_space_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, max_joint_actions=65536):
