@@ -351,3 +351,204 @@ def test_mixed_dtypes(backend):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_subspace_mask_needs_k(backend):
     raises(["n_actions", "avail_actions"], call, "subspace_mask", backend, torch.zeros(2, 3, dtype=torch.int64))
+
+
+# --------------------------------------------------------------------------
+# edge cases where the backends used to disagree (issue 11): each asserts
+# both backends against an independent value, or the same exception
+# --------------------------------------------------------------------------
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import textwrap  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import oracle  # noqa: E402
+import res_core.reference as reference  # noqa: E402
+from conftest import DTYPES, assert_close, to_np  # noqa: E402
+
+
+def _same_error(fn, names):
+    """fn(backend) raises the same exception type on both backends, naming `names` (a string)."""
+    kinds = set()
+    for backend in BACKENDS:
+        with pytest.raises(ERR) as ei:
+            fn(backend)
+        assert names in str(ei.value), f"{backend}: {ei.value!r} does not name {names}"
+        kinds.add(ei.type)
+    assert len(kinds) == 1, f"the backends raise different exceptions: {kinds}"
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("side", ["q", "tq", "both"])
+def test_agent_row_of_minus_inf(dtype, side):
+    # agent 1 of state 0 (and, for "both", agent 2's target row of state 2) has only -inf
+    # utilities: every Q_tot is finite (elu(-inf) = -1), so is the target
+    pr = make_problem(3, (4,), 3, 5, 6, dtype)
+    if side in ("q", "both"):
+        pr["q"][0, 1] = float("-inf")
+    if side in ("tq", "both"):
+        pr["tq"][0, 1] = float("-inf")
+        pr["tq"][2, 2] = float("-inf")
+    np_q, np_tq = to_np(pr["q"]), to_np(pr["tq"])
+    want, want_greedy, _ = oracle.qmix_subspace_target(np_q, np_tq, pr["np_mix"], pr["np_tmix"], 0.7)
+    assert np.isfinite(want).all()
+    for backend in BACKENDS:
+        values, greedy = qmix(pr, backend, beta=0.7)
+        assert_close(values, want, dtype, what=f"{backend}, -inf row on {side}")
+        assert np.array_equal(greedy.numpy(), want_greedy)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_vdn_target_row_of_minus_inf(dtype):
+    # VDN's Q_tot is the sum: a target row of -inf makes every target value -inf (not NaN)
+    pr = make_problem(4, (3,), 3, 4, 1, dtype)
+    pr["tq"][1, 0] = float("-inf")
+    for backend in BACKENDS:
+        values, _ = vdn(pr, backend)
+        assert values[1].item() == float("-inf"), backend
+        assert torch.isfinite(values[[0, 2]]).all(), backend
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("shape", [(3, 0), (3, 0, 1), (0, 0)])
+def test_returns_over_zero_steps(backend, shape):
+    r = torch.zeros(shape, dtype=torch.float64)
+    for out in (call("discounted_returns", backend, r, r, 0.9),
+                call("lambda_returns", backend, r, r, r, r, 0.9, 0.5),
+                call("td_lambda_targets", backend, r, r, r, torch.zeros(shape[0], 1, 1, dtype=torch.float64), 0.9, 0.5)):
+        assert tuple(out.shape)[:2] == shape[:2] and out.numel() == 0 and out.dtype == torch.float64
+
+
+def _greedy_limit(pr):
+    """The beta -> inf limit of the subspace and full-space targets of monotone QMIX (w1, w2 >= 0):
+    Q_tot is largest at the greedy joint action (each entry lowers one agent's utility), so the
+    softmax puts all weight there: the target network's Q_tot at the greedy joint action."""
+    np_q, np_tq = pr["np_q"], pr["np_tq"]
+    greedy = oracle.greedy_actions(np_q)
+    out = np.zeros(np_q.shape[:-2])
+    for idx in np.ndindex(*out.shape):
+        w1, b1, w2, b2 = (x[idx] for x in pr["np_tmix"])
+        u = [np_tq[idx][b, greedy[idx][b]] for b in range(np_q.shape[-2])]
+        out[idx] = oracle.qmix_q_tot(u, w1.tolist(), b1.tolist(), w2.tolist(), float(b2))
+    return out
+
+
+@pytest.mark.parametrize("dtype, beta, scale", [(torch.float32, 1e38, 10.0), (torch.float64, 1e300, 1e10)])
+def test_overflowing_beta_gives_the_limit(dtype, beta, scale):
+    # beta·Q_tot overflows the dtype (every output was NaN); the softmax is computed as
+    # exp(beta·(Q - max Q)), so the result is the beta -> inf limit on both backends
+    pr = make_problem(5, (6,), 3, 4, 5, dtype, scale=scale)
+    assert beta * float(qmix(pr, "torch", beta=0.0)[0].abs().max()) > torch.finfo(dtype).max
+    want = _greedy_limit(pr)
+    for backend in BACKENDS:
+        assert_close(qmix(pr, backend, beta=beta)[0], want, dtype, what=f"qmix {backend}")
+        assert_close(full(pr, backend, beta=beta), want, dtype, what=f"full {backend}")
+        # VDN: the greedy joint action's target sum
+        vdn_want = np.take_along_axis(pr["np_tq"], oracle.greedy_actions(pr["np_q"])[..., None], -1).sum((-1, -2))
+        assert_close(vdn(pr, backend, beta=beta)[0], vdn_want, dtype, what=f"vdn {backend}")
+        # softmax_value: the mean of the values at the largest logit (two of them here)
+        logits = torch.tensor([[3.0, 5.0, 5.0, -4.0]], dtype=dtype) * scale
+        values = torch.tensor([[100.0, 1.0, 2.0, -100.0]], dtype=dtype)
+        assert_close(call("softmax_value", backend, logits, values, beta), [1.5], dtype, what=f"softmax {backend}")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_beta_infinite_in_the_dtype(backend):
+    # 1e39 is a finite float64 but infinite as float32: refused for float32 inputs only
+    pr32, pr64 = _pr(torch.float32), _pr(torch.float64)
+    for fn in (qmix, vdn, full):
+        raises("beta", fn, pr32, backend, beta=1e39)
+    assert torch.isfinite(qmix(pr64, backend, beta=1e39)[0]).all()
+    assert torch.isfinite(vdn(pr64, backend, beta=1e39)[0]).all()
+    assert torch.isfinite(full(pr64, backend, beta=1e39)).all()
+    raises("beta", call, "softmax_value", backend, torch.zeros(2, 3), torch.zeros(2, 3), 1e39)
+    _same_error(lambda b: qmix(pr32, b, beta=1e39), "beta")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_full_space_astronomical_joint_actions(backend):
+    # K**n = 2**20000: refused by comparing n·log2 K with the limit's log, no 6000-digit integer
+    huge = make_problem(0, (1,), 20000, 2, 1, torch.float32)
+    msg = raises("max_joint_actions", full, huge, backend)
+    assert "2**20000" in msg
+    # and a limit too large to print is printed as its magnitude
+    msg = raises("max_joint_actions", full, huge, backend, max_joint_actions=10**5000)
+    assert "10**5000" in msg
+    _same_error(lambda b: full(huge, b), "max_joint_actions")
+
+
+def test_full_space_torch_memory_is_bounded_by_chunks(monkeypatch):
+    # the torch reference materializes (states, K**n, n) utilities; over a batch it evaluates
+    # the states in chunks of at most FULL_SPACE_CHUNK_ELEMENTS (per-state K**n is what
+    # max_joint_actions bounds). Shrink the budget so that 25 states need several chunks.
+    # the issue's case, B·T = 800 states of K**n = 2**16 (the default limit), E = 32: a few
+    # states per chunk (the whole batch was 3.4 GB of utilities in float32)
+    per_state = 2**16 * (16 + 2 * 32 + 4)
+    assert 1 <= reference.full_space_chunk_states(16, 2, 32) * per_state <= reference.FULL_SPACE_CHUNK_ELEMENTS
+    n, k, e = 4, 3, 5
+    budget = 4 * k**n * (n + 2 * e + 4)  # 4 states per chunk
+    monkeypatch.setattr(reference, "FULL_SPACE_CHUNK_ELEMENTS", budget)
+    seen = []
+    real_mix = reference.mix_q_tot
+
+    def spy(utilities, mix):
+        seen.append(utilities.numel())
+        return real_mix(utilities, mix)
+
+    monkeypatch.setattr(reference, "mix_q_tot", spy)
+    pr = make_problem(6, (5, 5), n, k, e, torch.float64)
+    got = full(pr, "torch", beta=1.5)
+    assert seen and max(seen) <= 4 * k**n * n < 25 * k**n * n, seen
+    want, _ = oracle.full_space_target(pr["np_q"], pr["np_tq"], pr["np_mix"], pr["np_tmix"], 1.5)
+    assert_close(got, want, torch.float64, what="chunked torch")
+    assert_close(full(pr, "rust", beta=1.5), want, torch.float64, what="rust")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_n_actions_must_be_an_integer(backend):
+    g = torch.zeros(4, 3, dtype=torch.int64)
+    for bad in (2.7, 3.0, True, "3", torch.tensor(3.0)):
+        raises("n_actions", call, "subspace_mask", backend, g, n_actions=bad)
+    for bad in (0, -2):
+        raises("n_actions", call, "subspace_mask", backend, g, n_actions=bad)
+    _same_error(lambda b: call("subspace_mask", b, g, n_actions=2.7), "n_actions")
+    # an integer of any integral type is fine, and the mask is the oracle's
+    g = torch.tensor([[0, 2, 1], [1, 1, 0]])
+    for ok in (3, np.int64(3)):
+        got = call("subspace_mask", backend, g, n_actions=ok, dedup=True)
+        assert np.array_equal(got.numpy(), oracle.subspace_mask(g.numpy(), 3, dedup=True))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_n_actions_beyond_the_address_space(backend):
+    # 12·2**62 mask entries: a ValueError naming n_actions before any allocation
+    g = torch.zeros(4, 3, dtype=torch.int64)
+    _same_error(lambda b: call("subspace_mask", b, g, n_actions=2**62), "n_actions")
+    _same_error(lambda b: call("subspace_mask", b, g, n_actions=10**30), "n_actions")
+
+
+def test_refused_allocation_is_a_memory_error_not_an_abort():
+    # 4·3·10**14 bytes exceed the 47-bit address space, so the allocation fails whatever the
+    # overcommit policy (10**12, the issue's case, aborted the interpreter with rc 134)
+    script = textwrap.dedent("""
+        import torch, res_core
+        g = torch.zeros(4, 3, dtype=torch.long)
+        try:
+            res_core.subspace_mask(g, n_actions=10**14, backend="rust")
+        except MemoryError as e:
+            print("rust:", type(e).__name__, e)
+        try:
+            res_core.subspace_mask(g, n_actions=10**14, backend="torch")
+        except (MemoryError, RuntimeError) as e:
+            print("torch:", type(e).__name__)
+        print("alive:", res_core.subspace_mask(g, n_actions=3).shape)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    rust = next(line for line in lines if line.startswith("rust:"))
+    assert "MemoryError" in rust and "n_actions" in rust, rust
+    assert any(line.startswith("torch:") for line in lines), done.stdout
+    assert "alive: torch.Size([4, 3, 3])" in lines, done.stdout
