@@ -418,13 +418,12 @@ fn at_infinite_greedy<T: Real>(q: &[T], g: &[usize], k: usize, mix: &StateMix<'_
 #[cold]
 #[inline(never)]
 fn recompute_infinite_greedy<T: Real>(q: &[T], g: &[usize], k: usize, mix: &StateMix<'_, T>, entries: &Entries, out: &mut [T]) {
-    let mut slot = 0;
-    for (i, _) in entries.counted[..g.len() * k].iter().enumerate().filter(|(_, &c)| c) {
+    let counted = entries.counted[..g.len() * k].iter().enumerate().filter(|(_, &c)| c).map(|(i, _)| i);
+    for (slot, i) in counted.enumerate() {
         let (a, action) = (i / k, i % k);
         if !q[a * k + g[a]].is_finite() {
             out[slot] = q_tot_of_entry(q, g, k, a, action, mix);
         }
-        slot += 1;
     }
 }
 
