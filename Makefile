@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 export VIRTUAL_ENV := $(abspath $(VENV))
 
-.PHONY: develop test demo train bench clean
+.PHONY: develop test demo train bench wheel clean
 
 $(BIN)/maturin:
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,12 @@ train: develop
 bench: develop
 	$(BIN)/python bench/ops.py
 	$(BIN)/python bench/update.py
+
+# A wheel that installs without Rust: abi3 (one file for CPython >= 3.10, the requires-python
+# floor) and manylinux2014 (glibc >= 2.17, linked by zig from the `ziglang` dev dependency), built
+# with the fat-LTO `dist` profile into target/wheels. Build once, then `pip install` it anywhere.
+wheel: $(BIN)/maturin
+	$(BIN)/maturin build --profile dist --zig --compatibility manylinux2014 --out target/wheels
 
 clean:
 	rm -rf $(VENV) target

@@ -9,35 +9,8 @@ import torch.nn.functional as F
 from torch import nn
 
 import res_core
+from _pymarl_family import PyMARLQMixer
 from res_core.compat import pymarl_qmix_weights
-
-
-class PyMARLQMixer(nn.Module):
-    """PyMARL's QMixer (modules/mixers/qmix.py), transcribed."""
-
-    def __init__(self, n_agents: int, state_dim: int, embed_dim: int, hypernet_layers: int, hypernet_embed: int = 16):
-        super().__init__()
-        self.n_agents, self.state_dim, self.embed_dim = n_agents, state_dim, embed_dim
-        if hypernet_layers == 1:
-            self.hyper_w_1 = nn.Linear(state_dim, embed_dim * n_agents)
-            self.hyper_w_final = nn.Linear(state_dim, embed_dim)
-        else:
-            self.hyper_w_1 = nn.Sequential(nn.Linear(state_dim, hypernet_embed), nn.ReLU(), nn.Linear(hypernet_embed, embed_dim * n_agents))
-            self.hyper_w_final = nn.Sequential(nn.Linear(state_dim, hypernet_embed), nn.ReLU(), nn.Linear(hypernet_embed, embed_dim))
-        self.hyper_b_1 = nn.Linear(state_dim, embed_dim)
-        self.V = nn.Sequential(nn.Linear(state_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, 1))
-
-    def forward(self, agent_qs, states):
-        bs = agent_qs.size(0)
-        states = states.reshape(-1, self.state_dim)
-        agent_qs = agent_qs.view(-1, 1, self.n_agents)
-        w1 = torch.abs(self.hyper_w_1(states)).view(-1, self.n_agents, self.embed_dim)
-        b1 = self.hyper_b_1(states).view(-1, 1, self.embed_dim)
-        hidden = F.elu(torch.bmm(agent_qs, w1) + b1)
-        w_final = torch.abs(self.hyper_w_final(states)).view(-1, self.embed_dim, 1)
-        v = self.V(states).view(-1, 1, 1)
-        y = torch.bmm(hidden, w_final) + v
-        return y.view(bs, -1, 1)
 
 
 def authors_loop_target(agent_qs, target_agent_qs, mixer, target_mixer, states, beta):

@@ -220,6 +220,7 @@ def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask:
 
 def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,
                          beta: float, *, avail_actions: Optional[torch.Tensor] = None, dedup: bool = False,
+                         mask: Optional[torch.Tensor] = None, keepdim: bool = False,
                          backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """The RES target of QMIX: Eq. 19 over the greedy subspace, with double estimators.
 
@@ -238,43 +239,57 @@ def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, 
         beta: inverse temperature, finite and >= 0 (the paper: 0.05 in MPE, 5 in SMAC).
         avail_actions: (..., n, K) bool or None.
         dedup: count the greedy joint action once instead of n times.
+        mask: (...) or (..., 1) bool/integer/float (PyMARL's mask), nonzero = a real state, or
+            None (every state real). A padded state (mask 0) is computed as if every action
+            were available (so PyMARL's zero-padded avail_actions rows are no error), its value
+            is returned as 0 and its greedy entry is the plain argmax. A real state still needs
+            an available action for every agent.
+        keepdim: return values (..., 1) (PyMARL's (B, T, 1)) instead of (...).
         backend: "auto" (Rust on CPU, reference on CUDA), "rust" or "torch".
     Returns:
-        (values (...), greedy int64 (..., n)).
+        (values (...) or (..., 1), greedy int64 (..., n)).
     """
     q, tq, m, tm, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions,
                                                      each_agent=False)
-    tensors = [q, tq, *m, *tm] + ([avail] if avail is not None else [])
+    real = ref.check_state_mask(mask, tuple(q.shape[:-2]))  # (...) or None
+    avail = ref.unpad_avail(avail, real)
+    tensors = [q, tq, *m, *tm] + [t for t in (avail, real) if t is not None]
     if v.backend_for(backend, *tensors) == "torch":
         v.check_each_agent_has_action(avail)
-        return ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+        values, greedy = ref._qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+        return ref.finish_values(values, real, bool(keepdim)), greedy
     lead, s, n, k = _agent_dims(q)
     values, greedy = _kernel_call(lambda: _core.qmix_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup)),
         lambda: v.check_each_agent_has_action(avail))
-    return _from_np(values, lead), _from_np(greedy, lead + (n,))
+    return ref.finish_values(_from_np(values, lead), real, bool(keepdim)), _from_np(greedy, lead + (n,))
 
 
 def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, beta: float, *,
                         avail_actions: Optional[torch.Tensor] = None, dedup: bool = False,
+                        mask: Optional[torch.Tensor] = None, keepdim: bool = False,
                         backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """The RES target of VDN (Q_tot = sum of utilities): Eq. 19 over the greedy subspace.
 
     Logit of entry (a, k) = sum_b q[b, g_b] + q[a, k] - q[a, g_a] on `agent_qs`, value the same on
-    `target_agent_qs`, at the greedy actions g of `agent_qs`. Shapes as `qmix_subspace_target`.
+    `target_agent_qs`, at the greedy actions g of `agent_qs`. Shapes, `mask` (padded states give
+    0) and `keepdim` as `qmix_subspace_target`.
 
     Returns:
-        (values (...), greedy int64 (..., n)).
+        (values (...) or (..., 1), greedy int64 (..., n)).
     """
     q, tq, _, _, b, avail = ref.check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions, each_agent=False)
-    if v.backend_for(backend, *[t for t in (q, tq, avail) if t is not None]) == "torch":
+    real = ref.check_state_mask(mask, tuple(q.shape[:-2]))  # (...) or None
+    avail = ref.unpad_avail(avail, real)
+    if v.backend_for(backend, *[t for t in (q, tq, avail, real) if t is not None]) == "torch":
         v.check_each_agent_has_action(avail)
-        return ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
+        values, greedy = ref._vdn_subspace_target(q, tq, b, avail, bool(dedup))
+        return ref.finish_values(values, real, bool(keepdim)), greedy
     lead, s, n, k = _agent_dims(q)
     values, greedy = _kernel_call(lambda: _core.vdn_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup)),
         lambda: v.check_each_agent_has_action(avail))
-    return _from_np(values, lead), _from_np(greedy, lead + (n,))
+    return ref.finish_values(_from_np(values, lead), real, bool(keepdim)), _from_np(greedy, lead + (n,))
 
 
 def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,

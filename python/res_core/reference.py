@@ -191,6 +191,40 @@ def check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_
     return q, tq, m, tm, v.check_beta(beta), v.avail_tensor(avail_actions, q, each_agent=each_agent)
 
 
+def check_state_mask(mask: object, lead: tuple) -> Optional[torch.Tensor]:
+    """A per-state padding mask as bool `lead` (True = a real state), or None.
+
+    Accepts PyMARL's float mask (nonzero = real) shaped `lead` or `lead + (1,)`, e.g. (B, T) or
+    (B, T, 1) for utilities (B, T, n, K); bool and integer masks too."""
+    if mask is None:
+        return None
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
+    if mask.is_complex():
+        raise TypeError(f"mask: expected a real tensor, got {mask.dtype}")
+    shape = tuple(mask.shape)
+    if shape != lead and shape != lead + (1,):
+        raise ValueError(f"mask: expected shape {lead} or {lead + (1,)} (one entry per state), got {shape}")
+    real = mask.detach().reshape(lead)  # (...)
+    return real if real.dtype == torch.bool else real != 0
+
+
+def unpad_avail(avail: Optional[torch.Tensor], real: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+    """`avail` (..., n, K) with the rows of padded states (real (...) False) made all-available:
+    PyMARL zero-pads avail_actions after an episode ends, and a padded state's target is
+    discarded (returned as 0), so its greedy action only has to exist."""
+    if avail is None or real is None:
+        return avail
+    return avail | ~real[..., None, None]  # (..., n, K)
+
+
+def finish_values(values: torch.Tensor, real: Optional[torch.Tensor], keepdim: bool) -> torch.Tensor:
+    """Targets (...) with padded states (real False) set to 0, and a trailing 1 if `keepdim`."""
+    if real is not None:
+        values = values.masked_fill(~real, 0.0)
+    return values.unsqueeze(-1) if keepdim else values  # (..., 1) or (...)
+
+
 def check_greedy(greedy: object, k: Optional[int] = None, lead: Optional[tuple] = None) -> torch.Tensor:
     if not isinstance(greedy, torch.Tensor):
         raise TypeError(f"greedy: expected a torch.Tensor, got {type(greedy).__name__}")
@@ -317,16 +351,25 @@ def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask:
     return _softmax_value(lg, vs, b, mk)
 
 
-def qmix_subspace_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, avail_actions=None, dedup=False):
+def qmix_subspace_target(agent_qs, target_agent_qs, mix, target_mix, beta, *, avail_actions=None, dedup=False,
+                         mask=None, keepdim=False):
     """Eq. 19 for QMIX over the greedy subspace; see `res_core.qmix_subspace_target`."""
-    q, tq, m, tm, b, avail = check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions)
-    return _qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+    q, tq, m, tm, b, avail = check_subspace_args(agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, each_agent=False)
+    real = check_state_mask(mask, tuple(q.shape[:-2]))
+    avail = unpad_avail(avail, real)
+    v.check_each_agent_has_action(avail)
+    values, greedy = _qmix_subspace_target(q, tq, m, tm, b, avail, bool(dedup))
+    return finish_values(values, real, bool(keepdim)), greedy
 
 
-def vdn_subspace_target(agent_qs, target_agent_qs, beta, *, avail_actions=None, dedup=False):
+def vdn_subspace_target(agent_qs, target_agent_qs, beta, *, avail_actions=None, dedup=False, mask=None, keepdim=False):
     """Eq. 19 for VDN over the greedy subspace; see `res_core.vdn_subspace_target`."""
-    q, tq, _, _, b, avail = check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions)
-    return _vdn_subspace_target(q, tq, b, avail, bool(dedup))
+    q, tq, _, _, b, avail = check_subspace_args(agent_qs, target_agent_qs, None, None, beta, avail_actions, each_agent=False)
+    real = check_state_mask(mask, tuple(q.shape[:-2]))
+    avail = unpad_avail(avail, real)
+    v.check_each_agent_has_action(avail)
+    values, greedy = _vdn_subspace_target(q, tq, b, avail, bool(dedup))
+    return finish_values(values, real, bool(keepdim)), greedy
 
 
 def check_joint_actions(agent_qs: torch.Tensor, max_joint_actions: int) -> int:
