@@ -15,7 +15,8 @@ from their published structure, not copied), for checking res_core.compat inside
   entries with an unavailable action get no weight.
 * `QLearner` (the authors' learner: 1-step targets, -9999999 masking, RES regularizer) and
   `NQLearner` (pymarl2's: full-T target_mac_out, TD(lambda)), each with `res_target="loop"` (the
-  transcription) or `"res_core"` (the one-line replacement).
+  transcription), `"res_core"` (the one-line replacement) or `"qmix"` (no RES: the double-Q
+  greedy target, the baseline of bench/drop_in.py, which imports this module).
 """
 
 from __future__ import annotations
@@ -385,7 +386,10 @@ class QLearner(_LearnerBase):
         cur_max_actions = mac_out_detach[:, 1:].max(dim=3, keepdim=True)[1]  # (B, T-1, n, 1)
 
         chosen_action_qvals = self.mixer(chosen_action_qvals, batch["state"][:, :-1])  # (B, T-1, 1)
-        if self.res_target == "loop":
+        if self.res_target == "qmix":  # plain double-Q QMIX, no RES (the benchmark's baseline)
+            target_max_qvals = torch.gather(target_mac_out, 3, cur_max_actions).squeeze(3)  # (B, T-1, n)
+            target_max_qvals = self.target_mixer(target_max_qvals, batch["state"][:, 1:])
+        elif self.res_target == "loop":
             exclude = (avail_actions[:, 1:] != 0) if self.unavailable == "exclude" else None
             with torch.no_grad():
                 target_max_qvals = authors_res_target(mac_out_detach[:, 1:], target_mac_out, cur_max_actions, self.mixer,
@@ -432,7 +436,10 @@ class NQLearner(_LearnerBase):
             mac_out_detach = mac_out.clone().detach()
             mac_out_detach[avail_actions == 0] = UNAVAILABLE_Q
             cur_max_actions = mac_out_detach.max(dim=3, keepdim=True)[1]  # (B, T, n, 1)
-            if self.res_target == "loop":
+            if self.res_target == "qmix":  # plain double-Q QMIX, no RES (the benchmark's baseline)
+                next_values = self.target_mixer(torch.gather(target_mac_out[:, 1:], 3, cur_max_actions[:, 1:]).squeeze(3),
+                                                batch["state"][:, 1:])
+            elif self.res_target == "loop":
                 exclude = (avail_actions[:, 1:] != 0) if self.unavailable == "exclude" else None
                 # the authors' loop on pymarl2's tensors: it writes -9999999 into the target utilities
                 next_target = target_mac_out[:, 1:].masked_fill(avail_actions[:, 1:] == 0, UNAVAILABLE_Q)
