@@ -100,8 +100,10 @@ def main() -> None:
         for learner_name, (cls, family) in LEARNERS.items():
             largs = LearnerArgs(**{**vars(args), "mixer_family": family})
             learners = {v: cls(largs, v, "authors", "auto", torch.float32, seed=1) for v in VARIANTS}
-            timings = time_row({v: (lambda lr=lr: lr.train(batch)) for v, lr in learners.items()},
-                               min_sample_s=0.02, rounds=rounds, budget_s=60.0 if smac else 20.0)
+            # at the SMAC-like size one loop update takes ~15 s: one warm-up call, every round timed
+            timings = time_row({v: (lambda lr=lr: lr.train(batch)) for v, lr in learners.items()}, min_sample_s=0.02,
+                               rounds=min(rounds, 3) if smac else rounds, budget_s=60.0 if smac else 20.0,
+                               warmup_calls=1 if smac else 2, slow_s=1e9)
             med = {v: timings[v].median for v in VARIANTS}
             rows.append({"size": size, "learner": learner_name, "what": "train()", "threads": 1,
                          **{v: timings[v].as_dict() for v in VARIANTS}})
@@ -113,7 +115,8 @@ def main() -> None:
         learner = QLearner(LearnerArgs(**{**vars(args), "mixer_family": "pymarl"}), "loop", "authors", "auto", torch.float32, seed=1)
         fns = {v: _target_only(learner, batch, v) for v in ("loop", "res_core")}
         outputs = {}
-        timings = time_row(fns, min_sample_s=0.01, rounds=rounds, budget_s=30.0 if smac else 10.0, outputs=outputs)
+        timings = time_row(fns, min_sample_s=0.01, rounds=min(rounds, 3) if smac else rounds, budget_s=30.0 if smac else 10.0,
+                           warmup_calls=1 if smac else 2, slow_s=1e9, outputs=outputs)
         mask = _transition_mask(batch).squeeze(-1) != 0  # (B, T-1): real transitions
         diff = float((outputs["loop"] - outputs["res_core"]).squeeze(-1)[mask].abs().max())
         med = {v: timings[v].median for v in fns}
