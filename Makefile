@@ -33,8 +33,9 @@ bench: develop
 # A wheel that installs without Rust: abi3 (one file for CPython >= 3.10, the requires-python
 # floor) and manylinux2014 (glibc >= 2.17, linked by zig from the `ziglang` dev dependency), built
 # with the fat-LTO `dist` profile into target/wheels. Build once, then `pip install` it anywhere.
+# maturin finds zig as `python -m ziglang` through the python on PATH, hence .venv/bin first.
 wheel: $(BIN)/maturin
-	$(BIN)/maturin build --profile dist --zig --compatibility manylinux2014 --out target/wheels
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/maturin build --profile dist --zig --compatibility manylinux2014 --out target/wheels
 
 clean:
 	rm -rf $(VENV) target

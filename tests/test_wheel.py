@@ -52,10 +52,13 @@ def _wheel(tmp: Path) -> Path:
     maturin = _maturin()
     if maturin is None:
         pytest.skip("maturin is not installed (it is a dev dependency: uv sync, or pip install 'maturin>=1.7,<2')")
-    env = {**os.environ, "VIRTUAL_ENV": str(Path(sys.executable).parent.parent)}  # where maturin finds ziglang
+    # maturin finds zig as `python -m ziglang` through the python on PATH: this interpreter's
+    env = {**os.environ, "VIRTUAL_ENV": str(Path(sys.executable).parent.parent),
+           "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])}
     out = tmp / "dist"
-    subprocess.run([maturin, "build", "--profile", "release", "--zig", "--compatibility", "manylinux2014", "--out", str(out)],
-                   cwd=ROOT, env=env, check=True, capture_output=True, text=True)
+    done = subprocess.run([maturin, "build", "--profile", "release", "--zig", "--compatibility", "manylinux2014", "--out", str(out)],
+                          cwd=ROOT, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, f"maturin build failed:\n{done.stderr[-3000:]}"
     wheels = sorted(out.glob("res_core-*.whl"))
     assert len(wheels) == 1, f"expected one wheel in {out}, got {wheels}"
     return wheels[0]
