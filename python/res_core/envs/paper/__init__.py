@@ -19,6 +19,7 @@ covert_communication   simple_crypto     Bob 1, Alice 2          Eve 0
 """
 
 from res_core.envs.paper.actions import ACTION_ORDERS, world_actions
+from res_core.envs.paper.baselines import RandomTeamEpisodes, random_team_episodes
 from res_core.envs.paper.replay import replay
 from res_core.envs.paper.tasks import SCENARIO_OF, TASK_NAMES, PaperTask, get_task
 from res_core.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
@@ -32,9 +33,11 @@ __all__ = [
     "PaperTask",
     "PAPER_OPPONENT_NAMES",
     "PaperVecEnv",
+    "RandomTeamEpisodes",
     "get_task",
     "load_opponents",
     "make_paper_opponent",
+    "random_team_episodes",
     "replay",
     "world_actions",
 ]
