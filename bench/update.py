@@ -54,10 +54,10 @@ class AuthorsLoopLearner(Learner):
     selecting and the target mixer; then a masked softmax over the n·K entries."""
 
     @torch.no_grad()
-    def target_values(self, batch, agent_qs, target_agent_qs):
-        cfg = self.cfg
+    def target_values(self, batch, agent_qs, target_agent_qs, mix_weights=None):
+        cfg = self.cfg  # mix_weights (the base class's shared hypernet pass) unused: the authors recompute
         if cfg.target != "subspace" or cfg.mixer != "qmix":
-            return super().target_values(batch, agent_qs, target_agent_qs)
+            return super().target_values(batch, agent_qs, target_agent_qs, mix_weights=mix_weights)
         next_qs, next_tqs = agent_qs[:, 1:].detach(), target_agent_qs[:, 1:]  # (B, T, n, K)
         avail, states = batch.avail[:, 1:], batch.state[:, 1:]  # (B, T, n, K), (B, T, sd)
         select_qs = next_qs if cfg.double_q else next_tqs

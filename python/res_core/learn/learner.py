@@ -44,7 +44,10 @@ class Learner:
         for p in list(self.target_agent.parameters()) + list(self.target_mixer.parameters()):
             p.requires_grad_(False)
         self.params = list(self.agent.parameters()) + list(self.mixer.parameters())
-        self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps)
+        # foreach: one multi-tensor kernel per RMSprop stage over all ~20 parameters instead of a
+        # Python loop (the CPU default is the loop); the same update rule.
+        self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps,
+                                             foreach=True)
         self.last_target_update_episode = 0
         self.n_updates = 0
         if cfg.target == "full" and n_actions ** n_agents > cfg.full_space_max_joint_actions:
@@ -53,30 +56,47 @@ class Learner:
                 f"more than full_space_max_joint_actions={cfg.full_space_max_joint_actions}")
 
     # ------------------------------------------------------------------ forward passes
-    def agent_qs(self, agent: RNNAgent, batch: EpisodeBatch) -> torch.Tensor:
-        """Utilities of every action at every step: (B, T+1, n, K)."""
-        B = batch.batch_size
+    def agent_inputs(self, batch: EpisodeBatch) -> torch.Tensor:
+        """The DRQN inputs at every step (observation, one-hot last action, one-hot agent id):
+        (B, T+1, n, input_dim). The same for the current and the target network."""
         no_action = torch.full_like(batch.actions[:, :1], -1)  # (B, 1, n)
         last_actions = torch.cat([no_action, batch.actions], dim=1)  # (B, T+1, n)
-        inputs = agent.build_inputs(batch.obs, last_actions)  # (B, T+1, n, input_dim)
-        qs, _ = agent(inputs, agent.init_hidden(B))  # (B, T+1, n, K)
+        return self.agent.build_inputs(batch.obs, last_actions)  # (B, T+1, n, input_dim)
+
+    def agent_qs(self, agent: RNNAgent, batch: EpisodeBatch, inputs: torch.Tensor | None = None) -> torch.Tensor:
+        """Utilities of every action at every step: (B, T+1, n, K). ``inputs``: agent_inputs(batch), if built already."""
+        if inputs is None:
+            inputs = self.agent_inputs(batch)  # (B, T+1, n, input_dim)
+        qs, _ = agent(inputs, agent.init_hidden(batch.batch_size))  # (B, T+1, n, K)
         return qs
 
     def mix(self, mixer, agent_qs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """agent_qs (..., n), states (..., state_dim) -> Q_tot (...)."""
         return mixer(agent_qs, states)
 
-    def chosen_q_tot(self, batch: EpisodeBatch, agent_qs: torch.Tensor | None = None) -> torch.Tensor:
-        """Q_tot(s_t, u_t) of the taken joint actions: (B, T) (with gradient unless in no_grad)."""
+    def chosen_q_tot(self, batch: EpisodeBatch, agent_qs: torch.Tensor | None = None,
+                     mix_weights: res_core.QMixWeights | None = None) -> torch.Tensor:
+        """Q_tot(s_t, u_t) of the taken joint actions: (B, T) (with gradient unless in no_grad).
+
+        mix_weights: the current QMixer's weights at s_0 .. s_T (leading shape (B, T+1)), if
+        computed already (``loss`` shares them with the target side); None computes them here.
+        """
         if agent_qs is None:
             agent_qs = self.agent_qs(self.agent, batch)  # (B, T+1, n, K)
         chosen = torch.gather(agent_qs[:, :-1], dim=3, index=batch.actions.unsqueeze(3)).squeeze(3)  # (B, T, n)
+        if mix_weights is not None:
+            return QMixer.mix(chosen, res_core.QMixWeights(*(w[:, :-1] for w in mix_weights)))  # (B, T)
         return self.mix(self.mixer, chosen, batch.state[:, :-1])  # (B, T)
 
     # ------------------------------------------------------------------ target side (no grad)
     @torch.no_grad()
-    def target_values(self, batch: EpisodeBatch, agent_qs: torch.Tensor, target_agent_qs: torch.Tensor) -> torch.Tensor:
-        """The operator's value at s_{t+1} for every t: (B, T)."""
+    def target_values(self, batch: EpisodeBatch, agent_qs: torch.Tensor, target_agent_qs: torch.Tensor,
+                      mix_weights: res_core.QMixWeights | None = None) -> torch.Tensor:
+        """The operator's value at s_{t+1} for every t: (B, T).
+
+        mix_weights: the current QMixer's weights at s_0 .. s_T (leading shape (B, T+1)), if
+        computed already; the double estimator selects with their s_1 .. s_T part.
+        """
         cfg = self.cfg
         next_qs = agent_qs[:, 1:].detach()  # (B, T, n, K) current network at s'
         next_tqs = target_agent_qs[:, 1:]  # (B, T, n, K) target network at s'
@@ -101,7 +121,12 @@ class Learner:
             return values  # (B, T)
 
         target_mix = self.target_mixer.weights(next_states)  # QMixWeights, (B, T, n, E) ...
-        select_mix = self.mixer.weights(next_states) if cfg.double_q else target_mix
+        if not cfg.double_q:
+            select_mix = target_mix
+        elif mix_weights is not None:
+            select_mix = res_core.QMixWeights(*(w[:, 1:] for w in mix_weights))  # (B, T, ...)
+        else:
+            select_mix = self.mixer.weights(next_states)
         select_mix = res_core.QMixWeights(*(w.detach() for w in select_mix))
         if cfg.target == "subspace":
             values, _ = res_core.qmix_subspace_target(
@@ -123,13 +148,18 @@ class Learner:
         reward = batch.reward  # (B, T)
         not_done = 1.0 - batch.terminated  # (B, T)
 
-        agent_qs = self.agent_qs(self.agent, batch)  # (B, T+1, n, K)
+        inputs = self.agent_inputs(batch)  # (B, T+1, n, input_dim), built once for both networks
+        agent_qs = self.agent_qs(self.agent, batch, inputs)  # (B, T+1, n, K)
         with torch.no_grad():
-            target_agent_qs = self.agent_qs(self.target_agent, batch)  # (B, T+1, n, K)
-        q_tot = self.chosen_q_tot(batch, agent_qs)  # (B, T)
+            target_agent_qs = self.agent_qs(self.target_agent, batch, inputs)  # (B, T+1, n, K)
+        # QMIX: the current hypernetworks once over s_0 .. s_T (with gradient), shared by Q_tot(s_t, u_t)
+        # (s_0 .. s_{T-1}) and the double estimator's selection at s' (s_1 .. s_T, detached) instead
+        # of two passes over 2T states. Row by row the same numbers.
+        mix_weights = self.mixer.weights(batch.state) if isinstance(self.mixer, QMixer) else None  # (B, T+1, ...)
+        q_tot = self.chosen_q_tot(batch, agent_qs, mix_weights)  # (B, T)
 
         with torch.no_grad():
-            target = self.target_values(batch, agent_qs, target_agent_qs)  # (B, T)
+            target = self.target_values(batch, agent_qs, target_agent_qs, mix_weights=mix_weights)  # (B, T)
             y = reward + cfg.gamma * not_done * target  # (B, T)
             returns = res_core.discounted_returns(reward, mask, cfg.gamma, backend=cfg.backend)  # (B, T)
 
@@ -144,15 +174,11 @@ class Learner:
             reg = torch.clamp(q_tot - returns, min=0.0) * mask  # (B, T)
         reg_loss = (reg ** 2).sum() / n_valid
         loss = td_loss + cfg.res_lambda * reg_loss
-        stats = {
-            "loss": loss.item(),
-            "td_loss": td_loss.item(),
-            "reg_loss": reg_loss.item(),
-            "td_error_abs": (td.abs().sum() / n_valid).item(),
-            "q_taken_mean": ((q_tot * mask).sum() / n_valid).item(),
-            "target_mean": ((y * mask).sum() / n_valid).item(),
-            "return_t_mean": ((returns * mask).sum() / n_valid).item(),
-        }
+        with torch.no_grad():  # the statistics in one tensor, read with one .tolist() instead of 7 .item()
+            masked_sums = torch.stack([td.abs(), q_tot * mask, y * mask, returns * mask]).sum(dim=(1, 2))  # (4,)
+            values = torch.cat([torch.stack([loss, td_loss, reg_loss]), masked_sums / n_valid]).tolist()
+        stats = dict(zip(("loss", "td_loss", "reg_loss", "td_error_abs", "q_taken_mean", "target_mean",
+                          "return_t_mean"), values))
         return loss, stats
 
     def train(self, batch: EpisodeBatch, episode: int) -> dict[str, float]:
@@ -165,7 +191,7 @@ class Learner:
             raise NonFiniteLossError(f"non-finite loss ({stats['loss']}) (td_loss={stats['td_loss']}, reg_loss={stats['reg_loss']})")
         self.optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_norm_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_norm_clip, foreach=True)  # one norm kernel
         stats["grad_norm"] = float(grad_norm)
         if not math.isfinite(stats["grad_norm"]):
             raise NonFiniteLossError(f"non-finite gradient norm ({stats['grad_norm']}) at loss {stats['loss']}")

@@ -6,6 +6,7 @@ serves every agent.
 
 The GRU is an ``nn.GRU`` used both step by step (rollouts, sequence length 1) and over whole
 episodes (training, one fused call for all T+1 steps); both paths compute the same function.
+It runs time-major (``batch_first=False``) on a contiguous (T, B*n, H) input: see ``forward``.
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ class RNNAgent(nn.Module):
         self.rnn_hidden_dim = rnn_hidden_dim
         self.input_dim = obs_dim + n_actions + n_agents
         self.fc1 = nn.Linear(self.input_dim, rnn_hidden_dim)
-        self.rnn = nn.GRU(rnn_hidden_dim, rnn_hidden_dim, batch_first=True)
+        # Time-major (the parameters and state_dict keys are those of batch_first=True).
+        self.rnn = nn.GRU(rnn_hidden_dim, rnn_hidden_dim)
         self.fc2 = nn.Linear(rnn_hidden_dim, n_actions)
 
     def build_inputs(self, obs: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
@@ -45,11 +47,15 @@ class RNNAgent(nn.Module):
         """
         B, T, n, _ = inputs.shape
         x = F.relu(self.fc1(inputs))  # (B, T, n, H)
-        x = x.permute(0, 2, 1, 3).reshape(B * n, T, self.rnn_hidden_dim)  # (B*n, T, H)
+        # Time-major and contiguous, row b*n + a = agent a of team b. The GRU's input projection
+        # x W_ih^T is one (T*B*n, H) x (H, 3H) mm only on a contiguous input: on batch_first's
+        # transposed view, aten's matmul under autograd expands W_ih to a (T, H, 3H) bmm instead
+        # (measured ~4x slower, and a reduction over T in backward). Same numbers either way.
+        x = x.transpose(0, 1).reshape(T, B * n, self.rnn_hidden_dim)  # (T, B*n, H)
         h0 = hidden.reshape(1, B * n, self.rnn_hidden_dim)  # (1, B*n, H)
-        out, h = self.rnn(x, h0)  # out (B*n, T, H), h (1, B*n, H)
-        qs = self.fc2(out)  # (B*n, T, K)
-        qs = qs.reshape(B, n, T, self.n_actions).permute(0, 2, 1, 3)  # (B, T, n, K)
+        out, h = self.rnn(x, h0)  # out (T, B*n, H), h (1, B*n, H)
+        qs = self.fc2(out)  # (T, B*n, K)
+        qs = qs.reshape(T, B, n, self.n_actions).transpose(0, 1)  # (B, T, n, K) (a view)
         return qs, h.reshape(B, n, self.rnn_hidden_dim)  # (B, T, n, K), (B, n, H)
 
     def step(self, inputs: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
