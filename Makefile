@@ -33,8 +33,13 @@ test: develop
 demo: develop
 	$(BIN)/python -m res_core.demo
 
+# The paper's predator-prey (native paper suite, MADDPG prey) at a short budget with its own
+# explicit schedule; a second `make train` resumes (or just re-reports) the same run.
+QUICKSTART := runs/quickstart
 train: develop
-	$(BIN)/res-train --env predator_prey --algo res_qmix --t-max 40000 --seed 0 --out runs/quickstart
+	if [ -f $(QUICKSTART)/checkpoint.pt ]; then $(BIN)/res-train --resume $(QUICKSTART); else \
+	  $(BIN)/res-train --env predator_prey --algo res_qmix --t-max 40000 --epsilon-anneal-time 20000 \
+	    --target-update-interval 160 --seed 0 --out $(QUICKSTART); fi
 
 # Benchmarks run on the fully optimized `dist` profile (fat LTO, one codegen unit).
 bench: $(UV)

@@ -43,7 +43,9 @@ ALGOS = ("qmix", "res_qmix")
 SEEDS = (0, 1)
 T_MAX = 400
 # 16 episodes of 25 steps, a metrics line every 100 steps, a checkpoint every 2 episodes.
-TRAIN_OPTS = ["--batch-size", "4", "--buffer-size", "64", "--test-nepisode", "2", "--test-interval", "100",
+# One episode per rollout (the paper suite's default is 8 in lockstep): 25-step granularity, so
+# the worker node can be killed between two metrics lines.
+TRAIN_OPTS = ["--batch-size-run", "1", "--batch-size", "4", "--buffer-size", "64", "--test-nepisode", "2", "--test-interval", "100",
               "--log-interval", "100", "--save-interval", "2", "--no-progress"]
 LOGGED_STEPS = [100, 200, 300, 400]
 

@@ -27,8 +27,9 @@ ENVS = "predator_prey"
 ALGOS = ["qmix", "res_qmix"]
 SEEDS = [0, 1]
 T_MAX = 400
-# Tiny budget: 16 episodes of 25 steps; training starts after 4 episodes; a checkpoint every 2.
-TRAIN_OPTS = ["--batch-size", "4", "--buffer-size", "64", "--test-nepisode", "2", "--test-interval", "100",
+# Tiny budget: 16 episodes of 25 steps, one per rollout (the paper suite's default is 8 in lockstep);
+# training starts after 4 episodes; a checkpoint every 2.
+TRAIN_OPTS = ["--batch-size-run", "1", "--batch-size", "4", "--buffer-size", "64", "--test-nepisode", "2", "--test-interval", "100",
               "--log-interval", "100", "--save-interval", "2", "--no-progress"]
 
 
