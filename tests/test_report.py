@@ -188,8 +188,8 @@ def test_res_report_writes_report_and_figures(sweep_dir, capsys):
     pp = claims.split("**world**")[0]
     assert "RES-QMIX test return minus QMIX test return: final" in pp
     assert pp.count("(RES-QMIX higher, interval excludes 0)") == 2
-    assert "RES-QMIX bias minus QMIX bias (2nd half): " in pp and "not distinguishable" in pp.split("bias minus")[1].split("\n")[0]
-    assert "QMIX (3 seeds): bias (estimate - true return) over the 2nd half of training 7.00 ± 2.48, overestimation" in pp
+    assert "RES-QMIX bias minus QMIX bias, vs the cut return (2nd half): " in pp and "not distinguishable" in pp.split("bias minus")[1].split("\n")[0]
+    assert "QMIX (3 seeds): bias vs the cut return (estimate - true return) over the 2nd half of training 7.00 ± 2.48, overestimation" in pp
 
 
 def test_smoothing_is_a_centred_moving_average():
@@ -292,3 +292,189 @@ def test_figure_titles_follow_the_confidence_level(sweep_dir, monkeypatch, tmp_p
     assert titles == ["predator-prey (3 seeds, 90% CI)", "world (2/3 seeds, 90% CI)",
                       "mean normalized test return over 2 task(s), 90% CI",
                       "mean normalized test return over 2 task(s), 97.5% CI"]
+
+
+# --------------------------------------------------------------------------- two baselines: true_value
+# predator_prey runs are paper-suite runs measuring true_value in the rounds at 1000, 3000 and 4000
+# (null at 2000, as with true_value_interval 2 and the final round). In seed s at a measured step t:
+# q_estimate 10 + 2s, true_return 4 + s (bias 6 + s), true_value 7 + s + t/1000 (bias_value
+# 3 + s - t/1000). RES-QMIX seed 1 ran with true_value_horizon 0 (all null); RES-QMIX seed 2 stopped at
+# 2000, so its latest measured round is 1000. world runs: QMIX on the mpe2 suite (keys present, null),
+# RES-QMIX a paper-suite run from before true_value (no keys, no true_value_horizon in config.json).
+VALUE_MEASURED = (1000, 3000, 4000)
+
+
+def tv(seed, t):
+    return 7.0 + seed + t / 1000.0
+
+
+def make_value_run(root: Path, env: str, algo: str, seed: int) -> Path:
+    d = root / f"{env}-{algo}-s{seed}"
+    d.mkdir(parents=True)
+    suite = "mpe2" if env == "world" else "paper"
+    cfg = {"env": env, "algo": algo, "seed": seed, "t_max": T_MAX, "gamma": 0.99, "env_suite": suite,
+           "true_value_horizon": 0 if suite == "mpe2" or (algo, seed) == ("res_qmix", 1) else 458,
+           "true_value_interval": 2}
+    old = (env, algo) == ("world", "res_qmix")
+    if old:  # a paper-suite run written before true_value existed
+        cfg["env_suite"] = "paper"
+        del cfg["true_value_horizon"], cfg["true_value_interval"]
+    (d / "config.json").write_text(json.dumps(cfg))
+    steps = [1000, 2000] if (env, algo, seed) == ("predator_prey", "res_qmix", 2) else STEPS
+    rows = []
+    for t in steps:
+        q, true = 10.0 + 2 * seed, 4.0 + seed
+        row = {"t_env": t, "test_t_env": t, "return_mean": 1.0, "test_return_mean": ret(env, algo, seed, t),
+               "q_estimate": q, "true_return": true, "bias": q - true, "normalized_bias": (q - true) / true}
+        if not old:
+            measured = cfg["true_value_horizon"] > 0 and t in VALUE_MEASURED
+            v = tv(seed, t)
+            row.update({"true_value": v if measured else None, "bias_value": q - v if measured else None,
+                        "normalized_bias_value": (q - v) / abs(v) if measured else None})
+        rows.append(row)
+        if t == 3000:  # a log line between test rounds repeats the last round (same test_t_env)
+            rows.append({**row, "t_env": 3500})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return d
+
+
+@pytest.fixture()
+def value_dir(tmp_path) -> Path:
+    root = tmp_path / "values"
+    root.mkdir()
+    for env in ("predator_prey", "world"):
+        for algo in ("qmix", "res_qmix"):
+            for seed in (0, 1, 2):
+                make_value_run(root, env, algo, seed)
+    return root
+
+
+def test_final_table_value_bias_uses_the_latest_measured_round(value_dir):
+    rows = {(r["env"], r["algo"]): r for r in final_table(collect([value_dir]), 0.95)}
+    q = rows[("predator_prey", "qmix")]
+    # last measured round 4000 in every seed: true_value 11 + s, bias_value s - 1
+    for key, per_seed in (("true_value", [tv(s, 4000) for s in (0, 1, 2)]),
+                          ("bias_value", [10 + 2 * s - tv(s, 4000) for s in (0, 1, 2)]),
+                          ("normalized_bias_value", [(s - 1) / (11 + s) for s in (0, 1, 2)])):
+        m, h, n = q[key]
+        em, eh = ci(per_seed)
+        assert n == 3 and m == pytest.approx(em) and h == pytest.approx(eh), key
+    assert q["bias_value"][0] == pytest.approx(0.0) and q["bias_value"][1] == pytest.approx(T975[2] / math.sqrt(3))
+    # the cut-return bias stays what it was: 6 + s at the last test round
+    assert q["bias"][0] == pytest.approx(7.0)
+    # second half (t >= 2000): rounds 3000 and 4000 (the repeat at 3500 counts once):
+    # true_value 10.5 + s, bias_value s - 0.5, normalized = mean bias / |mean true value|
+    for key, per_seed in (("true_value", [10.5 + s for s in (0, 1, 2)]), ("bias_value", [s - 0.5 for s in (0, 1, 2)]),
+                          ("normalized_bias_value", [(s - 0.5) / (10.5 + s) for s in (0, 1, 2)])):
+        m, h, n = q[key + "_2nd_half"]
+        em, eh = ci(per_seed)
+        assert n == 3 and m == pytest.approx(em) and h == pytest.approx(eh), key
+    r = rows[("predator_prey", "res_qmix")]
+    # seed 0: measured at 4000 (bias -1); seed 1: none; seed 2: stopped at 2000 (null), latest 1000:
+    # true_value 7 + 2 + 1 = 10, bias_value 14 - 10 = 4
+    m, h, n = r["bias_value"]
+    em, eh = ci([-1.0, 4.0])
+    assert n == 2 and m == pytest.approx(1.5) and h == pytest.approx(eh)
+    m, h, n = r["true_value"]
+    assert n == 2 and m == pytest.approx(10.5) and h == pytest.approx(ci([11.0, 10.0])[1])
+    # the cut bias of seed 2 is its last round (2000), the same 6 + s: 6, 7, 8
+    assert r["bias"][:2] == (pytest.approx(7.0), pytest.approx(ci([6.0, 7.0, 8.0])[1]))
+    # second half: only seed 0 measured a round at t >= 2000: one seed, no interval
+    m, h, n = r["bias_value_2nd_half"]
+    assert n == 1 and m == pytest.approx(-0.5) and math.isnan(h)
+    assert r["n_true_value"] == 2 and list(r["no_true_value"]) == [1]
+    for algo in ("qmix", "res_qmix"):
+        w = rows[("world", algo)]
+        assert w["n_true_value"] == 0
+        for key in ("true_value", "bias_value", "normalized_bias_value"):
+            assert w[key][2] == 0 and w[key + "_2nd_half"][2] == 0
+        assert w["bias"][0] == pytest.approx(7.0)  # the cut bias is still there
+
+
+def test_report_shows_both_baselines_and_na(value_dir):
+    assert res_report_main([str(value_dir), "--confidence", "0.9"]) == 0
+    text = (value_dir / "REPORT.md").read_text()
+    t90 = {2: 2.919985580355516, 1: 6.313751514675043}  # t(0.95, df)
+    # predator-prey QMIX, final: test return 4 + s -> 5; Q 12; cut 5; bias 7; normalized (6+s)/(4+s);
+    # true value 12; bias_value 0; normalized (s-1)/(11+s)
+    h1 = t90[2] / math.sqrt(3)
+    nb = [(6 + s) / (4 + s) for s in (0, 1, 2)]
+    nbv = [(s - 1) / (11 + s) for s in (0, 1, 2)]
+    cells = [f"{5.0:.2f} ± {h1:.2f}", f"{12.0:.2f} ± {2 * h1:.2f}", f"{5.0:.2f} ± {h1:.2f}", f"{7.0:.2f} ± {h1:.2f}",
+             f"{np.mean(nb):.2f} ± {t90[2] * np.std(nb, ddof=1) / math.sqrt(3):.2f}",
+             f"{12.0:.2f} ± {h1:.2f}", f"{0.0:.2f} ± {h1:.2f}",
+             f"{np.mean(nbv):.2f} ± {t90[2] * np.std(nbv, ddof=1) / math.sqrt(3):.2f}"]
+    assert "| predator-prey | QMIX | 3 | 4000 | " + " | ".join(cells) + " |" in text
+    # RES-QMIX: the value columns average the 2 seeds that have it, and say so
+    bv = f"{1.5:.2f} ± {t90[1] * math.sqrt(12.5) / math.sqrt(2):.2f} (2 of 3 seeds)"
+    assert f"| {bv} |" in text
+    # world: cut-return columns filled, value-based ones n/a
+    world = [line for line in text.splitlines() if line.startswith("| world |")]
+    assert len(world) == 4 and all(line.endswith("| n/a | n/a | n/a |") for line in world)
+    assert all(f"| {7.0:.2f} ± {h1:.2f} |" in line for line in world)
+    # the reasons for n/a, from config.json
+    assert "mpe2-suite run: its episodes cannot run past the 25-step limit: world / qmix seeds 0,1,2" in text
+    assert ("written before res-train measured true_value (no true_value_horizon in its config.json): "
+            "world / res_qmix seeds 0,1,2") in text
+    assert "run with true_value_horizon=0 (not measured): predator_prey / res_qmix seed 1" in text
+    assert "**n/a**: 7 of 12 runs logged no `true_value`" in text
+    # the text names both baselines and says which figure shows which
+    expl = text.split("## Two baselines: which bias is which")[1].split("## Final values")[0]
+    assert "**Bias vs the cut return**" in expl and "**Bias vs the continued value**" in expl
+    assert "r̄/(1−γ) = 100·r̄" in expl and "12·r̄" in expl and "time-limit bootstrapping" in expl
+    assert "isolates the overestimation" in expl and "bottom row" in expl
+    claims = text.split("The paper's claims")[1].split("## Figures")[0]
+    # QMIX bias vs the continued value over the 2nd half: s - 0.5 -> 0.5 ± t(0.95, 2)/sqrt(3)
+    assert f"Bias vs the continued value (estimate - true value) over the 2nd half {0.5:.2f} ± {h1:.2f}" in claims
+    assert "Bias vs the continued value: n/a (no run logged true_value)." in claims.split("**world**")[1]
+    for name in ("value_estimates", "normalized_bias"):
+        png = value_dir / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"(figures/{name}.png)" in text
+    fig_text = text.split("## Figures")[1]
+    assert "dotted with markers: the true value" in fig_text and "bottom row: bias vs the continued value" in fig_text
+
+
+def _captured_axes(monkeypatch, module):
+    """The axes of every figure ``module._save`` writes (its signature (plt, fig, path))."""
+    axes: list = []
+    real_save = module._save
+
+    def save(plt, fig, path):
+        axes.extend(ax for ax in fig.axes if ax.get_visible())
+        return real_save(plt, fig, path)
+
+    monkeypatch.setattr(module, "_save", save)
+    return axes
+
+
+def test_value_figures_draw_both_baselines(value_dir, monkeypatch, tmp_path):
+    from res_core.report import figures
+
+    axes = _captured_axes(monkeypatch, figures)
+    col = collect([value_dir])
+    figures.fig_value_estimates(col, tmp_path / "ve.png", 0.95)
+    panels = {ax.get_title().split(" (")[0]: ax for ax in axes}
+    ax = panels["QMIX, predator-prey"]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert set(lines) == {"estimate Q_tot", "true return (cut at the 25-step limit)",
+                          "true value (episode continued past the limit)"}
+    v = lines["true value (episode continued past the limit)"]
+    assert list(v.get_xdata()) == list(VALUE_MEASURED) and v.get_marker() == "o"
+    assert np.allclose(v.get_ydata(), [np.mean([tv(s, t) for s in (0, 1, 2)]) for t in VALUE_MEASURED])
+    assert np.allclose(lines["true return (cut at the 25-step limit)"].get_ydata(), 5.0)
+    assert "true value (episode continued past the limit) (2 of 3 seeds)" in [ln.get_label() for ln in panels["RES-QMIX, predator-prey"].get_lines()]
+    w = panels["QMIX, world"]
+    assert "true value (episode continued past the limit)" not in [ln.get_label() for ln in w.get_lines()]
+    assert any("n/a" in t.get_text() for t in w.texts)
+    axes.clear()
+    figures.fig_normalized_bias(col, tmp_path / "nb.png", 0.95)
+    top, bottom = [a for a in axes if "predator-prey" in a.get_title()]
+    assert "vs the return cut at the limit" in top.get_title() and "vs the value continued past the limit" in bottom.get_title()
+    q = next(ln for ln in bottom.get_lines() if ln.get_label().startswith("QMIX"))
+    assert list(q.get_xdata()) == list(VALUE_MEASURED)
+    assert np.allclose(q.get_ydata(), [np.mean([(10 + 2 * s - tv(s, t)) / tv(s, t) for s in (0, 1, 2)]) for t in VALUE_MEASURED])
+    assert [ln.get_label() for ln in bottom.get_lines() if not ln.get_label().startswith("_")] == ["RES-QMIX (n=2)", "QMIX (n=3)"]
+    world_bottom = [a for a in axes if "world" in a.get_title()][1]
+    assert all(ln.get_label().startswith("_") for ln in world_bottom.get_lines())  # only the unlabelled zero line
+    assert any("n/a" in t.get_text() for t in world_bottom.texts)

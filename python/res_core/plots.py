@@ -3,8 +3,12 @@
 - returns.png: training return (mean over the episodes of each log interval, thin) and greedy test
   return (thick) against environment steps;
 - value_estimates.png: q_estimate (solid: the mixer's Q_tot of the taken joint actions in greedy test
-  episodes) against true_return (dashed: the discounted return actually collected from each step),
-  the paper's section-4 measure. ``log_scale`` uses a symmetric log axis (values may be negative).
+  episodes) against its two baselines: true_return (dashed: the discounted return collected from each
+  step, cut at the 25-step limit, the paper's section-4 measure) and true_value (dotted, a marker at
+  each test round that measured it, every ``true_value_interval``-th one and the last: the same
+  episodes continued past the limit with the same greedy policy, which is what Q_tot estimates since
+  the learner bootstraps through the limit). Runs without true_value (mpe2 suite, older runs) show
+  the first two only. ``log_scale`` uses a symmetric log axis (values may be negative).
 
 Several runs overlay in one figure, one colour each, labelled ``algo env sN`` from their config.json.
 """
@@ -46,11 +50,14 @@ def _save(fig, path: Path) -> None:
 
 
 def _series(rows: list[dict], key: str) -> tuple[list, list]:
+    """(steps, values) of metric ``key``: rows where it is null (a true_value not measured in that
+    round, a non-finite value) are skipped; test-round metrics (rundir.TEST_ROUND_KEYS) are placed at
+    their ``test_t_env`` and a round repeated on consecutive rows counts once."""
     xs, ys = [], []
     for r in rows:
         v = r.get(key)
         if isinstance(v, (int, float)) and not isinstance(v, bool):  # null (non-finite) or foreign: skipped
-            x = r.get("test_t_env") if key in ("test_return_mean", "q_estimate", "true_return") and r.get("test_t_env") is not None else r["t_env"]
+            x = r.get("test_t_env") if key in rundir.TEST_ROUND_KEYS and r.get("test_t_env") is not None else r["t_env"]
             if xs and x == xs[-1]:
                 continue  # the same test round repeated on consecutive lines
             xs.append(x)
@@ -59,7 +66,8 @@ def _series(rows: list[dict], key: str) -> tuple[list, list]:
 
 
 def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = False, labels: Optional[list[str]] = None) -> list[Path]:
-    """Write returns.png and value_estimates.png for one or more runs into ``out_dir``; return the paths."""
+    """Write returns.png and value_estimates.png (q_estimate, true_return and, where measured,
+    true_value) for one or more runs into ``out_dir``; return the paths [returns.png, value_estimates.png]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -95,14 +103,17 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     for i, (rows, label) in enumerate(zip(data, labels)):
         col = colors[i % len(colors)]
         x, y = _series(rows, "q_estimate")
-        ax.plot(x, y, color=col, lw=2, label=f"{label} estimate")
+        ax.plot(x, y, color=col, lw=2, label=f"{label} estimate Q_tot")
         x, y = _series(rows, "true_return")
-        ax.plot(x, y, color=col, lw=2, ls="--", label=f"{label} true")
+        ax.plot(x, y, color=col, lw=2, ls="--", label=f"{label} {rundir.TRUE_RETURN_LABEL}")
+        x, y = _series(rows, "true_value")
+        if x:  # sparse: measured every true_value_interval-th test round; absent on mpe2-suite and older runs
+            ax.plot(x, y, color=col, lw=1.5, ls=":", marker="o", ms=4, label=f"{label} {rundir.TRUE_VALUE_LABEL}")
     if log_scale:
         ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("value (discounted)" + (" [symlog]" if log_scale else ""))
-    ax.set_title("Value estimates (Q_tot of taken actions) vs true discounted returns")
+    ax.set_title("Value estimates (Q_tot of taken actions) vs the cut return and the continued value", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

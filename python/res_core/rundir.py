@@ -55,6 +55,16 @@ NOT_COMPARED = (*RESUME_OVERRIDABLE, "out")
 # Metrics that measure time, not learning (they differ between otherwise identical runs).
 TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
 
+# Metrics of a test round: their step is the row's ``test_t_env`` (rows between test rounds repeat
+# the last round's values). The true_value keys are null on the rounds that did not measure it
+# (train.py measures it every ``true_value_interval``-th test round and at the end, paper suite only).
+CUT_RETURN_KEYS = ("q_estimate", "true_return", "bias", "normalized_bias")
+TRUE_VALUE_KEYS = ("true_value", "bias_value", "normalized_bias_value")
+TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+# Legend texts of the two baselines of q_estimate (res-plot and res-report).
+TRUE_RETURN_LABEL = "true return (cut at the 25-step limit)"
+TRUE_VALUE_LABEL = "true value (episode continued past the limit)"
+
 # Display names of the presets and tasks (reports, figures, legends).
 PRESET_LABELS = {
     "qmix": "QMIX", "vdn": "VDN", "s_qmix": "S-QMIX", "re_qmix": "RE-QMIX", "res_qmix": "RES-QMIX",

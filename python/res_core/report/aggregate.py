@@ -6,7 +6,7 @@ run is linearly interpolated on it inside its own range and is missing (NaN) out
 extrapolated), so runs of unequal length are averaged over the seeds present at each step. Test-round
 metrics (test return, value estimates) are taken at the step of their test round (``test_t_env``).
 
-Every file is read by :func:`read_dir_files` (metrics through ``res_core.sweep.read_metrics``).
+Every file is read by :func:`read_dir_files` (metrics through ``res_core.rundir.read_metrics``).
 """
 from __future__ import annotations
 
@@ -20,9 +20,14 @@ import numpy as np
 
 from res_core.report.labels import method_key
 from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
+from res_core.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
 from res_core.sweep import CONFIG, MANIFEST, read_metrics
 
-TEST_KEYS = ("test_return_mean", "test_return_std", "q_estimate", "true_return", "bias", "normalized_bias")
+#: Test-round metrics, taken at their ``test_t_env`` (res_core.rundir owns the list).
+TEST_KEYS = TEST_ROUND_KEYS
+#: The columns of :func:`final_table` (each a (mean, half-width, n) over seeds): the estimate against
+#: the return cut at the limit (every test round) and against the continued true value (sparse).
+TABLE_KEYS = ("test_return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
 
 
 @dataclass
@@ -42,6 +47,26 @@ class Run:
     @property
     def finished(self) -> bool:
         return self.t_max is not None and self.t_env >= self.t_max
+
+    @property
+    def has_true_value(self) -> bool:
+        """Some row of the run has a finite ``true_value``."""
+        return self.series("true_value")[1].size > 0
+
+    def true_value_missing_reason(self) -> Optional[str]:
+        """Why the run has no ``true_value`` (None when it has one), from its config.json:
+        an mpe2-suite run (its episodes cannot run past the limit), ``true_value_horizon`` 0, a run
+        written before res-train measured it (no ``true_value_horizon`` in its config), or no test
+        round measured it yet."""
+        if self.has_true_value:
+            return None
+        if self.config.get("env_suite") == "mpe2":
+            return "mpe2-suite run: its episodes cannot run past the 25-step limit"
+        if "true_value_horizon" not in self.config:
+            return "written before res-train measured true_value (no true_value_horizon in its config.json)"
+        if self.config.get("true_value_horizon") == 0:
+            return "run with true_value_horizon=0 (not measured)"
+        return "no test round has measured true_value yet"
 
     def series(self, key: str) -> tuple[np.ndarray, np.ndarray]:
         """(x, y) of one metric; test metrics at the step of their test round, repeats dropped."""
@@ -228,7 +253,11 @@ def curve(runs: Sequence[Run], key: str, confidence: float = 0.95, grid: Optiona
 
 
 def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
-    """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none)."""
+    """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none).
+
+    Rows where ``key`` is null are not values: for the sparse ``rundir.TRUE_VALUE_KEYS`` this is the mean of
+    the last ``window`` test rounds that measured ``true_value`` (window 1: the latest measured row).
+    """
     out = []
     for r in runs:
         _, y = r.series(key)
@@ -240,11 +269,15 @@ def second_half_values(runs: Sequence[Run], key: str) -> list[float]:
     """Per run: the mean of ``key`` over its test rounds at t_env >= t_max / 2.
 
     For ``normalized_bias`` the ratio of the means, (mean q_estimate - mean true_return) /
-    |mean true_return|: a per-round ratio explodes when a round's true return is near 0.
+    |mean true_return| = mean bias / |mean true_return|: a per-round ratio explodes when a round's
+    true return is near 0. Likewise ``normalized_bias_value`` = mean bias_value / |mean true_value|,
+    both over the rounds that measured true_value (null rows skipped), so the estimate and the value
+    are averaged over the same rounds.
     """
-    if key == "normalized_bias":
-        q, tr = second_half_values(runs, "q_estimate"), second_half_values(runs, "true_return")
-        return [(a - b) / abs(b) if np.isfinite(a) and np.isfinite(b) and b != 0 else float("nan") for a, b in zip(q, tr)]
+    ratio_of = {"normalized_bias": ("bias", "true_return"), "normalized_bias_value": ("bias_value", "true_value")}
+    if key in ratio_of:
+        num, den = (second_half_values(runs, k) for k in ratio_of[key])
+        return [a / abs(b) if np.isfinite(a) and np.isfinite(b) and b != 0 else float("nan") for a, b in zip(num, den)]
     out = []
     for r in runs:
         x, y = r.series(key)
@@ -317,12 +350,20 @@ def normalized_return_curves(runs: Sequence[Run], confidence: float = 0.95, key:
 
 
 def final_table(col: Collection, confidence: float, window: int = 1) -> list[dict[str, Any]]:
+    """One row per (task, method): for every key of :data:`TABLE_KEYS`, ``row[key]`` = (mean,
+    half-width, n) of :func:`final_values` over the seeds and ``row[key + "_2nd_half"]`` the same of
+    :func:`second_half_values` (``mean_ci`` at ``confidence``; runs without the key are left out, so
+    n counts the seeds that have it: 0 when no run of the group logged ``true_value``), plus
+    ``n_true_value`` (seeds with a true_value) and ``no_true_value`` ({seed: why} for the others)."""
     rows = []
     for env, methods in groups(col.runs).items():
         for a, rs in methods.items():
             row: dict[str, Any] = {"env": env, "algo": a, "n": len(rs), "t_env_min": min(r.t_env for r in rs),
                                    "t_env_max": max(r.t_env for r in rs), "seeds": [r.seed for r in rs]}
-            for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"):
+            no_value = {r.seed: r.true_value_missing_reason() for r in rs if not r.has_true_value}
+            row["n_true_value"] = len(rs) - len(no_value)
+            row["no_true_value"] = no_value
+            for k in TABLE_KEYS:
                 m, h, n = mean_ci(final_values(rs, k, window), confidence)
                 row[k] = (m, h, n)
                 m2, h2, n2 = mean_ci(second_half_values(rs, k), confidence)

@@ -1,6 +1,7 @@
-"""The report's figures (PNG, matplotlib Agg): learning curves, value estimates against true returns
-(the paper's figure 9), normalized bias, mean normalized return across tasks (figure 7) and the
-RES / RE / S / QMIX ablation (figure 10). Bands are the ``confidence`` Student-t intervals of
+"""The report's figures (PNG, matplotlib Agg): learning curves, value estimates against both true
+baselines (the paper's figure 9: the return cut at the 25-step limit, and the true value of the
+episode continued past it), normalized bias against both, mean normalized return across tasks
+(figure 7) and the RES / RE / S / QMIX ablation (figure 10). Bands are the ``confidence`` Student-t intervals of
 :mod:`res_core.report.stats`, and every title that names the level says it (``level_text``).
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from res_core.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
 from res_core.report.labels import ABLATION, label, method_key, task_label
 from res_core.report.stats import level_text
+from res_core.rundir import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
 
 
 def _plt():
@@ -32,15 +34,22 @@ def _colors(algos: Sequence[str]) -> dict[str, Any]:
     return {a: fixed.get(a) or next(spare, "black") for a in algos}
 
 
-def _band(ax, c: Curve, color, lab: Optional[str], ls: str = "-", lw: float = 1.6) -> None:
+def _band(ax, c: Curve, color, lab: Optional[str], ls: str = "-", lw: float = 1.6, marker: Optional[str] = None) -> bool:
+    """Mean line (with ``marker`` at each grid point) and CI band of ``c``; False if it has no data."""
     ok = np.isfinite(c.mean)
     if not ok.any():
-        return
-    ax.plot(c.x[ok], c.mean[ok], ls, color=color, label=lab, lw=lw)
+        return False
+    ax.plot(c.x[ok], c.mean[ok], ls, color=color, label=lab, lw=lw, marker=marker, ms=3.5 if marker else None)
     okb = ok & np.isfinite(c.half)
     if okb.any():
         ax.fill_between(c.x, np.where(okb, c.mean - c.half, np.nan), np.where(okb, c.mean + c.half, np.nan),
                         color=color, alpha=0.18, lw=0)
+    return True
+
+
+def _no_data_note(ax, text: str) -> None:
+    """A grey note in the corner of a panel (a baseline that was not measured)."""
+    ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=7, color="0.35", va="bottom", ha="left")
 
 
 def _grid_axes(plt, n: int, ncols: int = 2, w: float = 5.2, h: float = 3.6):
@@ -95,7 +104,11 @@ def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str
 
 
 def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
-    """The paper's figure 9: estimate (solid) vs true return (dashed), one panel per task and method."""
+    """The paper's figure 9, one panel per task and method: the estimate ``q_estimate`` (solid, method
+    colour) against the true return cut at the 25-step limit ``true_return`` (black dashed) and the
+    true value of the episode continued past the limit ``true_value`` (black dotted with a marker at
+    each step where it was measured: it is sparse). Mean and ``confidence`` band over seeds; a panel
+    whose runs have no true_value says so."""
     plt = _plt()
     g = groups(col.runs)
     algos = sorted({r.algo for r in col.runs}, key=method_key)
@@ -112,12 +125,17 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
                 continue
             q = curve(rs, "q_estimate", confidence, smooth=smooth)
             tr = curve(rs, "true_return", confidence, smooth=smooth)
+            tv = curve(rs, "true_value", confidence, smooth=smooth)
             _band(ax, q, colors[a], "estimate Q_tot")
-            _band(ax, tr, "black", "true return", ls="--", lw=1.3)
-            ax.set_title(f"{label(a)}, {task_label(env)} (n={len(rs)})", fontsize=9)
+            _band(ax, tr, "black", TRUE_RETURN_LABEL, ls="--", lw=1.3)
+            k = sum(r.has_true_value for r in rs)
+            tv_label = TRUE_VALUE_LABEL + (f" ({k} of {len(rs)} seeds)" if k < len(rs) else "")
+            if not _band(ax, tv, "black", tv_label, ls=":", lw=1.3, marker="o"):
+                _no_data_note(ax, "true value: n/a (not logged)")
+            ax.set_title(f"{label(a)}, {task_label(env)} (n={len(rs)}, {level_text(confidence)} CI)", fontsize=9)
             ax.set_xlabel("environment steps")
             if j == 0:
-                ax.set_ylabel("value")
+                ax.set_ylabel("value (discounted)")
             if log_scale:
                 ax.set_yscale("symlog", linthresh=1.0)
             ax.grid(alpha=0.3)
@@ -132,9 +150,35 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
 
 
 def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
-    return _per_task_curves(col, path, "normalized_bias", confidence, smooth, "normalized bias",
-                            lambda env, _: f"{task_label(env)}: (estimate - true) / |true|",
-                            log_scale=log_scale, zero_line=True)
+    """Normalized bias per task (columns) and method (bands): top row against the cut return,
+    (q_estimate - true_return) / |true_return| (includes the time-limit bootstrapping effect); bottom
+    row against the continued value, (q_estimate - true_value) / |true_value| (the overestimation
+    itself), with markers at the sparse rounds that measured it. Mean and ``confidence`` band."""
+    plt = _plt()
+    g = groups(col.runs)
+    colors = _colors(sorted({r.algo for r in col.runs}, key=method_key))
+    envs = list(g)
+    fig, axes = plt.subplots(2, max(1, len(envs)), figsize=(5.2 * max(1, len(envs)), 7.0), squeeze=False)
+    rows = (("normalized_bias", None, "vs the return cut at the limit", "(Q_tot - true return) / |true return|"),
+            ("normalized_bias_value", "o", "vs the value continued past the limit", "(Q_tot - true value) / |true value|"))
+    for j, env in enumerate(envs):
+        for i, (key, marker, what, ylabel) in enumerate(rows):
+            ax = axes[i][j]
+            drawn = [_band(ax, curve(rs, key, confidence, smooth=smooth), colors[a],
+                           f"{label(a)} (n={sum(r.series(key)[1].size > 0 for r in rs)})", marker=marker)
+                     for a, rs in g[env].items()]  # n: the seeds that logged the key
+            if not any(drawn):
+                _no_data_note(ax, "n/a: no run logged true_value")
+            ax.axhline(0.0, color="black", lw=0.8)
+            ax.set_title(f"{task_label(env)}: normalized bias {what}, {level_text(confidence)} CI", fontsize=9)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel(ylabel)
+            if log_scale:
+                ax.set_yscale("symlog", linthresh=1.0)
+            ax.grid(alpha=0.3)
+            if any(drawn):
+                ax.legend(fontsize=8)
+    return _save(plt, fig, path)
 
 
 def fig_normalized_returns(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Path:
@@ -174,7 +218,7 @@ def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1
             _band(axes[1][j], curve(rs, "bias", confidence, smooth=smooth), colors[a], label(a))
         axes[0][j].set_title(f"ablation, {task_label(env)}")
         axes[0][j].set_ylabel("test return")
-        axes[1][j].set_ylabel("bias: estimate - true return")
+        axes[1][j].set_ylabel("bias vs the cut return: Q_tot - true return")
         axes[1][j].axhline(0.0, color="black", lw=0.8)
         for ax in (axes[0][j], axes[1][j]):
             ax.set_xlabel("environment steps")

@@ -31,6 +31,40 @@ def _pm(m: float, h: float, nd: int = 2) -> str:
     return f"{m:.{nd}f} ± {h:.{nd}f}"
 
 
+def _cell(stat: tuple[float, float, int], n_runs: int) -> str:
+    """A table cell of a (mean, half-width, n) over seeds: '_pm', '(n of N seeds)' appended when only
+    some of the group's N runs have the value, 'n/a' when none has (a value-based column of runs
+    without true_value)."""
+    m, h, n = stat
+    if n == 0:
+        return "n/a"
+    return _pm(m, h) + (f" ({n} of {n_runs} seeds)" if n < n_runs else "")
+
+
+#: The two baselines of the value estimate, explained once (REPORT.md's "Two baselines" section).
+BASELINES_TEXT = (
+    "The estimate Q_tot is compared with two baselines. **Bias vs the cut return** (`bias` = Q_tot − "
+    "`true_return`, the paper's section-4 measure) compares it with the discounted return cut off at the "
+    "25-step time limit; but both learners bootstrap through that limit (the last step is not terminal), so Q_tot "
+    "estimates the return of the episode continued past it: with γ = 0.99 and a reward of about r̄ per step an "
+    "estimator without any max-bias tends to r̄/(1−γ) = 100·r̄ while the cut return averages about 12·r̄ over the "
+    "episode's steps, and this bias includes that time-limit bootstrapping effect. **Bias vs the continued value** "
+    "(`bias_value` = Q_tot − `true_value`, the same greedy test episodes continued past the limit with the same "
+    "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about.")
+
+
+def _value_missing_lines(col: Collection) -> list[str]:
+    """One '- why: task / method seeds s, ...; ...' line per reason (Run.true_value_missing_reason)
+    for the runs without a true_value (empty if all have one)."""
+    by_reason: dict[str, dict[tuple[str, str], list[int]]] = {}
+    for r in col.runs:
+        if not r.has_true_value:
+            by_reason.setdefault(r.true_value_missing_reason() or "", {}).setdefault((r.env, r.algo), []).append(r.seed)
+    return [f"- {why}: " + "; ".join(f"{env} / {algo} seed{'s' if len(seeds) > 1 else ''} {','.join(map(str, seeds))}"
+                                     for (env, algo), seeds in runs.items())
+            for why, runs in by_reason.items()]
+
+
 
 def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
     """Settings shared by every run, and per method the ones that differ between methods."""
@@ -61,12 +95,26 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
             b_fin = mean_ci(final_values(rs, "bias", window), confidence)
             b_half = mean_ci(second_half_values(rs, "bias"), confidence)
             nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
-            lines.append(f"- {label(a)} ({len(rs)} seeds): bias (estimate - true return) over the 2nd half of training "
+            lines.append(f"- {label(a)} ({len(rs)} seeds): bias vs the cut return (estimate - true return) over the 2nd half of training "
                          f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
                          f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}.")
+            v_fin = mean_ci(final_values(rs, "bias_value", window), confidence)
+            v_half = mean_ci(second_half_values(rs, "bias_value"), confidence)
+            nv_half = mean_ci(second_half_values(rs, "normalized_bias_value"), confidence)
+            if v_fin[2] == 0:
+                lines.append(f"  Bias vs the continued value: n/a (no run logged true_value).")
+            else:
+                seeds = f" ({v_fin[2]} of {len(rs)} seeds)" if v_fin[2] < len(rs) else ""
+                lines.append(f"  Bias vs the continued value (estimate - true value){seeds} over the 2nd half "
+                             f"{_pm(*v_half[:2])}, {_sign_verdict(*v_half[:2])} (normalized {_pm(*nv_half[:2])}); "
+                             f"at the latest round that measured it {_pm(*v_fin[:2])}, {_sign_verdict(*v_fin[:2])}.")
         if res:
             d, h = welch_diff_ci(second_half_values(res, "bias"), second_half_values(q, "bias"), confidence)
-            lines.append(f"- RES-QMIX bias minus QMIX bias (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')}).")
+            lines.append(f"- RES-QMIX bias minus QMIX bias, vs the cut return (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')}).")
+            d, h = welch_diff_ci(second_half_values(res, "bias_value"), second_half_values(q, "bias_value"), confidence)
+            lines.append(f"- RES-QMIX bias minus QMIX bias, vs the continued value (2nd half): "
+                         + (f"{_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')})." if np.isfinite(d)
+                            else "n/a (true_value not logged by both)."))
             for k, name in (("test_return_mean", "test return"),):
                 d1, h1 = welch_diff_ci(final_values(res, k, window), final_values(q, k, window), confidence)
                 d2, h2 = welch_diff_ci(second_half_values(res, k), second_half_values(q, k), confidence)
@@ -113,15 +161,21 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
     if col.runs:
         figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
                      f"Mean test return over seeds with the {level_text(confidence)} confidence band, per task and method."))
-        figs.append(("Value estimates against true returns (paper's figure 9)",
+        figs.append(("Value estimates against both baselines (paper's figure 9)",
                      fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
                      "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
-                     "discounted return actually collected from the same steps. Above the dashed line = overestimation."))
+                     "true return cut at the 25-step limit (the discounted return collected from the same steps up to "
+                     "the limit; the gap to it is the bias vs the cut return); dotted with markers: the true value of "
+                     "the same episodes continued past the limit, measured only in every `true_value_interval`-th test "
+                     "round (the gap to it is the bias vs the continued value, the overestimation itself)."))
         if log_scale:
             figs.append(("Value estimates, symmetric log scale",
                          fig_value_estimates(col, fig_dir / "value_estimates_log.png", confidence, log_scale=True, smooth=smooth), ""))
         figs.append(("Normalized bias", fig_normalized_bias(col, fig_dir / "normalized_bias.png", confidence, log_scale, smooth),
-                     "(q_estimate - true_return) / |true_return| at each test round (undefined, so absent, when the true return is 0)."))
+                     "Top row: bias vs the cut return, (q_estimate - true_return) / |true_return|, at each test round "
+                     "(includes the time-limit bootstrapping effect); bottom row: bias vs the continued value, "
+                     "(q_estimate - true_value) / |true_value|, at the rounds that measured true_value (markers). "
+                     "Undefined, so absent, where the baseline is 0."))
         figs.append(("Mean normalized return across tasks (paper's figure 7)",
                      fig_normalized_returns(col, fig_dir / "normalized_returns.png", confidence, smooth),
                      "Each task's test returns min-max normalized with the minimum and maximum of the methods' mean "
@@ -129,7 +183,7 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
         abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
         if abl is not None:
             figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
-                         "Top: test return; bottom: bias of the value estimate."))
+                         "Top: test return; bottom: bias of the value estimate vs the cut return."))
 
     pct = level_text(confidence)
     L: list[str] = []
@@ -191,28 +245,47 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
     if col.runs:
         table = final_table(col, confidence, final_window)
         which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
+        L.append("## Two baselines: which bias is which")
+        L.append("")
+        L.append(BASELINES_TEXT + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
+                 "return; dotted with markers: continued value); the normalized-bias figure shows the bias vs the cut "
+                 "return in its top row and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
+        L.append("")
         L.append("## Final values")
         L.append("")
         L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
         L.append("")
-        L.append("| task | method | seeds | t_env | test return | estimate Q_tot | true return | bias | normalized bias |")
-        L.append("|---|---|---|---|---|---|---|---|---|")
+        cols = ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
+                "true_value", "bias_value", "normalized_bias_value")
+        head = ("test return | estimate Q_tot | true return (cut) | bias vs cut return | normalized | "
+                "true value (continued) | bias vs continued value | normalized")
+        L.append(f"| task | method | seeds | t_env | {head} |")
+        L.append("|---|---|---|---|" + "---|" * len(cols))
         for row in table:
             t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
             L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
-                     + " | ".join(_pm(*row[k][:2]) for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"))
-                     + " |")
+                     + " | ".join(_cell(row[k], row["n"]) for k in cols) + " |")
+        L.append("")
+        L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
+                 f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
+                 "`true_value_interval`-th round and at the end; the other rows log null).")
+        missing_value = _value_missing_lines(col)
+        if missing_value:
+            L.append("")
+            n_missing = sum(not r.has_true_value for r in col.runs)
+            L.append(f"**n/a**: {n_missing} of {len(col.runs)} runs logged no `true_value`, so their value-based "
+                     "columns are n/a (or average the other seeds, as noted). Why:")
+            L.extend(missing_value)
         L.append("")
         L.append(f"Averaged over each run's test rounds in the second half of training (t_env >= t_max / 2), less noisy "
-                 f"than a single round (normalized bias here: (mean estimate - mean true return) / |mean true return| "
-                 f"per run); same {pct} intervals:")
+                 f"than a single round (normalized bias here: mean bias / |mean baseline| per run, for the continued "
+                 f"value over the rounds that measured it); same {pct} intervals:")
         L.append("")
-        L.append("| task | method | test return | estimate Q_tot | true return | bias | normalized bias |")
-        L.append("|---|---|---|---|---|---|---|")
+        L.append(f"| task | method | {head} |")
+        L.append("|---|---|" + "---|" * len(cols))
         for row in table:
             L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
-                     + " | ".join(_pm(*row[k + "_2nd_half"][:2]) for k in ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias"))
-                     + " |")
+                     + " | ".join(_cell(row[k + "_2nd_half"], row["n"]) for k in cols) + " |")
         L.append("")
         L.append("## The paper's claims against these runs")
         L.append("")
@@ -241,7 +314,9 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
              f"range only), averaged over the seeds present at each step, with the {pct} Student-t interval "
              f"mean ± {quantile_text(confidence)}·s/√n. `q_estimate` / `true_return` come from the greedy test episodes of "
              "`res-train`: the mixer's Q_tot of each taken joint action against the discounted return collected "
-             "from that step (the paper's section 4 measure).")
+             "from that step up to the 25-step limit (the paper's section 4 measure); `true_value` is the discounted "
+             "return from the same steps over the episode continued past the limit with the same greedy policy "
+             "(paper suite, every `true_value_interval`-th test round and the last), `bias_value` = q_estimate − true_value.")
     L.append("")
     out.mkdir(parents=True, exist_ok=True)
     path = out / REPORT
