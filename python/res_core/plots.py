@@ -99,7 +99,7 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     returns_png = out_dir / "returns.png"
     _save(fig, returns_png)
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.5 + 0.25 * len(data)))
     for i, (rows, label) in enumerate(zip(data, labels)):
         col = colors[i % len(colors)]
         x, y = _series(rows, "q_estimate")
@@ -115,7 +115,7 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     ax.set_ylabel("value (discounted)" + (" [symlog]" if log_scale else ""))
     ax.set_title("Value estimates (Q_tot of taken actions) vs the cut return and the continued value", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)  # below the axes: 3 lines per run
     fig.tight_layout()
     values_png = out_dir / "value_estimates.png"
     _save(fig, values_png)

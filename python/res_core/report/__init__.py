@@ -17,14 +17,21 @@ interval of the mean over seeds at level c = ``--confidence`` (default 0.95),
 mean +- t_{(1+c)/2, n-1} s / sqrt(n) (s the sample standard deviation, n the seeds at that step; no
 band for n = 1; quantiles from scipy.stats.t), and every text and figure title names that level.
 "Final" values are each run's last test round (``--final-window K``: the mean of its last K test
-rounds), then the t-interval over seeds.
+rounds), then the t-interval over seeds; for the value-based columns (true_value, bias_value,
+normalized_bias_value) the latest rounds that measured true_value, "n/a" (with the reason, from
+config.json) for groups whose runs have none.
 
 Figures (PNG, in ``OUT/figures``):
 - ``learning_curves.png``: greedy test return per task, one line per method, mean and confidence band;
 - ``value_estimates.png`` (the paper's figure 9): per task and method, the mixer's estimate
-  ``q_estimate`` (solid) against the true discounted return ``true_return`` (dashed);
+  ``q_estimate`` (solid) against its two baselines: ``true_return`` (dashed; the discounted return cut
+  at the 25-step limit, the paper's section 4) and ``true_value`` (dotted with markers; the same greedy
+  episodes continued past the limit, what Q_tot estimates since the learner bootstraps through it;
+  sparse: measured every ``true_value_interval``-th test round; absent on mpe2-suite and older runs);
   ``--log-scale`` also writes ``value_estimates_log.png`` (symmetric log axis);
-- ``normalized_bias.png``: (q_estimate - true_return) / |true_return| per task and method;
+- ``normalized_bias.png``: per task and method, top row (q_estimate - true_return) / |true_return|
+  (the bias vs the cut return, which includes the time-limit bootstrapping effect), bottom row
+  (q_estimate - true_value) / |true_value| (the bias vs the continued value: the overestimation itself);
 - ``normalized_returns.png`` (figure 7): in each task the methods' mean test-return curves are
   min-max normalized with the task's minimum and maximum over all methods and steps, then averaged
   over tasks; the band combines the tasks' seed variances, t * sqrt(sum_k s_k^2 / n_k) / K with

@@ -269,6 +269,14 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
         L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
                  f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
                  "`true_value_interval`-th round and at the end; the other rows log null).")
+        stale = [(r, r.series("true_value")[0][-1], r.series("q_estimate")[0][-1]) for r in col.runs
+                 if r.has_true_value and r.series("q_estimate")[0].size
+                 and r.series("true_value")[0][-1] < r.series("q_estimate")[0][-1]]
+        if stale:
+            L.append("In these runs the latest round that measured `true_value` is before the last test round "
+                     "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
+            L.extend(f"- {r.env} / {r.algo} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
+                     f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
         missing_value = _value_missing_lines(col)
         if missing_value:
             L.append("")
