@@ -102,7 +102,7 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
             v_half = mean_ci(second_half_values(rs, "bias_value"), confidence)
             nv_half = mean_ci(second_half_values(rs, "normalized_bias_value"), confidence)
             if v_fin[2] == 0:
-                lines.append(f"  Bias vs the continued value: n/a (no run logged true_value).")
+                lines.append("  Bias vs the continued value: n/a (no run logged true_value).")
             else:
                 seeds = f" ({v_fin[2]} of {len(rs)} seeds)" if v_fin[2] < len(rs) else ""
                 lines.append(f"  Bias vs the continued value (estimate - true value){seeds} over the 2nd half "
