@@ -168,7 +168,7 @@ def test_res_train_smoke_on_every_paper_task(task, tmp_path):
     out = tmp_path / task
     assert res_train_main(["--env", task, "--t-max", "100", "--batch-size", "2", "--batch-size-run", "2",
                            "--test-interval", "100", "--log-interval", "100", "--test-nepisode", "2",
-                           "--true-value-horizon", "5", "--rnn-hidden-dim", "16", "--no-progress",
+                           "--true-value-horizon", "5", "--true-value-interval", "1", "--rnn-hidden-dim", "16", "--no-progress",
                            "--out", str(out)]) == 0
     conf = json.loads((out / "config.json").read_text())
     assert conf["env_suite"] == "paper" and conf["opponent"] == "maddpg" and conf["action_order"] == "by_role"
@@ -186,8 +186,8 @@ def test_resume_equals_uninterrupted_on_the_paper_suite(tmp_path):
     second = train(cfg, resume=True, plots=False)
     assert second.t_env == full.t_env == 300 and second.reason == "t_max"
     rows = read_metrics(full.out)
-    # test rounds at t_env 100, 200, 300: true_value in rounds 0 and 2 (interval 2) and the final line
-    assert [r["true_value"] is not None for r in rows] == [True, False, True]
+    # test rounds 1, 2, 3 at t_env 100, 200, 300: true_value in round 2 (interval 2)
+    assert [r["true_value"] is not None for r in rows] == [False, True, False]
     assert strip_timing(read_metrics(cfg.out)) == strip_timing(rows)
     sd_a = torch.load(Path(full.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]
     sd_b = torch.load(Path(cfg.out) / "checkpoint.pt", weights_only=True)["learner"]["agent"]

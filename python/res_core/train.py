@@ -516,7 +516,9 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
     def test_round(final: bool = False) -> dict[str, Any]:
         t0 = time.perf_counter()
         if paper:
-            measure_value = final or c["test_rounds"] % cfg.true_value_interval == 0
+            # rounds k·interval (1-based): with the defaults every 10 000 steps, so a budget that is a
+            # multiple of it ends on a measured round, and the first (untrained) round is not paid for
+            measure_value = final or (c["test_rounds"] + 1) % cfg.true_value_interval == 0
             horizon = cfg.true_value_horizon if measure_value else 0
             result = run_paper_test_round(cfg, test_env, learner, test_opponent, to_world, c["test_rounds"],
                                           EPISODE_LIMIT, horizon)

@@ -198,7 +198,7 @@ class TrainConfig:
     true_value_horizon: Optional[int] = None
     """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99)."""
     true_value_interval: int = 5
-    """Measure true_value in every this many-th test round (and the final one); the other rounds log it as null. A continued round of 16 episodes cost 350 ms against 25 ms for a plain one (bench/train_speed.py)."""
+    """Measure true_value in test rounds k·interval (1-based: with the defaults every 10 000 steps) and in a final round between test points; the other rounds log it as null. A continued round of 16 episodes cost 350 ms against 25 ms for a plain one (bench/train_speed.py)."""
     log_interval: int = 2000
     """Env steps between metrics.jsonl lines."""
     save_interval: int = 200
