@@ -21,7 +21,8 @@ import numpy as np
 from res_core.report.labels import method_key
 from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
 from res_core.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
-from res_core.sweep import CONFIG, MANIFEST, read_metrics
+from res_core.rundir import CONFIG, read_metrics
+from res_core.rundir import SWEEP_SPEC as MANIFEST
 
 #: Test-round metrics, taken at their ``test_t_env`` (res_core.rundir owns the list).
 TEST_KEYS = TEST_ROUND_KEYS
