@@ -364,18 +364,24 @@ class _LearnerBase:
         self.optimiser.step()
 
 
+def pymarl_slices(batch: EpisodeBatch):
+    """The first lines of every PyMARL-family ``train``: rewards, actions, terminated (B, T-1, 1|n),
+    PyMARL's mask (filled, zeroed after a terminal step) and the full-T avail_actions (B, T, n, K)."""
+    rewards = batch["reward"][:, :-1]
+    actions = batch["actions"][:, :-1]
+    terminated = batch["terminated"][:, :-1].to(rewards.dtype)
+    mask = batch["filled"][:, :-1].to(rewards.dtype)
+    mask[:, 1:] = mask[:, 1:] * (1 - terminated[:, :-1])
+    return rewards, actions, terminated, mask, batch["avail_actions"]
+
+
 class QLearner(_LearnerBase):
     """The RES authors' learners/q_learner.py (`double_q` and `res` on), with the RES target by
     their loop (`res_target="loop"`) or by res_core.compat in one line (`"res_core"`)."""
 
     def train(self, batch: EpisodeBatch) -> float:
         args = self.args
-        rewards = batch["reward"][:, :-1]
-        actions = batch["actions"][:, :-1]
-        terminated = batch["terminated"][:, :-1].to(rewards.dtype)
-        mask = batch["filled"][:, :-1].to(rewards.dtype)
-        mask[:, 1:] = mask[:, 1:] * (1 - terminated[:, :-1])
-        avail_actions = batch["avail_actions"]
+        rewards, actions, terminated, mask, avail_actions = pymarl_slices(batch)
 
         mac_out = torch.stack(self._unroll(self.mac, batch, range(batch.max_seq_length)), dim=1)  # (B, T, n, K)
         chosen_action_qvals = torch.gather(mac_out[:, :-1], dim=3, index=actions).squeeze(3)  # (B, T-1, n)
@@ -422,12 +428,7 @@ class NQLearner(_LearnerBase):
 
     def train(self, batch: EpisodeBatch) -> float:
         args = self.args
-        rewards = batch["reward"][:, :-1]
-        actions = batch["actions"][:, :-1]
-        terminated = batch["terminated"][:, :-1].to(rewards.dtype)
-        mask = batch["filled"][:, :-1].to(rewards.dtype)
-        mask[:, 1:] = mask[:, 1:] * (1 - terminated[:, :-1])
-        avail_actions = batch["avail_actions"]
+        rewards, actions, terminated, mask, avail_actions = pymarl_slices(batch)
 
         mac_out = torch.stack(self._unroll(self.mac, batch, range(batch.max_seq_length)), dim=1)  # (B, T, n, K)
         chosen_action_qvals = torch.gather(mac_out[:, :-1], dim=3, index=actions).squeeze(3)  # (B, T-1, n)
