@@ -609,6 +609,9 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
 
+    # done.json first: the run is complete whatever happens to its plots
+    if reason == "t_max":
+        rundir.write_done(out, {"reason": reason, "t_env": c["t_env"], "episode": c["episode"], "time": time.time()})
     plot_paths: list[Path] = []
     if plots:
         try:
@@ -618,6 +621,4 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
             print(f"res-train: no plots ({e}); install matplotlib and run res-plot {out}", file=sys.stderr)
         except (OSError, RunDirError) as e:  # the run itself is complete and checkpointed
             print(f"res-train: warning: no plots ({e}); run res-plot {out} later", file=sys.stderr)
-    if reason == "t_max":
-        rundir.write_done(out, {"reason": reason, "t_env": c["t_env"], "episode": c["episode"], "time": time.time()})
     return TrainResult(out=out, t_env=c["t_env"], episode=c["episode"], reason=reason, plots=plot_paths, last_metrics=row)
