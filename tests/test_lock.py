@@ -75,3 +75,35 @@ def test_supported_mpe2_is_accepted(found):
     from res_core.envs.mpe import _check_mpe2_version
 
     _check_mpe2_version(found)  # no exception
+
+
+def test_the_paper_suite_imports_without_mpe2():
+    """A subprocess where importing mpe2 fails: the paper suite and res-train's config still work,
+    and the mpe2 adapters say what is missing."""
+    import subprocess
+
+    code = (
+        "import sys, builtins\n"
+        "real = builtins.__import__\n"
+        "def no_mpe2(name, *a, **k):\n"
+        "    if name == 'mpe2' or name.startswith('mpe2.'):\n"
+        "        raise ImportError('no mpe2 here')\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = no_mpe2\n"
+        "import importlib.metadata as md\n"
+        "real_version = md.version\n"
+        "md.version = lambda n: (_ for _ in ()).throw(md.PackageNotFoundError(n)) if n == 'mpe2' else real_version(n)\n"
+        "import numpy as np\n"
+        "from res_core.envs.paper import PaperVecEnv\n"
+        "env = PaperVecEnv('predator_prey', 2); env.reset(np.arange(2)); print(env.get_obs().shape)\n"
+        "from res_core.learn import TrainConfig, resolve\n"
+        "print(resolve(TrainConfig(out='x')).env_suite)\n"
+        "try:\n"
+        "    from res_core.envs import make_env\n"
+        "except ImportError as e:\n"
+        "    print(type(e).__name__, 'mpe2 >=1.1,<1.2' in str(e))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "python")})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:3] == ["(2, 3, 16)", "paper", "UnsupportedMPE2Error True"], out.stdout
