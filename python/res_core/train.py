@@ -279,16 +279,6 @@ def run_test_round(cfg: TrainConfig, env, learner: Learner, test_round_index: in
 
 
 # ----------------------------------------------------------------------------- files
-def atomic_torch_save(obj: Any, path: Path) -> None:
-    """Write a checkpoint atomically (res_core.rundir.save_checkpoint: tmp + fsync + os.replace)."""
-    rundir.save_checkpoint(obj, path)
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """A checked res-train checkpoint (res_core.rundir.load_checkpoint); RunDirError if unusable."""
-    return rundir.load_checkpoint(path)
-
-
 def versions() -> dict[str, str]:
     v = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
          "res_core": getattr(res_core, "__version__", "unknown")}
@@ -437,7 +427,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
 
     def save_checkpoint() -> None:
         c["last_save_episode"] = c["episode"]
-        atomic_torch_save({
+        rundir.save_checkpoint({
             "format": CHECKPOINT_FORMAT,
             "config": dataclasses.asdict(cfg),
             "learner": learner.state_dict(),
