@@ -74,6 +74,51 @@ def test_n_lockstep_episodes_equal_n_runs_of_one(task, opponent, epsilon, sticky
         assert not np.array_equal(greedy.batch.actions.numpy(), together.batch.actions.numpy())
 
 
+@pytest.mark.parametrize("restart_every", [None, 25, 10])
+def test_continuation_restarts_the_recurrent_state(restart_every, tmp_path):
+    """The continuation past T = 25 against a plain one-episode loop written out step by step: the
+    DRQN's hidden state and last actions restart at T, T+R, T+2R, ... (None: never), the world runs on."""
+    task, T, H = "predator_prey", 25, 30
+    cfg = tiny_paper_cfg(tmp_path)
+    torch.manual_seed(1)
+    info = PaperVecEnv(task, 1).info
+    agent = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim).agent
+    to_world = lambda a, o: world_actions(task, a, o, action_order="by_role")  # noqa: E731
+    seeds = np.array([3, 4])
+    got = run_paper_episodes(PaperVecEnv(task, 2, episode_limit=None), agent, make_paper_opponent(task, "maddpg"),
+                             to_world, env_seeds=seeds, opponent_seeds=seeds, n_steps=T, n_extra_steps=H,
+                             restart_every=restart_every)
+    for e in range(len(seeds)):
+        env, opponent = PaperVecEnv(task, 1, episode_limit=None), make_paper_opponent(task, "maddpg")
+        env.reset(seeds[e:e + 1])
+        opponent.reset(seeds[e:e + 1], T + H)
+        rewards = []
+        for t in range(T + H):
+            if t == 0 or (restart_every is not None and t >= T and (t - T) % restart_every == 0):
+                hidden, last = torch.zeros(1, info.n_agents, cfg.rnn_hidden_dim), torch.full((1, info.n_agents), -1)
+            with torch.no_grad():
+                qs, hidden = agent.step(agent.build_inputs(torch.from_numpy(env.get_obs()), last), hidden)
+            act = qs.argmax(-1)  # (1, n): every action is available in predator-prey
+            opp_obs = np.stack([env.world_obs()[j] for j in env.opponent_world_idx], axis=1).astype(np.float32)
+            r, _, _ = env.step_world(to_world(act.numpy(), opponent.act(opp_obs, t)))
+            rewards.append(float(r[0]))
+            last = act
+        np.testing.assert_allclose(got.continued_reward[e], rewards, rtol=0, atol=1e-12)
+    if restart_every is not None:  # the restart is visible: the rewards past T differ from a carried run's
+        carried = run_paper_episodes(PaperVecEnv(task, 2, episode_limit=None), agent, make_paper_opponent(task, "maddpg"),
+                                     to_world, env_seeds=seeds, opponent_seeds=seeds, n_steps=T, n_extra_steps=H)
+        np.testing.assert_array_equal(carried.continued_reward[:, :T], got.continued_reward[:, :T])
+        assert not np.array_equal(carried.continued_reward[:, T:], got.continued_reward[:, T:])
+
+
+def test_saved_configs_before_true_value_recurrent_carried_the_state():
+    assert upgrade_saved_config({"env_suite": "paper", "true_value_horizon": 458})["true_value_recurrent"] == "carry"
+    assert upgrade_saved_config({"env_suite": "paper", "true_value_recurrent": "restart"})["true_value_recurrent"] == "restart"
+    assert resolve(TrainConfig(out="x")).true_value_recurrent == "restart"
+    with pytest.raises(ConfigError, match="true_value_recurrent 'sometimes'"):
+        resolve(TrainConfig(out="x", true_value_recurrent="sometimes"))
+
+
 # ----------------------------------------------------------------------------- true_value by hand
 class ConstantRewardVecEnv:
     """N copies of a task with reward 1 at every step, one learner (K = 2) and one opponent, no limit."""

@@ -15,7 +15,8 @@ The loop, per rollout:
      parallel runner);
   4. every test_interval steps: greedy test episodes, their returns, and q_estimate vs true_return
      (cut at the limit) and, on the paper suite, vs true_value (the episodes continued
-     true_value_horizon steps past the limit, every true_value_interval-th round);
+     true_value_horizon steps past the limit, every true_value_interval-th round; the recurrent
+     state restarts every episode_limit steps there unless true_value_recurrent is carry);
   5. every log_interval steps: one line of metrics.jsonl (appended and flushed);
   6. every save_interval episodes: checkpoint.pt, replaced atomically.
 On t_max, Ctrl-C or SIGTERM: a final checkpoint, a final metrics line (marked "final", dropped on
@@ -48,7 +49,7 @@ import torch
 import res_core
 from res_core import rundir
 from res_core.learn.buffer import EpisodeBatch, EpisodeRecorder, ReplayBuffer
-from res_core.learn.config import TrainConfig, check_memory, validate
+from res_core.learn.config import TrainConfig, check_memory, upgrade_saved_config, validate
 from res_core.learn.learner import Learner, NonFiniteLossError, value_estimates
 from res_core.rundir import (  # noqa: F401 - re-exported under their old names
     CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, DONE, METRICS, TIMING_KEYS, MetricsWriter, RunDirError,
@@ -157,7 +158,7 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
                        env_seeds: np.ndarray, opponent_seeds: np.ndarray, n_steps: int, n_extra_steps: int = 0,
                        epsilon: float = 0.0, explore_seeds: Optional[np.ndarray] = None,
                        sticky_prob: float = 0.0, sticky_seeds: Optional[np.ndarray] = None,
-                       backend: str = "auto") -> Rollout:
+                       restart_every: Optional[int] = None, backend: str = "auto") -> Rollout:
     """N = len(env_seeds) epsilon-greedy episodes of a PaperVecEnv in lockstep.
 
     Per step, for all N episodes at once: one DRQN step on (N, n, input_dim), one
@@ -166,6 +167,11 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
     ``env.step_world``. The first ``n_steps`` (T) steps are recorded; ``n_extra_steps`` (H) more are
     taken with the same policy, greedily, and only their rewards kept (the env needs episode_limit
     None for that). A step cut by the limit is not terminal (PyMARL: bootstrap).
+
+    restart_every (R): in the continuation, the agents' recurrent state and last actions are reset
+    at steps T, T+R, T+2R, ... as at the start of an episode, so the DRQN never runs more than R
+    steps on one recurrent state (it was trained on T-step episodes only); the world runs on
+    unchanged. None: the recurrent state runs on through the whole continuation.
 
     Randomness, all per episode so that an episode does not depend on the others beside it (N
     episodes == N runs of one): episode e explores with numpy.random.default_rng([explore_seeds[e], k])
@@ -201,6 +207,9 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
     executed = last_actions
     opp_idx = list(env.opponent_world_idx)
     for t in range(L):
+        if restart_every is not None and t >= T and (t - T) % restart_every == 0:
+            hidden = agent.init_hidden(N)  # (N, n, H): a fresh episode of the policy, from the world as it is
+            last_actions = np.full((N, n), -1, np.int64)
         obs, avail = env.get_obs(), env.get_avail_actions()  # (N, n, d) float32, (N, n, K) bool
         if t <= T:  # o_t, s_t, avail_t (t = T: the s' of the last recorded step)
             obs_rec[:, t], state_rec[:, t], avail_rec[:, t] = obs, env.get_state(), avail
@@ -252,7 +261,8 @@ def run_paper_test_round(cfg: TrainConfig, env, learner: Learner, opponent, to_w
         env, learner.agent, opponent, to_world,
         env_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_ENV, test_round_index, i) for i in range(E)]),
         opponent_seeds=np.array([derive_seed(cfg.seed, SEED_TEST_OPPONENT, test_round_index, i) for i in range(E)]),
-        n_steps=episode_limit, n_extra_steps=true_value_horizon, backend=cfg.backend)
+        n_steps=episode_limit, n_extra_steps=true_value_horizon,
+        restart_every=episode_limit if cfg.true_value_recurrent == "restart" else None, backend=cfg.backend)
     q_tot = learner.chosen_q_tot(ro.batch)  # (E, T)
     continued = {}
     if true_value_horizon > 0:
@@ -404,7 +414,8 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
     try:
         if resume:
             ck = rundir.load_checkpoint(ckpt_path)
-            rundir.check_checkpoint_matches(ck, dataclasses.asdict(cfg), ckpt_path)
+            rundir.check_checkpoint_matches({**ck, "config": upgrade_saved_config(ck["config"])},
+                                            dataclasses.asdict(cfg), ckpt_path)
             try:
                 learner.load_state_dict(ck["learner"])
                 buffer.load_state_dict(ck["buffer"])

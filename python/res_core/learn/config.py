@@ -33,6 +33,8 @@ _FALLBACK_ENV_NAMES = ("predator_prey", "physical_deception", "world", "covert_c
 _FALLBACK_OPPONENT_NAMES = ("scripted", "random")
 ENV_SUITES = ("paper", "mpe2")
 ACTION_ORDERS = ("by_role", "authors")
+#: true_value_recurrent: how the DRQN's recurrent state runs in the continuation past the limit.
+TRUE_VALUE_RECURRENT = ("restart", "carry")
 RUNNERS = ("episode", "parallel")
 #: The paper suite's opponents (res_core.envs.paper.opponent_policies.PAPER_OPPONENT_NAMES).
 PAPER_OPPONENT_NAMES = ("maddpg", "scripted", "random")
@@ -197,6 +199,8 @@ class TrainConfig:
     """Greedy test episodes per test round (0 disables testing)."""
     true_value_horizon: Optional[int] = None
     """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99)."""
+    true_value_recurrent: str = "restart"
+    """paper suite, the continuation past the limit: restart (the agents' recurrent state and last actions are reset every episode_limit steps, as at an episode's start, while the world runs on: the DRQN never runs longer on one state than it was trained to) or carry (the state runs on through all H steps; off its training horizon the policy decays, see docs/results). Runs written before this setting used carry."""
     true_value_interval: int = 5
     """Measure true_value in test rounds k·interval (1-based: with the defaults every 10 000 steps) and in a final round between test points; the other rounds log it as null. A continued round of 16 episodes cost 350 ms against 25 ms for a plain one (bench/train_speed.py)."""
     log_interval: int = 2000
@@ -419,6 +423,8 @@ def validate(cfg: TrainConfig) -> None:
     check("true_value_interval", lambda v: v >= 1, "must be >= 1 (test rounds)")
     if cfg.opponent is None:
         errs.append("opponent is unresolved (None)")
+    if cfg.true_value_recurrent not in TRUE_VALUE_RECURRENT:
+        errs.append(f"unknown true_value_recurrent {cfg.true_value_recurrent!r}; valid: {', '.join(TRUE_VALUE_RECURRENT)}")
     if cfg.env_suite == "mpe2":
         if cfg.action_order != "by_role":
             errs.append(f"action_order {cfg.action_order!r} exists only on the paper suite (mpe2 maps actions by role)")
@@ -437,12 +443,15 @@ def validate(cfg: TrainConfig) -> None:
 
 
 def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
-    """A config.json written before the paper suite existed (no env_suite) describes an mpe2 run:
-    fill the settings it predates with the values that run used."""
-    if "env_suite" in d:
-        return d
-    return {**d, "env_suite": "mpe2", "batch_size_run": 1, "runner": "episode", "action_order": "by_role",
-            "true_value_horizon": 0}
+    """A saved config (config.json, or a checkpoint's) written before a setting existed: fill the
+    settings it predates with the values that run used. Before the paper suite (no env_suite): an
+    mpe2 run; before true_value_recurrent: the continuation carried the recurrent state."""
+    if "env_suite" not in d:
+        d = {**d, "env_suite": "mpe2", "batch_size_run": 1, "runner": "episode", "action_order": "by_role",
+             "true_value_horizon": 0}
+    if "true_value_recurrent" not in d:
+        d = {**d, "true_value_recurrent": "carry"}
+    return d
 
 
 def physical_memory_bytes() -> Optional[int]:
