@@ -48,7 +48,7 @@ def make_run(root: Path, env: str, algo: str, seed: int) -> Path:
     rows = []
     for t in steps:
         q, true = 10.0 + 2 * seed, 4.0 + seed  # bias 6 + seed, normalized (6 + seed) / (4 + seed)
-        rows.append({"t_env": t, "episode": t // 25, "return_mean": 0.5 * t / 1000, "test_return_mean": ret(env, algo, seed, t),
+        rows.append({"t_env": t, "episode": t // 25, "return_mean": 0.5 * ret(env, algo, seed, t), "test_return_mean": ret(env, algo, seed, t),
                      "q_estimate": q, "true_return": true, "bias": q - true, "normalized_bias": (q - true) / abs(true),
                      "test_t_env": t, "loss": 1.0, "td_error_abs": 0.5, "epsilon": 0.05, "steps_per_s": 100.0,
                      "update_ms": 5.0, "final": False})
@@ -177,7 +177,10 @@ def test_res_report_writes_report_and_figures(sweep_dir, capsys):
     m, h = ci([4.0, 5.0, 5.0])
     assert f"| predator-prey | QMIX | 3 | 3000-4000 | {m:.2f} ± {h:.2f} |" in text
     assert f"| world | RES-QMIX | 2 | 4000 | {5.5:.2f} ± {ci([5.0, 6.0])[1]:.2f} |" in text
-    for name in ("learning_curves", "value_estimates", "value_estimates_log", "normalized_bias",
+    # the training return (half the test return here) next to it, from the last log row
+    mt, ht = ci([2.0, 2.5, 2.5])
+    assert f"| predator-prey | QMIX | 3 | 3000-4000 | {m:.2f} ± {h:.2f} | {mt:.2f} ± {ht:.2f} |" in text
+    for name in ("learning_curves", "training_curves", "value_estimates", "value_estimates_log", "normalized_bias",
                  "normalized_returns", "ablation"):
         png = sweep_dir / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
@@ -186,8 +189,10 @@ def test_res_report_writes_report_and_figures(sweep_dir, capsys):
     # predator_prey: RES-QMIX returns 10 above QMIX's with small spread; equal biases
     claims = text.split("The paper's claims")[1].split("## Figures")[0]
     pp = claims.split("**world**")[0]
-    assert "RES-QMIX test return minus QMIX test return: final" in pp
-    assert pp.count("(RES-QMIX higher, interval excludes 0)") == 2
+    assert "RES-QMIX greedy test return minus QMIX's: final" in pp
+    assert "RES-QMIX training return (ε-greedy) minus QMIX's: final" in pp
+    # final and 2nd half, test and training return
+    assert pp.count("(RES-QMIX higher, interval excludes 0)") == 4
     assert "RES-QMIX bias minus QMIX bias, vs the cut return (2nd half): " in pp and "not distinguishable" in pp.split("bias minus")[1].split("\n")[0]
     assert "QMIX (3 seeds): bias vs the cut return (estimate - true return) over the 2nd half of training 7.00 ± 2.48, overestimation" in pp
 
@@ -400,7 +405,7 @@ def test_report_shows_both_baselines_and_na(value_dir):
     h1 = t90[2] / math.sqrt(3)
     nb = [(6 + s) / (4 + s) for s in (0, 1, 2)]
     nbv = [(s - 1) / (11 + s) for s in (0, 1, 2)]
-    cells = [f"{5.0:.2f} ± {h1:.2f}", f"{12.0:.2f} ± {2 * h1:.2f}", f"{5.0:.2f} ± {h1:.2f}", f"{7.0:.2f} ± {h1:.2f}",
+    cells = [f"{5.0:.2f} ± {h1:.2f}", f"{1.0:.2f} ± {0.0:.2f}", f"{12.0:.2f} ± {2 * h1:.2f}", f"{5.0:.2f} ± {h1:.2f}", f"{7.0:.2f} ± {h1:.2f}",
              f"{np.mean(nb):.2f} ± {t90[2] * np.std(nb, ddof=1) / math.sqrt(3):.2f}",
              f"{12.0:.2f} ± {h1:.2f}", f"{0.0:.2f} ± {h1:.2f}",
              f"{np.mean(nbv):.2f} ± {t90[2] * np.std(nbv, ddof=1) / math.sqrt(3):.2f}"]
@@ -426,6 +431,7 @@ def test_report_shows_both_baselines_and_na(value_dir):
     assert "**Bias vs the cut return**" in expl and "**Bias vs the continued value**" in expl
     assert "r̄/(1−γ) = 100·r̄" in expl and "12·r̄" in expl and "time-limit bootstrapping" in expl
     assert "isolates the overestimation" in expl and "bottom row" in expl
+    assert "restarts every 25 steps" in expl
     claims = text.split("The paper's claims")[1].split("## Figures")[0]
     # QMIX bias vs the continued value over the 2nd half: s - 0.5 -> 0.5 ± t(0.95, 2)/sqrt(3)
     assert f"Bias vs the continued value (estimate - true value) over the 2nd half {0.5:.2f} ± {h1:.2f}" in claims

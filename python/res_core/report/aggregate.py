@@ -18,6 +18,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from res_core.learn.config import upgrade_saved_config
 from res_core.report.labels import method_key
 from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
 from res_core.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
@@ -28,7 +29,10 @@ from res_core.rundir import SWEEP_SPEC as MANIFEST
 TEST_KEYS = TEST_ROUND_KEYS
 #: The columns of :func:`final_table` (each a (mean, half-width, n) over seeds): the estimate against
 #: the return cut at the limit (every test round) and against the continued true value (sparse).
-TABLE_KEYS = ("test_return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+#: ``return_mean`` is the training return (epsilon-greedy episodes, epsilon at its floor after the
+#: anneal), logged every log_interval: the return the authors' MPE curves most likely show, since
+#: their runner skips test runs on MPE.
+TABLE_KEYS = ("test_return_mean", "return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
 
 
 @dataclass
@@ -125,6 +129,8 @@ def _run_from_files(files: DirFiles, expected_t_max: Optional[int] = None) -> Op
     cfg = files.config
     if cfg is None:
         return None
+    if cfg.get("true_value_horizon"):  # a paper-suite run that measured true_value: name how (upgrade_saved_config)
+        cfg = upgrade_saved_config(cfg)
     t_max = expected_t_max if expected_t_max is not None else cfg.get("t_max")
     return Run(dir=files.path, env=str(cfg.get("env")), algo=str(cfg.get("algo")), seed=int(cfg.get("seed", 0)),
                t_max=int(t_max) if t_max is not None else None, config=cfg, rows=files.rows)

@@ -208,7 +208,7 @@ def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1
     algos = [a for f in families for a in f]
     colors = _colors(algos)
     envs = list(g)
-    fig, axes = plt.subplots(2, len(envs), figsize=(5.2 * len(envs), 6.6), squeeze=False)
+    fig, axes = plt.subplots(3, len(envs), figsize=(5.2 * len(envs), 9.6), squeeze=False)
     for j, env in enumerate(envs):
         for a in algos:
             rs = g[env].get(a)
@@ -216,11 +216,15 @@ def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1
                 continue
             _band(axes[0][j], curve(rs, "test_return_mean", confidence, smooth=smooth), colors[a], f"{label(a)} (n={len(rs)})")
             _band(axes[1][j], curve(rs, "bias", confidence, smooth=smooth), colors[a], label(a))
+            # true_value is sparse (every true_value_interval-th round): markers, not smoothed
+            _band(axes[2][j], curve(rs, "bias_value", confidence), colors[a], label(a), marker="o")
         axes[0][j].set_title(f"ablation, {task_label(env)}")
-        axes[0][j].set_ylabel("test return")
+        axes[0][j].set_ylabel("greedy test return")
         axes[1][j].set_ylabel("bias vs the cut return: Q_tot - true return")
-        axes[1][j].axhline(0.0, color="black", lw=0.8)
-        for ax in (axes[0][j], axes[1][j]):
+        axes[2][j].set_ylabel("bias vs the continued value: Q_tot - true value")
+        for ax in (axes[1][j], axes[2][j]):
+            ax.axhline(0.0, color="black", lw=0.8)
+        for ax in (axes[0][j], axes[1][j], axes[2][j]):
             ax.set_xlabel("environment steps")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)

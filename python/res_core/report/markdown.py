@@ -50,7 +50,16 @@ BASELINES_TEXT = (
     "estimator without any max-bias tends to r̄/(1−γ) = 100·r̄ while the cut return averages about 12·r̄ over the "
     "episode's steps, and this bias includes that time-limit bootstrapping effect. **Bias vs the continued value** "
     "(`bias_value` = Q_tot − `true_value`, the same greedy test episodes continued past the limit with the same "
-    "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about.")
+    "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about. "
+    "With `true_value_recurrent=\"restart\"` (the default) the agents' recurrent state restarts every 25 steps of "
+    "the continuation, as at an episode's start, while the world runs on, so the DRQN never runs longer on one "
+    "state than it was trained to; with `carry` it runs on, and the policy's decay off its training horizon "
+    "dominates the value (docs/results/defaults/README.md).")
+
+#: The paper's ablation (appendix E.5, theorem 3): pairs (better, worse) in return; in bias the
+#: first should be the lower. RES-QMIX <= RE-QMIX <= QMIX is theorem 3's bias order.
+ABLATION_PAIRS = (("res_qmix", "qmix"), ("res_qmix", "re_qmix"), ("res_qmix", "s_qmix"), ("re_qmix", "qmix"),
+                  ("s_qmix", "qmix"))
 
 
 def _value_missing_lines(col: Collection) -> list[str]:
@@ -81,10 +90,11 @@ def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[str, dic
 
 
 def _claims(col: Collection, confidence: float, window: int) -> list[str]:
-    """Plain statements of the paper's claims against the data, per task (QMIX vs RES-QMIX)."""
+    """Plain statements of the paper's claims against the data, per task: each method's bias against
+    both baselines, then RES-QMIX vs QMIX and the ablation pairs (ABLATION_PAIRS) present."""
     out = []
     for env, methods in groups(col.runs).items():
-        q, res = methods.get("qmix"), methods.get("res_qmix")
+        q = methods.get("qmix")
         lines = [f"**{task_label(env)}**"]
         if not q:
             lines.append("- no QMIX runs: the claims cannot be checked.")
@@ -108,20 +118,39 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
                 lines.append(f"  Bias vs the continued value (estimate - true value){seeds} over the 2nd half "
                              f"{_pm(*v_half[:2])}, {_sign_verdict(*v_half[:2])} (normalized {_pm(*nv_half[:2])}); "
                              f"at the latest round that measured it {_pm(*v_fin[:2])}, {_sign_verdict(*v_fin[:2])}.")
-        if res:
-            d, h = welch_diff_ci(second_half_values(res, "bias"), second_half_values(q, "bias"), confidence)
-            lines.append(f"- RES-QMIX bias minus QMIX bias, vs the cut return (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')}).")
-            d, h = welch_diff_ci(second_half_values(res, "bias_value"), second_half_values(q, "bias_value"), confidence)
-            lines.append(f"- RES-QMIX bias minus QMIX bias, vs the continued value (2nd half): "
-                         + (f"{_pm(d, h)} ({_diff_verdict(d, h, 'RES-QMIX higher', 'RES-QMIX lower')})." if np.isfinite(d)
-                            else "n/a (true_value not logged by both)."))
-            for k, name in (("test_return_mean", "test return"),):
-                d1, h1 = welch_diff_ci(final_values(res, k, window), final_values(q, k, window), confidence)
-                d2, h2 = welch_diff_ci(second_half_values(res, k), second_half_values(q, k), confidence)
-                lines.append(f"- RES-QMIX {name} minus QMIX {name}: final {_pm(d1, h1)} "
-                             f"({_diff_verdict(d1, h1, 'RES-QMIX higher', 'RES-QMIX lower')}), "
-                             f"2nd-half mean {_pm(d2, h2)} ({_diff_verdict(d2, h2, 'RES-QMIX higher', 'RES-QMIX lower')}).")
+        for a, b in ABLATION_PAIRS:
+            if a in methods and b in methods:
+                lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window))
+        ranked = [a for a in ("res_qmix", "re_qmix", "s_qmix", "qmix") if a in methods]
+        if len(ranked) >= 3:
+            order = sorted(ranked, key=lambda a: -mean_ci(second_half_values(methods[a], "test_return_mean"), confidence)[0])
+            lines.append("- Ablation order by 2nd-half mean greedy test return: " + " > ".join(
+                f"{label(a)} {_pm(*mean_ci(second_half_values(methods[a], 'test_return_mean'), confidence)[:2])}"
+                for a in order) + " (the paper's figure 10: RES-QMIX best; the pairwise intervals above say which "
+                "gaps are distinguishable).")
         out.append("\n".join(lines))
+    return out
+
+
+def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confidence: float, window: int) -> list[str]:
+    """Method A minus method B, 2nd half of training (and the final round for the returns): the
+    bias vs both baselines, the greedy test return and the epsilon-greedy training return."""
+    def diff(key: str, final: bool = False) -> tuple[float, float]:
+        pick = (lambda rs: final_values(rs, key, window)) if final else (lambda rs: second_half_values(rs, key))
+        return welch_diff_ci(pick(ra), pick(rb), confidence)
+
+    hi, lo = f"{la} higher", f"{la} lower"
+    out = []
+    d, h = diff("bias")
+    out.append(f"- {la} bias minus {lb} bias, vs the cut return (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, hi, lo)}).")
+    d, h = diff("bias_value")
+    out.append(f"- {la} bias minus {lb} bias, vs the continued value (2nd half): "
+               + (f"{_pm(d, h)} ({_diff_verdict(d, h, hi, lo)})." if np.isfinite(d) else "n/a (true_value not logged by both)."))
+    for key, name in (("test_return_mean", "greedy test return"), ("return_mean", "training return (ε-greedy)")):
+        d1, h1 = diff(key, final=True)
+        d2, h2 = diff(key)
+        out.append(f"- {la} {name} minus {lb}'s: final {_pm(d1, h1)} ({_diff_verdict(d1, h1, hi, lo)}), "
+                   f"2nd-half mean {_pm(d2, h2)} ({_diff_verdict(d2, h2, hi, lo)}).")
     return out
 
 
@@ -160,7 +189,14 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
     figs: list[tuple[str, Path, str]] = []
     if col.runs:
         figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
-                     f"Mean test return over seeds with the {level_text(confidence)} confidence band, per task and method."))
+                     f"Mean greedy test return (ε = 0, `test_nepisode` episodes per test round) over seeds with the "
+                     f"{level_text(confidence)} confidence band, per task and method."))
+        figs.append(("Learning curves (training return, ε-greedy)",
+                     fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
+                                         ylabel="training return (ε-greedy)", smooth=smooth),
+                     "Mean return of the training episodes (ε-greedy, ε annealed to its floor, then at it) of each "
+                     "`log_interval`, over seeds. The authors' runner skips test runs on MPE, so the paper's MPE curves "
+                     "are most likely this return, not the greedy one."))
         figs.append(("Value estimates against both baselines (paper's figure 9)",
                      fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
                      "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
@@ -183,7 +219,8 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
         abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
         if abl is not None:
             figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
-                         "Top: test return; bottom: bias of the value estimate vs the cut return."))
+                         "Top: greedy test return; middle: bias of the value estimate vs the cut return; bottom: vs the "
+                         "continued value (markers: the rounds that measured it)."))
 
     pct = level_text(confidence)
     L: list[str] = []
@@ -255,10 +292,10 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
         L.append("")
         L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
         L.append("")
-        cols = ("test_return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
+        cols = ("test_return_mean", "return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
                 "true_value", "bias_value", "normalized_bias_value")
-        head = ("test return | estimate Q_tot | true return (cut) | bias vs cut return | normalized | "
-                "true value (continued) | bias vs continued value | normalized")
+        head = ("greedy test return | training return (ε-greedy) | estimate Q_tot | true return (cut) | bias vs cut return | "
+                "normalized | true value (continued) | bias vs continued value | normalized")
         L.append(f"| task | method | seeds | t_env | {head} |")
         L.append("|---|---|---|---|" + "---|" * len(cols))
         for row in table:
