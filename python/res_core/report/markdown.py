@@ -105,7 +105,7 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
             b_fin = mean_ci(final_values(rs, "bias", window), confidence)
             b_half = mean_ci(second_half_values(rs, "bias"), confidence)
             nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
-            lines.append(f"- {label(a)} ({len(rs)} seeds): bias vs the cut return (estimate - true return) over the 2nd half of training "
+            lines.append(f"- {label(a)} ({len(rs)} seed{'s' if len(rs) != 1 else ''}): bias vs the cut return (estimate - true return) over the 2nd half of training "
                          f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
                          f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}.")
             v_fin = mean_ci(final_values(rs, "bias_value", window), confidence)
