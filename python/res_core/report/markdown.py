@@ -15,7 +15,7 @@ from res_core.report.aggregate import (Collection, Run, collect, final_table, fi
                                        second_half_values)
 from res_core.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
-from res_core.report.labels import label, method_key, task_label
+from res_core.report.labels import ABLATION, label, method_key, task_label
 from res_core.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
 
 REPORT = "REPORT.md"
@@ -121,13 +121,13 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
         for a, b in ABLATION_PAIRS:
             if a in methods and b in methods:
                 lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window))
-        ranked = [a for a in ("res_qmix", "re_qmix", "s_qmix", "qmix") if a in methods]
-        if len(ranked) >= 3:
-            order = sorted(ranked, key=lambda a: -mean_ci(second_half_values(methods[a], "test_return_mean"), confidence)[0])
+        returns = {a: mean_ci(second_half_values(methods[a], "test_return_mean"), confidence)
+                   for a in ABLATION[0] if a in methods}  # the QMIX family, each (mean, half-width, n)
+        if len(returns) >= 3:
+            order = sorted(returns, key=lambda a: -returns[a][0])
             lines.append("- Ablation order by 2nd-half mean greedy test return: " + " > ".join(
-                f"{label(a)} {_pm(*mean_ci(second_half_values(methods[a], 'test_return_mean'), confidence)[:2])}"
-                for a in order) + " (the paper's figure 10: RES-QMIX best; the pairwise intervals above say which "
-                "gaps are distinguishable).")
+                f"{label(a)} {_pm(*returns[a][:2])}" for a in order)
+                + " (the paper's figure 10: RES-QMIX best; the pairwise intervals above say which gaps are distinguishable).")
         out.append("\n".join(lines))
     return out
 
