@@ -156,13 +156,20 @@ def test_sweep_kill_one_then_resume(local_ray, tmp_path):
     assert sorted(r["status"] for r in status["runs"]) == ["done", "skipped", "skipped", "skipped"]
 
 
-def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path):
+@pytest.mark.parametrize("proc_usable", [True, False], ids=["proc", "kill-only"])
+def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path, monkeypatch, proc_usable):
     """sweep_task as Ray re-runs it after a lost attempt: the lost attempt's res-train, still alive on
     this host, is stopped before anything else writes the directory, and the run resumes from its
     checkpoint (state decided at execution, not at submission). res-train is replaced by a stand-in
-    that records its arguments and writes the line a finished run ends with."""
+    that records its arguments and writes the line a finished run ends with. Run twice: with /proc
+    (identity by command line) and as where /proc shows another PID namespace (liveness by kill, the
+    test's own exited child reaped)."""
+    import socket
     import subprocess
     import sys
+
+    if not proc_usable:
+        monkeypatch.setattr(sweep, "_proc_shows_this_namespace", lambda: False)
 
     rd = tmp_path / f"{ENVS}-qmix-s0"
     rd.mkdir()
@@ -170,14 +177,21 @@ def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path):
     (rd / "metrics.jsonl").write_text('{"t_env": 100, "episode": 4}\n')
     orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", str(rd)])
     try:
-        (rd / sweep.ATTEMPT).write_text(json.dumps({"sweep_id": "S1", "attempt": 1, "host": os.uname().nodename,
+        (rd / sweep.ATTEMPT).write_text(json.dumps({"sweep_id": "S1", "attempt": 1, "host": socket.gethostname(),
                                                     "pid": orphan.pid, "started": time.time()}))
         stand_in = ("import json, sys; rd = sys.argv[sys.argv.index('--resume') + 1]; "
                     "open(rd + '/argv.json', 'w').write(json.dumps(sys.argv[1:])); "
                     "open(rd + '/metrics.jsonl', 'a').write(json.dumps({'t_env': 400, 'final': True}) + '\\n')")
         result = sweep.sweep_task(ENVS, "qmix", 0, str(rd), 400, ["--no-progress"], [sys.executable, "-c", stand_in],
                                   None, "S1")
-        assert orphan.poll() is not None, "the lost attempt's res-train was left running"
+        if orphan.poll() is None:  # say why, for a machine where this cannot be reproduced
+            try:
+                seen = (Path(f"/proc/{orphan.pid}/cmdline").read_bytes(), os.readlink("/proc/self"))
+            except OSError as e:
+                seen = repr(e)
+            pytest.fail(f"the lost attempt's res-train was left running: pid {orphan.pid}, our pid {os.getpid()}, "
+                        f"/proc sees {seen!r}, SIGTERM handler {signal.getsignal(signal.SIGTERM)!r}, "
+                        f"train.log: {(rd / 'train.log').read_text()!r}")
     finally:
         if orphan.poll() is None:
             orphan.kill()
