@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import threading
 import time
@@ -154,6 +155,35 @@ def test_sweep_kill_one_then_resume(local_ray, tmp_path):
     assert "--resume" in log and "[resume]" in log
     status = json.loads((out / sweep.STATUS).read_text())
     assert sorted(r["status"] for r in status["runs"]) == ["done", "skipped", "skipped", "skipped"]
+
+
+def test_stop_cancels_the_queued_runs(local_ray, tmp_path):
+    """SIGINT to res-sweep while one run holds every CPU and another waits: the running one gets
+    SIGTERM, the queued one is cancelled and never starts (before, Ray started it on the freed CPU),
+    and both are reported interrupted. res-train is a stand-in that sleeps until SIGTERM."""
+    import sys
+
+    out = tmp_path / "sweep"
+    first, queued = out / f"{ENVS}-qmix-s0", out / f"{ENVS}-res_qmix-s0"
+    # Like res-train, it exits 0 on SIGTERM (having checkpointed).
+    code = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(0)); time.sleep(120)"
+    stand_in = shlex.join([sys.executable, "-c", code])
+    argv = ["--envs", ENVS, "--algos", ",".join(ALGOS), "--seeds", "0", "--t-max", "100", "--out", str(out),
+            "--cpus-per-run", "2", "--refresh", "5", "--train-cmd", stand_in]
+
+    def interrupt_once_running():
+        deadline = time.time() + 600  # a Ray worker's first start can take a minute on a busy machine
+        while time.time() < deadline and not (first / sweep.ATTEMPT).exists():
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)  # handled in the main thread, where res-sweep runs
+
+    threading.Thread(target=interrupt_once_running, daemon=True).start()
+    assert res_sweep_main(argv) == 1
+    assert (first / sweep.ATTEMPT).exists(), "the first run never started"
+    assert json.loads((first / sweep.ATTEMPT).read_text())["status"] == "interrupted"
+    assert not (queued / sweep.ATTEMPT).exists(), "the queued run was started after the stop"
+    status = {r["run"]: r["status"] for r in json.loads((out / sweep.STATUS).read_text())["runs"]}
+    assert status == {first.name: "interrupted", queued.name: "interrupted"}
 
 
 @pytest.mark.parametrize("proc_usable", [True, False], ids=["proc", "kill-only"])

@@ -223,9 +223,9 @@ def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[l
         log.flush()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env=env, preexec_fn=_child_setup(niceness) if os.name == "posix" else None)
-        attempt["pid"] = proc.pid
-        _write_json(rd / ATTEMPT, attempt)
         try:
+            attempt["pid"] = proc.pid
+            _write_json(rd / ATTEMPT, attempt)
             rc = proc.wait()
         except BaseException:  # ray.cancel (KeyboardInterrupt) or the worker shutting down
             proc.send_signal(signal.SIGTERM)  # res-train: finish the episode, checkpoint, exit
@@ -642,12 +642,19 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
             host = socket.gethostname()
             for f in pending:
                 r = futures[f]
-                try:  # this machine's runs: SIGTERM straight to res-train (it checkpoints and exits)
+                try:
                     att = json.loads((r.spec.dir / ATTEMPT).read_text())
-                    if att.get("host") == host and "ended" not in att and att.get("started", 0) >= t0 - 1:
+                except (OSError, ValueError):
+                    att = {}
+                if att.get("sweep_id") != sweep_id or "ended" in att:
+                    # Not started: cancel it now, or Ray starts it on the CPU a stopped run frees. (One
+                    # starting right now gets KeyboardInterrupt, which execute_run passes on as SIGTERM.)
+                    ray.cancel(f)
+                elif att.get("host") == host:  # this machine's runs: SIGTERM straight to res-train
+                    try:  # (it checkpoints and exits)
                         os.kill(int(att["pid"]), signal.SIGTERM)
-                except (OSError, ValueError, KeyError, json.JSONDecodeError):
-                    pass
+                    except (OSError, ValueError, KeyError, TypeError):
+                        pass
             try:
                 ready, rest = ray.wait(pending, num_returns=len(pending), timeout=180)
             except Exception:  # noqa: BLE001
