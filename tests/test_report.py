@@ -487,3 +487,25 @@ def test_value_figures_draw_both_baselines(value_dir, monkeypatch, tmp_path):
     world_bottom = [a for a in axes if "world" in a.get_title()][1]
     assert all(ln.get_label().startswith("_") for ln in world_bottom.get_lines())  # only the unlabelled zero line
     assert any("n/a" in t.get_text() for t in world_bottom.texts)
+
+
+def test_report_recomputes_normalized_bias_of_old_rows(tmp_path):
+    """A row logged before the zero-baseline rule (true return 5e-8, normalized 3.6e7) reads as
+    undefined; an ordinary row keeps bias / |baseline|, and the second-half ratio follows suit."""
+    d = tmp_path / "covert_communication-qmix-s0"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"env": "covert_communication", "algo": "qmix", "seed": 0, "t_max": 4000}))
+    rows = [{"t_env": 1000, "test_t_env": 1000, "test_return_mean": 1.0, "q_estimate": 3.0, "true_return": 2.0, "bias": 1.0,
+             "normalized_bias": 0.5},
+            {"t_env": 2000, "test_t_env": 2000, "test_return_mean": 0.0, "q_estimate": 1.8, "true_return": 5e-8,
+             "bias": 1.8 - 5e-8, "normalized_bias": (1.8 - 5e-8) / 5e-8, "true_value": 5.7e-16, "bias_value": 1.8,
+             "normalized_bias_value": 1.8 / 5.7e-16}]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    run = report.load_run(d)
+    assert [r["normalized_bias"] for r in run.rows] == [0.5, None]
+    assert run.rows[1]["normalized_bias_value"] is None
+    # The second half (t_env >= 2000) has only the residue round: no ratio.
+    assert math.isnan(report.second_half_values([run], "normalized_bias")[0])
+    # The final value is the last round's ratio: undefined there, not the earlier round's 0.5.
+    assert math.isnan(report.final_values([run], "normalized_bias")[0])
+    assert report.final_values([run], "bias")[0] == pytest.approx(1.8 - 5e-8)

@@ -341,3 +341,15 @@ def test_sweep_records_a_changed_t_max_in_sweep_json(tmp_path, capsys):
     (out / "sweep.json").write_text("{ not json")
     rc = sweep.res_sweep_main(["--envs", "predator_prey", "--algos", "qmix", "--t-max", "50", "--out", str(out), *SWEEP_OPTS])
     assert rc == 2 and f"sweep spec {out / 'sweep.json'} is not valid JSON" in capsys.readouterr().err
+
+
+def test_normalized_bias_treats_a_float_residue_baseline_as_zero():
+    """bias / |baseline|, except where the baseline is what cancelling rewards leave in float32."""
+    from res_core.rundir import ZERO_BASELINE, normalized_bias
+
+    assert normalized_bias(2.0, -4.0) == 0.5
+    assert normalized_bias(-1.0, 2e-4) == -5000.0  # small but real: kept
+    assert normalized_bias(1.7868847, 4.7683716530855236e-08) is None  # covert communication, QMIX s2
+    assert normalized_bias(1.0, 0.0) is None and normalized_bias(1.0, -ZERO_BASELINE) is None
+    assert normalized_bias(None, 1.0) is None and normalized_bias(1.0, None) is None
+    assert normalized_bias(float("nan"), 1.0) is None and normalized_bias(1.0, float("inf")) is None

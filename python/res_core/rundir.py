@@ -61,6 +61,18 @@ TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
 CUT_RETURN_KEYS = ("q_estimate", "true_return", "bias", "normalized_bias")
 TRUE_VALUE_KEYS = ("true_value", "bias_value", "normalized_bias_value")
 TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+# A baseline this close to 0 is 0: what is left when rewards of opposite sign cancel (float32
+# sums: 5e-8 seen in covert communication), far below any task's reward per step.
+ZERO_BASELINE = 1e-4
+
+
+def normalized_bias(bias: Optional[float], baseline: Optional[float]) -> Optional[float]:
+    """bias / |baseline| (the paper's normalized bias), None when either is missing or not finite or
+    |baseline| <= ZERO_BASELINE (the ratio would only measure float residue). The one rule for
+    ``normalized_bias`` (baseline ``true_return``) and ``normalized_bias_value`` (``true_value``)."""
+    if bias is None or baseline is None or not (math.isfinite(bias) and math.isfinite(baseline)):
+        return None
+    return bias / abs(baseline) if abs(baseline) > ZERO_BASELINE else None
 # Legend texts of the two baselines of q_estimate (res-plot and res-report).
 TRUE_RETURN_LABEL = "true return (cut at the 25-step limit)"
 TRUE_VALUE_LABEL = "true value (episode continued past the limit)"

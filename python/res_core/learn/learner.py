@@ -24,6 +24,7 @@ import res_core
 from res_core.learn.buffer import EpisodeBatch
 from res_core.learn.config import TrainConfig
 from res_core.nn import QMixer, RNNAgent, VDNMixer
+from res_core.rundir import normalized_bias
 
 
 class NonFiniteLossError(RuntimeError):
@@ -237,7 +238,8 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
     reward, and 1 for real steps. q_estimate is the mean of Q_tot(s_t, u_t) over all real steps;
     true_return the mean over the same steps of the discounted return actually collected from t,
     R_t = sum_{k >= t} gamma^(k-t) r_k (res_core.discounted_returns), cut at the episode's end;
-    bias = q_estimate - true_return; normalized_bias = bias / |true_return| (None when true_return is 0).
+    bias = q_estimate - true_return; normalized_bias = bias / |true_return| (None when true_return is 0:
+    res_core.rundir.normalized_bias).
 
     continued_reward, continued_mask (E, T + H): the same episodes' team rewards continued H steps
     past the time limit with the same greedy policy (issue 12). Q_tot bootstraps through the limit,
@@ -259,7 +261,7 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
         "q_estimate": q_est,
         "true_return": true,
         "bias": bias,
-        "normalized_bias": bias / abs(true) if true != 0 else None,
+        "normalized_bias": normalized_bias(bias, true),
     }
     if continued_reward is not None:
         T = reward.shape[1]
@@ -270,5 +272,5 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
         value = float((continued * mask.to(continued.dtype)).sum() / n)
         out["true_value"] = value
         out["bias_value"] = q_est - value
-        out["normalized_bias_value"] = (q_est - value) / abs(value) if value != 0 else None
+        out["normalized_bias_value"] = normalized_bias(q_est - value, value)
     return out

@@ -22,7 +22,7 @@ from res_core.learn.config import upgrade_saved_config
 from res_core.report.labels import method_key
 from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
 from res_core.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
-from res_core.rundir import CONFIG, read_metrics
+from res_core.rundir import CONFIG, normalized_bias, read_metrics
 from res_core.rundir import SWEEP_SPEC as MANIFEST
 
 #: Test-round metrics, taken at their ``test_t_env`` (res_core.rundir owns the list).
@@ -124,6 +124,24 @@ def read_dir_files(directory: str | Path) -> DirFiles:
     return DirFiles(path=directory, has_config=has_config, config=config, rows=rows, manifest=manifest)
 
 
+# The normalized biases and the (bias, baseline) they are the ratio of.
+_RATIO_OF = {"normalized_bias": ("bias", "true_return"), "normalized_bias_value": ("bias_value", "true_value")}
+
+
+def _renormalized(row: dict) -> dict:
+    """``row`` with its normalized biases recomputed by today's rule (rundir.normalized_bias), so
+    that runs logged before it (a float-residue baseline made a ratio of 1e15) read the same."""
+    out = dict(row)
+    for key, (bias, baseline) in _RATIO_OF.items():
+        if key in row:
+            out[key] = normalized_bias(_number(row.get(bias)), _number(row.get(baseline)))
+    return out
+
+
+def _number(v: Any) -> Optional[float]:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
 def _run_from_files(files: DirFiles, expected_t_max: Optional[int] = None) -> Optional[Run]:
     """The Run of a run directory's files (None if its config.json is missing or unreadable)."""
     cfg = files.config
@@ -132,8 +150,9 @@ def _run_from_files(files: DirFiles, expected_t_max: Optional[int] = None) -> Op
     if cfg.get("true_value_horizon"):  # a paper-suite run that measured true_value: name how (upgrade_saved_config)
         cfg = upgrade_saved_config(cfg)
     t_max = expected_t_max if expected_t_max is not None else cfg.get("t_max")
+    rows = [_renormalized(row) for row in files.rows]
     return Run(dir=files.path, env=str(cfg.get("env")), algo=str(cfg.get("algo")), seed=int(cfg.get("seed", 0)),
-               t_max=int(t_max) if t_max is not None else None, config=cfg, rows=files.rows)
+               t_max=int(t_max) if t_max is not None else None, config=cfg, rows=rows)
 
 
 def load_run(run_dir: str | Path, expected_t_max: Optional[int] = None) -> Optional[Run]:
@@ -259,12 +278,22 @@ def curve(runs: Sequence[Run], key: str, confidence: float = 0.95, grid: Optiona
     return Curve(grid, np.asarray(means), np.asarray(halves), np.asarray(ns, int), vals)
 
 
+def _ratio(bias: float, baseline: float) -> float:
+    v = normalized_bias(bias, baseline)
+    return float("nan") if v is None else v
+
+
 def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
     """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none).
 
     Rows where ``key`` is null are not values: for the sparse ``rundir.TRUE_VALUE_KEYS`` this is the mean of
     the last ``window`` test rounds that measured ``true_value`` (window 1: the latest measured row).
+    The normalized biases are the ratio of those means (as in :func:`second_half_values`), so a last
+    round whose baseline is 0 gives NaN, not an older round's ratio.
     """
+    if key in _RATIO_OF:
+        num, den = (final_values(runs, k, window) for k in _RATIO_OF[key])
+        return [_ratio(a, b) for a, b in zip(num, den)]
     out = []
     for r in runs:
         _, y = r.series(key)
@@ -281,10 +310,9 @@ def second_half_values(runs: Sequence[Run], key: str) -> list[float]:
     both over the rounds that measured true_value (null rows skipped), so the estimate and the value
     are averaged over the same rounds.
     """
-    ratio_of = {"normalized_bias": ("bias", "true_return"), "normalized_bias_value": ("bias_value", "true_value")}
-    if key in ratio_of:
-        num, den = (second_half_values(runs, k) for k in ratio_of[key])
-        return [a / abs(b) if np.isfinite(a) and np.isfinite(b) and b != 0 else float("nan") for a, b in zip(num, den)]
+    if key in _RATIO_OF:
+        num, den = (second_half_values(runs, k) for k in _RATIO_OF[key])
+        return [_ratio(a, b) for a, b in zip(num, den)]
     out = []
     for r in runs:
         x, y = r.series(key)
