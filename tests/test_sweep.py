@@ -186,20 +186,33 @@ def test_stop_cancels_the_queued_runs(local_ray, tmp_path):
     assert status == {first.name: "interrupted", queued.name: "interrupted"}
 
 
-@pytest.mark.parametrize("proc_usable", [True, False], ids=["proc", "kill-only"])
-def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path, monkeypatch, proc_usable):
-    """sweep_task as Ray re-runs it after a lost attempt: the lost attempt's res-train, still alive on
-    this host, is stopped before anything else writes the directory, and the run resumes from its
-    checkpoint (state decided at execution, not at submission). res-train is replaced by a stand-in
-    that records its arguments and writes the line a finished run ends with. Run twice: with /proc
-    (identity by command line) and as where /proc shows another PID namespace (liveness by kill, the
-    test's own exited child reaped)."""
-    import socket
+def test_a_process_caught_in_its_exec_is_recognized_by_its_command_line(tmp_path):
+    """Right after Popen returns, /proc/PID/cmdline is often still empty (the parent of a vfork
+    resumes before the new image's arguments are set): most of 300 immediate reads were empty
+    here. The check must wait for the command line, not call the process a stranger."""
     import subprocess
     import sys
 
-    if not proc_usable:
-        monkeypatch.setattr(sweep, "_proc_shows_this_namespace", lambda: False)
+    for _ in range(20):
+        p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", str(tmp_path)])
+        try:
+            assert sweep._pid_runs_in(p.pid, tmp_path)
+            assert not sweep._pid_runs_in(p.pid, tmp_path / "another-run")
+        finally:
+            p.kill()
+            p.wait()
+        assert not sweep._pid_runs_in(p.pid, tmp_path)  # gone (reaped)
+
+
+def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path):
+    """sweep_task as Ray re-runs it after a lost attempt: the lost attempt's res-train, still alive on
+    this host, is stopped before anything else writes the directory, and the run resumes from its
+    checkpoint (state decided at execution, not at submission). res-train is replaced by a stand-in
+    that records its arguments and writes the line a finished run ends with. The orphan is caught
+    right after its exec, when /proc shows its command line empty for a moment (CI once failed so)."""
+    import socket
+    import subprocess
+    import sys
 
     rd = tmp_path / f"{ENVS}-qmix-s0"
     rd.mkdir()

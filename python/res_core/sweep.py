@@ -250,42 +250,29 @@ def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[l
     return {"status": status, "returncode": rc, "error": error, "host": attempt["host"], "run_dir": str(rd)}
 
 
-def _proc_shows_this_namespace() -> bool:
-    """Whether ``/proc`` lists this process's PID namespace: a sandbox can mount another namespace's
-    ``/proc``, where a PID of ours names someone else's process (or none)."""
-    try:
-        return os.readlink("/proc/self") == str(os.getpid())
-    except OSError:
+def _pid_runs_in(pid: int, run_dir: Path) -> bool:
+    """Whether process ``pid`` is alive on this host and (Linux: by its command line) a res-train of
+    ``run_dir``; elsewhere, whether it is alive."""
+    if sys.platform.startswith("linux"):
+        # A process inside execve shows an empty command line for a moment (the parent of a vfork
+        # resumes before the new image's arguments are set up): look again before deciding.
+        for _ in range(20):
+            try:
+                status = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode("utf-8", "replace")
+            except (OSError, IndexError):
+                return False
+            if status == "Z":
+                return False
+            if cmdline:
+                return str(run_dir) in cmdline
+            time.sleep(0.05)
         return False
-
-
-def _pid_alive(pid: int) -> bool:
-    """Whether ``pid`` exists (``kill(pid, 0)``), after reaping it if it is this process's own exited
-    child: a zombie still answers ``kill``."""
-    try:
-        os.waitpid(pid, os.WNOHANG)
-    except OSError:  # not our child (the usual case: the lost attempt's worker was its parent)
-        pass
     try:
         os.kill(pid, 0)
-    except PermissionError:  # exists, but another user's
-        return True
-    except (OSError, ValueError, OverflowError):
+    except (OSError, ValueError):
         return False
     return True
-
-
-def _pid_runs_in(pid: int, run_dir: Path) -> bool:
-    """Whether process ``pid`` is alive on this host and, where ``/proc`` can tell (Linux, our PID
-    namespace), a res-train of ``run_dir`` by its command line; elsewhere, whether it is alive."""
-    if _proc_shows_this_namespace():
-        try:
-            status = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode("utf-8", "replace")
-        except (OSError, IndexError):
-            return False
-        return status != "Z" and str(run_dir) in cmdline
-    return _pid_alive(pid)
 
 
 def _stop_orphan(lost: dict[str, Any], run_dir: Path, log_path: Path) -> None:
