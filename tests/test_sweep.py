@@ -165,15 +165,17 @@ def test_stop_cancels_the_queued_runs(local_ray, tmp_path):
 
     out = tmp_path / "sweep"
     first, queued = out / f"{ENVS}-qmix-s0", out / f"{ENVS}-res_qmix-s0"
-    # Like res-train, it exits 0 on SIGTERM (having checkpointed).
-    code = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(0)); time.sleep(120)"
+    # Like res-train, it exits 0 on SIGTERM (having checkpointed); it says when its handler is in place.
+    ready = tmp_path / "stand-in-ready"
+    code = ("import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(0)); "
+            f"open({str(ready)!r}, 'w').close(); time.sleep(120)")
     stand_in = shlex.join([sys.executable, "-c", code])
     argv = ["--envs", ENVS, "--algos", ",".join(ALGOS), "--seeds", "0", "--t-max", "100", "--out", str(out),
             "--cpus-per-run", "2", "--refresh", "5", "--train-cmd", stand_in]
 
     def interrupt_once_running():
         deadline = time.time() + 600  # a Ray worker's first start can take a minute on a busy machine
-        while time.time() < deadline and not (first / sweep.ATTEMPT).exists():
+        while time.time() < deadline and not ready.exists():
             time.sleep(0.05)
         os.kill(os.getpid(), signal.SIGINT)  # handled in the main thread, where res-sweep runs
 
