@@ -633,6 +633,8 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
                     att = json.loads((r.spec.dir / ATTEMPT).read_text())
                 except (OSError, ValueError):
                     att = {}
+                if not isinstance(att, dict):
+                    att = {}
                 if att.get("sweep_id") != sweep_id or "ended" in att:
                     # Not started: cancel it now, or Ray starts it on the CPU a stopped run frees. (One
                     # starting right now gets KeyboardInterrupt, which execute_run passes on as SIGTERM.)
