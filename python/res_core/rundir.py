@@ -66,11 +66,15 @@ TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRU
 ZERO_BASELINE = 1e-4
 
 
-def normalized_bias(bias: Optional[float], baseline: Optional[float]) -> Optional[float]:
-    """bias / |baseline| (the paper's normalized bias), None when either is missing or not finite or
-    |baseline| <= ZERO_BASELINE (the ratio would only measure float residue). The one rule for
-    ``normalized_bias`` (baseline ``true_return``) and ``normalized_bias_value`` (``true_value``)."""
-    if bias is None or baseline is None or not (math.isfinite(bias) and math.isfinite(baseline)):
+def normalized_bias(bias: Any, baseline: Any) -> Optional[float]:
+    """bias / |baseline| (the paper's normalized bias), None when either is not a finite number (a
+    null or foreign metrics value included) or |baseline| <= ZERO_BASELINE (the ratio would only
+    measure float residue). The one rule for ``normalized_bias`` (baseline ``true_return``) and
+    ``normalized_bias_value`` (``true_value``)."""
+    def finite(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not (finite(bias) and finite(baseline)):
         return None
     return bias / abs(baseline) if abs(baseline) > ZERO_BASELINE else None
 # Legend texts of the two baselines of q_estimate (res-plot and res-report).

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
 import shlex
 import signal
@@ -164,6 +163,14 @@ def _now() -> str:
 
 
 _write_json = rundir.write_json_atomic  # RunDirError on failure
+
+
+def _read_attempt(run_dir: Path) -> dict[str, Any]:
+    """RUN_DIR/sweep_attempt.json; {} when it is missing, unreadable or not a JSON object."""
+    try:
+        return rundir.read_json_object(run_dir / ATTEMPT, "sweep attempt")
+    except RunDirError:
+        return {}
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -314,12 +321,9 @@ def sweep_task(env: str, algo: str, seed: int, run_dir: str, t_max: int, extra: 
     rd.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(env, algo, seed, rd)
     attempt_no = 1
-    try:
-        previous = json.loads((rd / ATTEMPT).read_text())
-    except (OSError, ValueError):
-        previous = None
+    previous = _read_attempt(rd)
     log_path = rd / TRAIN_LOG
-    if isinstance(previous, dict) and previous.get("sweep_id") == sweep_id and "ended" not in previous:
+    if previous.get("sweep_id") == sweep_id and "ended" not in previous:
         attempt_no = int(previous.get("attempt", 1)) + 1
         with open(log_path, "ab") as log:
             log.write(f"\n===== res-sweep {_now()}: attempt {attempt_no - 1} (host {previous.get('host')}, pid "
@@ -586,10 +590,7 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
         for r in futures.values():
             if r.status != "queued":
                 continue
-            try:
-                att = json.loads((r.spec.dir / ATTEMPT).read_text())
-            except (FileNotFoundError, json.JSONDecodeError, OSError):
-                continue
+            att = _read_attempt(r.spec.dir)
             if att.get("started", 0) >= t0 - 1 and "ended" not in att:
                 r.status, r.started = "running", att["started"]
 
@@ -629,12 +630,7 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
             host = socket.gethostname()
             for f in pending:
                 r = futures[f]
-                try:
-                    att = json.loads((r.spec.dir / ATTEMPT).read_text())
-                except (OSError, ValueError):
-                    att = {}
-                if not isinstance(att, dict):
-                    att = {}
+                att = _read_attempt(r.spec.dir)
                 if att.get("sweep_id") != sweep_id or "ended" in att:
                     # Not started: cancel it now, or Ray starts it on the CPU a stopped run frees. (One
                     # starting right now gets KeyboardInterrupt, which execute_run passes on as SIGTERM.)

@@ -134,12 +134,8 @@ def _renormalized(row: dict) -> dict:
     out = dict(row)
     for key, (bias, baseline) in _RATIO_OF.items():
         if key in row:
-            out[key] = normalized_bias(_number(row.get(bias)), _number(row.get(baseline)))
+            out[key] = normalized_bias(row.get(bias), row.get(baseline))
     return out
-
-
-def _number(v: Any) -> Optional[float]:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
 def _run_from_files(files: DirFiles, expected_t_max: Optional[int] = None) -> Optional[Run]:
