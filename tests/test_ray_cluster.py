@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import shutil
 import signal
 import socket
@@ -146,7 +147,13 @@ class Cluster:
 def two_node_cluster():
     # A short temp dir of its own: Ray's unix socket paths live under it and must stay < 108 bytes.
     root = Path(tempfile.mkdtemp(prefix="rayc", dir="/tmp"))
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
+    # Ray >= 2.61 refuses `ray start --head` without an auth token (local clusters have token auth
+    # on by default); a cluster's token must reach every node and driver, so this one gets its own
+    # (never the user's ~/.ray/auth_token), through the environment all of them inherit.
+    token = root / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN_PATH": str(token),
            "PYTHONPATH": os.pathsep.join([str(PYTHON_SRC)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
     port = free_port()
     address = f"127.0.0.1:{port}"
