@@ -13,6 +13,7 @@ from .ops import (
     full_space_target,
     get_num_threads,
     greedy_actions,
+    gru_sequence,
     lambda_returns,
     qmix_subspace_target,
     set_num_threads,

@@ -41,3 +41,12 @@ def td_lambda_targets(rewards: FloatArray, terminated: FloatArray, mask: FloatAr
 def lambda_returns(rewards: FloatArray, next_values: FloatArray, terminated: FloatArray, mask: FloatArray,
                    gamma: float, td_lambda: float) -> FloatArray:
     """all (B, T) -> (B·T,)."""
+
+def gru_forward(gi: FloatArray, h0: FloatArray, weight_hh: FloatArray, bias_hh: FloatArray,
+                save: bool) -> tuple[FloatArray, Optional[FloatArray]]:
+    """gi (N, T, 3H), h0 (N, H), weight_hh (3H, H), bias_hh (3H) -> (out (N·T·H,), saved (N·T·4H,) or None)."""
+
+def gru_backward(dout: FloatArray, dh_last: FloatArray, h0: FloatArray, out: FloatArray, saved: FloatArray,
+                 weight_hh: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H), saved (N, T, 4H), weight_hh (3H, H)
+    -> (dgi (N·T·3H,), dgh (N·T·3H,), dh0 (N·H,))."""

@@ -34,6 +34,7 @@ __all__ = [
     "discounted_returns",
     "td_lambda_targets",
     "lambda_returns",
+    "gru_sequence",
     "set_num_threads",
     "get_num_threads",
 ]
@@ -391,3 +392,70 @@ def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated:
     shape = tuple(r.shape)
     out = _core.lambda_returns(_np(r, shape), _np(nv, shape), _np(d, shape), _np(m, shape), g, lam)
     return _from_np(out, tuple(rewards.shape))
+
+
+# --------------------------------------------------------------------------------------------
+# GRU over whole sequences (the DRQN agent's recurrence)
+
+
+def gru_sequence(inputs: torch.Tensor, h0: torch.Tensor, weight_ih: torch.Tensor, weight_hh: torch.Tensor,
+                 bias_ih: torch.Tensor, bias_hh: torch.Tensor, *, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """A one-layer GRU over whole sequences, differentiable: `torch.nn.GRU(batch_first=True)`'s
+    function, with the step-by-step recurrence and its backward (BPTT) in Rust.
+
+        gi_t = x_t·W_ih^T + b_ih,   gh_t = h_(t-1)·W_hh^T + b_hh      (gate order r | z | n)
+        r_t = sigmoid(gi_t[r] + gh_t[r]),   z_t = sigmoid(gi_t[z] + gh_t[z])
+        n_t = tanh(gi_t[n] + r_t ⊙ gh_t[n]),   h_t = (1 - z_t) ⊙ n_t + z_t ⊙ h_(t-1)
+
+    Unlike the other operators this one builds an autograd graph: gradients reach all six
+    arguments (first order only). The input projection and the weight gradients are one torch
+    matmul over all steps; the Rust kernel runs the T sequential steps, blocks of rows in
+    parallel, without torch's per-step operator and autograd overhead.
+
+    Args:
+        inputs: (N, T, I) float32/float64, N independent sequences (e.g. N = B·n agents).
+        h0: (N, H) initial hidden state.
+        weight_ih: (3H, I), weight_hh: (3H, H), bias_ih: (3H,), bias_hh: (3H,): as
+            `nn.GRU`'s `weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`.
+    Returns:
+        out (N, T, H) = h_1..h_T, and h_T (N, H) (h0 when T = 0), inputs' dtype.
+    """
+    args = ref.check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh)
+    if v.backend_for(backend, *args) == "torch":
+        return ref._gru_sequence(*args)
+    x, h, w_ih, w_hh, b_ih, b_hh = args
+    gi = torch.nn.functional.linear(x, w_ih, b_ih)  # (N, T, 3H)
+    return _GRURecurrence.apply(gi, h, w_hh, b_hh)
+
+
+class _GRURecurrence(torch.autograd.Function):
+    """The recurrence of `gru_sequence` from gi = x·W_ih^T + b_ih: (gi, h0, W_hh, b_hh) -> (out, h_T)."""
+
+    @staticmethod
+    def forward(ctx, gi, h0, weight_hh, bias_hh):
+        n, steps, hid = gi.shape[0], gi.shape[1], h0.shape[1]
+        gi, h0, weight_hh, bias_hh = (t.detach() for t in (gi, h0, weight_hh, bias_hh))
+        save = any(ctx.needs_input_grad)
+        out, saved = _core.gru_forward(_np(gi, (n, steps, 3 * hid)), _np(h0, (n, hid)), _np(weight_hh, (3 * hid, hid)),
+                                       _np(bias_hh, (3 * hid,)), save)
+        out = _from_np(out, (n, steps, hid))  # (N, T, H)
+        if save:
+            ctx.save_for_backward(h0, weight_hh, out, _from_np(saved, (n, steps, 4 * hid)))
+        h_last = out[:, -1].clone() if steps else h0.clone()  # (N, H), its own storage
+        return out, h_last
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dout, dh_last):
+        h0, weight_hh, out, saved = ctx.saved_tensors
+        n, steps, hid = out.shape
+        dout = torch.zeros_like(out) if dout is None else dout
+        dh_last = torch.zeros_like(h0) if dh_last is None else dh_last
+        dgi, dgh, dh0 = _core.gru_backward(_np(dout, (n, steps, hid)), _np(dh_last, (n, hid)), _np(h0, (n, hid)),
+                                           _np(out, (n, steps, hid)), _np(saved, (n, steps, 4 * hid)),
+                                           _np(weight_hh, (3 * hid, hid)))
+        dgi, dgh = _from_np(dgi, (n, steps, 3 * hid)), _from_np(dgh, (n * steps, 3 * hid))  # (N, T, 3H), (N·T, 3H)
+        h_prev = torch.cat([h0.unsqueeze(1), out[:, :-1]], dim=1)[:, :steps].reshape(n * steps, hid)  # (N·T, H): h_0..h_(T-1)
+        d_weight_hh = dgh.t() @ h_prev  # (3H, H) = sum_t dgh_t^T h_(t-1)
+        d_bias_hh = dgh.sum(dim=0)  # (3H,)
+        return dgi, _from_np(dh0, (n, hid)), d_weight_hh, d_bias_hh

@@ -6,7 +6,8 @@ Unlike the fused Rust kernel, the subspace targets here materialize the (..., n,
 actions and their (..., n, K, E) hidden layers: simple and obviously right, at a memory cost.
 
 Every public function validates its arguments exactly as `res_core.ops` does, and never builds
-an autograd graph. Functions prefixed `_` take already validated tensors.
+an autograd graph, except `gru_sequence`, a network layer, which is differentiable (as its
+`res_core.ops` counterpart). Functions prefixed `_` take already validated tensors.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ __all__ = [
     "discounted_returns",
     "td_lambda_targets",
     "lambda_returns",
+    "gru_sequence",
 ]
 
 
@@ -201,6 +203,23 @@ def _lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
     return out
 
 
+def _gru_sequence(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
+    """torch.nn.GRU's equations step by step; differentiable. (N, T, I), (N, H) -> (N, T, H), (N, H)."""
+    gi = F.linear(inputs, weight_ih, bias_ih)  # (N, T, 3H), gate order r | z | n
+    h, outs = h0, []
+    for t in range(inputs.shape[1]):
+        gh = F.linear(h, weight_hh, bias_hh)  # (N, 3H)
+        i_r, i_z, i_n = gi[:, t].chunk(3, dim=-1)  # (N, H) each
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        h = n + z * (h - n)  # (1 - z)·n + z·h, as aten's gru_cell writes it
+        outs.append(h)
+    out = torch.stack(outs, dim=1) if outs else h0.new_zeros(h0.shape[0], 0, h0.shape[1])  # (N, T, H)
+    return out, h
+
+
 # --------------------------------------------------------------------------------------------
 # Validation shared with res_core.ops
 
@@ -319,6 +338,30 @@ def check_lambda_returns_args(rewards, next_values, terminated, mask, gamma, td_
         if tuple(t.shape) != shape:
             raise ValueError(f"{name}: shape {v.shape_str(t)} differs from rewards' {shape}")
     return r, nv.reshape(r.shape), d.reshape(r.shape), m, v.check_unit(gamma, "gamma"), v.check_unit(td_lambda, "td_lambda")
+
+
+def check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
+    """The six arguments of `gru_sequence`, checked: one float dtype, one device, and the shapes
+    (N, T, I), (N, H), (3H, I), (3H, H), (3H,), (3H,). Tensors keep their autograd history."""
+    names = ("inputs", "h0", "weight_ih", "weight_hh", "bias_ih", "bias_hh")
+    tensors = (inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh)
+    for name, t in zip(names, tensors):
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+        if t.dtype not in v.FLOAT_DTYPES:
+            raise TypeError(f"{name}: expected dtype float32 or float64, got {t.dtype} (shape {v.shape_str(t)})")
+        if t.dtype != inputs.dtype:
+            raise TypeError(f"{name}: dtype {t.dtype} differs from inputs' {inputs.dtype}")
+    if inputs.dim() != 3:
+        raise ValueError(f"inputs: expected shape (N, T, I), got {v.shape_str(inputs)}")
+    if h0.dim() != 2 or h0.shape[0] != inputs.shape[0] or h0.shape[1] == 0:
+        raise ValueError(f"h0: expected shape (N, H) = ({inputs.shape[0]}, H >= 1) (N from inputs), got {v.shape_str(h0)}")
+    hid, width = h0.shape[1], inputs.shape[2]
+    for name, t, shape in (("weight_ih", weight_ih, (3 * hid, width)), ("weight_hh", weight_hh, (3 * hid, hid)),
+                           ("bias_ih", bias_ih, (3 * hid,)), ("bias_hh", bias_hh, (3 * hid,))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name}: expected shape {shape} (H = {hid} from h0, I = {width} from inputs), got {v.shape_str(t)}")
+    return tensors
 
 
 def td_lambda_as_pymarl(r, d, m, q):
@@ -466,3 +509,8 @@ def lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
     """Truncation-aware lambda-returns; all (B, T[, 1]) -> same shape."""
     r, nv, d, m, g, lam = check_lambda_returns_args(rewards, next_values, terminated, mask, gamma, td_lambda)
     return _lambda_returns(r, nv, d, m, g, lam).reshape(rewards.shape)
+
+
+def gru_sequence(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
+    """One-layer GRU over whole sequences, differentiable; see `res_core.gru_sequence`."""
+    return _gru_sequence(*check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh))

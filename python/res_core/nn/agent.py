@@ -4,15 +4,19 @@ fc(input -> 64) + ReLU, GRU (64), fc(64 -> K). The input of agent a at step t is
 the one-hot of its previous action (zeros at t = 0) and its own one-hot id, so one set of parameters
 serves every agent.
 
-The GRU is an ``nn.GRU`` used both step by step (rollouts, sequence length 1) and over whole
-episodes (training, one fused call for all T+1 steps); both paths compute the same function.
-It runs time-major (``batch_first=False``) on a contiguous (T, B*n, H) input: see ``forward``.
+The GRU's parameters live in an ``nn.GRU`` (its state_dict keys, its initialisation). On CPU
+the whole-episode pass runs through `res_core.gru_sequence` (the recurrence and its backward in
+Rust: one kernel call instead of torch's ~10 operators and ~15 autograd nodes per step, the
+cost that dominated the learner update); on other devices through ``nn.GRU`` itself (cuDNN).
+Rollouts (sequence length 1) take the same path, so both compute the same function.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .. import ops
 
 
 class RNNAgent(nn.Module):
@@ -46,17 +50,26 @@ class RNNAgent(nn.Module):
         inputs (B, T, n, input_dim), hidden (B, n, H) -> agent_qs (B, T, n, K), next hidden (B, n, H).
         """
         B, T, n, _ = inputs.shape
+        H = self.rnn_hidden_dim
+        h0 = hidden.reshape(B * n, H)  # (B*n, H), row b*n + a = agent a of team b
+        if inputs.device.type == "cpu":
+            # batch-major rows, each agent's sequence contiguous (the kernel's layout); the copy
+            # is taken on the narrow inputs, before fc1
+            x = inputs.transpose(1, 2).reshape(B * n, T, self.input_dim)  # (B*n, T, input_dim)
+            x = F.relu(self.fc1(x))  # (B*n, T, H)
+            rnn = self.rnn
+            out, h = ops.gru_sequence(x, h0, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
+            qs = self.fc2(out)  # (B*n, T, K)
+            qs = qs.reshape(B, n, T, self.n_actions).transpose(1, 2)  # (B, T, n, K) (a view)
+            return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
         x = F.relu(self.fc1(inputs))  # (B, T, n, H)
-        # Time-major and contiguous, row b*n + a = agent a of team b. The GRU's input projection
-        # x W_ih^T is one (T*B*n, H) x (H, 3H) mm only on a contiguous input: on batch_first's
-        # transposed view, aten's matmul under autograd expands W_ih to a (T, H, 3H) bmm instead
-        # (measured ~4x slower, and a reduction over T in backward). Same numbers either way.
-        x = x.transpose(0, 1).reshape(T, B * n, self.rnn_hidden_dim)  # (T, B*n, H)
-        h0 = hidden.reshape(1, B * n, self.rnn_hidden_dim)  # (1, B*n, H)
-        out, h = self.rnn(x, h0)  # out (T, B*n, H), h (1, B*n, H)
+        # Time-major and contiguous for nn.GRU: its input projection is then one mm (on
+        # batch_first's transposed view aten expands W_ih to a (T, H, 3H) bmm, ~4x slower).
+        x = x.transpose(0, 1).reshape(T, B * n, H)  # (T, B*n, H)
+        out, h = self.rnn(x, h0.unsqueeze(0))  # out (T, B*n, H), h (1, B*n, H)
         qs = self.fc2(out)  # (T, B*n, K)
         qs = qs.reshape(T, B, n, self.n_actions).transpose(0, 1)  # (B, T, n, K) (a view)
-        return qs, h.reshape(B, n, self.rnn_hidden_dim)  # (B, T, n, K), (B, n, H)
+        return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
 
     def step(self, inputs: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One step: inputs (B, n, input_dim), hidden (B, n, H) -> agent_qs (B, n, K), hidden (B, n, H)."""

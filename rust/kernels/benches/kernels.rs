@@ -2,6 +2,7 @@
 //!
 //!     cargo bench -p res_core_kernels --bench kernels            # everything
 //!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
+//!     cargo bench -p res_core_kernels --bench kernels -- gru     # the GRU recurrence only
 //!
 //! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
 //! K=16, E=32); each on 1 thread and on all cores, run the way the Python bindings run them:
@@ -13,8 +14,8 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
-    discounted_returns, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with, td_lambda_targets,
-    vdn_subspace_target, Dims, QMixWeights, Real,
+    discounted_returns, gru_backward, gru_forward, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with,
+    td_lambda_targets, vdn_subspace_target, Dims, GruDims, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -199,11 +200,40 @@ mod simd {
     }
 }
 
+/// The DRQN's recurrence at the paper's MPE size: 96 sequences (32 teams of 3), T = 26, H = 64.
+fn bench_gru(c: &mut Criterion) {
+    let mut g = c.benchmark_group("gru_f32_mpe");
+    g.measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500)).sample_size(30);
+    let d = GruDims::new(96, 26, 64).unwrap();
+    let mut rng = Rng(11);
+    let gi: Vec<f32> = rng.vec(96 * 26 * 192, 1.0, 0.0);
+    let h0: Vec<f32> = rng.vec(96 * 64, 0.5, 0.0);
+    let w: Vec<f32> = rng.vec(192 * 64, 0.1, 0.0);
+    let b: Vec<f32> = rng.vec(192, 0.1, 0.0);
+    let dout: Vec<f32> = rng.vec(96 * 26 * 64, 1.0, 0.0);
+    let (mut out, mut saved) = (vec![0f32; 96 * 26 * 64], vec![0f32; 96 * 26 * 256]);
+    gru_forward(&gi, &h0, &w, &b, d, &mut out, Some(&mut saved)).unwrap();
+    let (mut dgi, mut dgh, mut dh0) = (vec![0f32; gi.len()], vec![0f32; gi.len()], vec![0f32; h0.len()]);
+    for threads in pools() {
+        g.bench_function(BenchmarkId::new("forward_saving", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| gru_forward(&gi, &h0, &w, &b, d, &mut out, Some(&mut saved)).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("forward", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| gru_forward(&gi, &h0, &w, &b, d, &mut out, None).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("backward", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| gru_backward(&dout, &h0, &h0, &out, &saved, &w, d, &mut dgi, &mut dgh, &mut dh0).unwrap()))
+        });
+    }
+    g.finish();
+}
+
 fn all(c: &mut Criterion) {
     bench_exp(c);
     bench_qmix::<f32>(c, "f32");
     bench_qmix::<f64>(c, "f64");
     bench_small_ops(c);
+    bench_gru(c);
 }
 
 criterion_group!(benches, all);

@@ -8,6 +8,7 @@
 //! thread count.
 
 pub mod error;
+pub mod gru;
 mod packed;
 pub mod qmix;
 pub mod real;
@@ -18,6 +19,7 @@ pub mod tasks;
 pub mod vdn;
 
 pub use error::{KernelError, Result};
+pub use gru::{gru_backward, gru_forward, GruDims};
 pub use qmix::{full_space_target, joint_action_count, qmix_subspace_target, QMixWeights};
 pub use real::Real;
 pub use returns::{discounted_returns, lambda_returns, td_lambda_targets};

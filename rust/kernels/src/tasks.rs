@@ -132,6 +132,20 @@ pub(crate) fn for_each_task_pair<A: Send, B: Send>(
     }
 }
 
+/// Calls `body(task, item)` for every item of `items` (one task each: e.g. tuples of chunks of
+/// several outputs split alike) and returns the results in the order of `items`.
+pub(crate) fn for_each_item_set<I: Send, R: Send>(items: Vec<I>, body: impl Fn(usize, I) -> R + Sync + Send) -> Vec<R> {
+    let mut results: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
+    let tasks = items.len();
+    let run = |(task, (item, slot)): (usize, (I, &mut Option<R>))| *slot = Some(body(task, item));
+    match placement(tasks) {
+        None => items.into_iter().zip(results.iter_mut()).enumerate().for_each(run),
+        Some(None) => items.into_par_iter().zip(results.par_iter_mut()).enumerate().for_each(run),
+        Some(Some(pool)) => share(&pool, tasks, items.into_iter().zip(results.iter_mut()).enumerate(), run),
+    }
+    results.into_iter().map(|r| r.expect("every task ran")).collect()
+}
+
 /// Calls `body(item, item_out)` for every item of `out` (`item_len` elements each), in tasks of
 /// `items_per_task` consecutive items.
 pub(crate) fn for_each_item<A: Send>(out: &mut [A], item_len: usize, items_per_task: usize, body: impl Fn(usize, &mut [A]) + Sync + Send) {
