@@ -53,7 +53,8 @@ impl GruDims {
     }
 }
 
-fn check_len(name: &str, len: usize, shape: &[usize]) -> Result<()> {
+/// Checks that `name` holds exactly the elements of `shape` (the message shows the shape).
+fn check_shape(name: &str, len: usize, shape: &[usize]) -> Result<()> {
     let expected: usize = shape.iter().product();
     if len != expected {
         return Err(KernelError::Shape(format!("{name}: expected {expected} elements (shape {shape:?}), got {len}")));
@@ -62,8 +63,8 @@ fn check_len(name: &str, len: usize, shape: &[usize]) -> Result<()> {
 }
 
 fn check_weights<T>(w_hh: &[T], b_hh: &[T], d: GruDims) -> Result<()> {
-    check_len("weight_hh", w_hh.len(), &[3 * d.hidden, d.hidden])?;
-    check_len("bias_hh", b_hh.len(), &[3 * d.hidden])
+    check_shape("weight_hh", w_hh.len(), &[3 * d.hidden, d.hidden])?;
+    check_shape("bias_hh", b_hh.len(), &[3 * d.hidden])
 }
 
 /// sigmoid(x) = 1 / (1 + exp(-x)), through exp(-|x|) <= 1 (never overflows), branch-free.
@@ -181,12 +182,12 @@ simd_dispatch!(fn forward_block<T>(args: &ForwardArgs<'_, T>, first: usize, out:
 /// [`gru_backward`] needs.
 pub fn gru_forward<T: Real>(gi: &[T], h0: &[T], w_hh: &[T], b_hh: &[T], d: GruDims, out: &mut [T], saved: Option<&mut [T]>) -> Result<()> {
     let GruDims { rows: n, steps, hidden: hid } = d;
-    check_len("gi", gi.len(), &[n, steps, 3 * hid])?;
-    check_len("h0", h0.len(), &[n, hid])?;
+    check_shape("gi", gi.len(), &[n, steps, 3 * hid])?;
+    check_shape("h0", h0.len(), &[n, hid])?;
     check_weights(w_hh, b_hh, d)?;
-    check_len("out", out.len(), &[n, steps, hid])?;
+    check_shape("out", out.len(), &[n, steps, hid])?;
     if let Some(s) = saved.as_deref() {
-        check_len("saved", s.len(), &[n, steps, SAVED_PER_STEP * hid])?;
+        check_shape("saved", s.len(), &[n, steps, SAVED_PER_STEP * hid])?;
     }
     if n == 0 || steps == 0 {
         return Ok(());
@@ -318,15 +319,15 @@ pub fn gru_backward<T: Real>(
     dh0: &mut [T],
 ) -> Result<()> {
     let GruDims { rows: n, steps, hidden: hid } = d;
-    check_len("dout", dout.len(), &[n, steps, hid])?;
-    check_len("dh_last", dh_last.len(), &[n, hid])?;
-    check_len("h0", h0.len(), &[n, hid])?;
-    check_len("out", out.len(), &[n, steps, hid])?;
-    check_len("saved", saved.len(), &[n, steps, SAVED_PER_STEP * hid])?;
-    check_len("weight_hh", w_hh.len(), &[3 * hid, hid])?;
-    check_len("dgi", dgi.len(), &[n, steps, 3 * hid])?;
-    check_len("dgh", dgh.len(), &[n, steps, 3 * hid])?;
-    check_len("dh0", dh0.len(), &[n, hid])?;
+    check_shape("dout", dout.len(), &[n, steps, hid])?;
+    check_shape("dh_last", dh_last.len(), &[n, hid])?;
+    check_shape("h0", h0.len(), &[n, hid])?;
+    check_shape("out", out.len(), &[n, steps, hid])?;
+    check_shape("saved", saved.len(), &[n, steps, SAVED_PER_STEP * hid])?;
+    check_shape("weight_hh", w_hh.len(), &[3 * hid, hid])?;
+    check_shape("dgi", dgi.len(), &[n, steps, 3 * hid])?;
+    check_shape("dgh", dgh.len(), &[n, steps, 3 * hid])?;
+    check_shape("dh0", dh0.len(), &[n, hid])?;
     if n == 0 {
         return Ok(());
     }
