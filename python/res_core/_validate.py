@@ -42,14 +42,20 @@ def shape_str(t: torch.Tensor) -> str:
 
 def float_tensor(t: object, name: str, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
     """`t` as a detached float32/float64 tensor (of `dtype`, if given)."""
+    t = check_float_tensor(t, name, dtype)
+    # detach() costs a new tensor object (~0.7 µs) and is only needed when autograd tracks `t`.
+    return t.detach() if t.requires_grad else t
+
+
+def check_float_tensor(t: object, name: str, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """`t`, checked to be a float32/float64 tensor (of `dtype`, if given); its autograd history kept."""
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
     if t.dtype not in FLOAT_DTYPES:
         raise TypeError(f"{name}: expected dtype float32 or float64, got {t.dtype} (shape {shape_str(t)})")
     if dtype is not None and t.dtype != dtype:
         raise TypeError(f"{name}: dtype {t.dtype} differs from the leading argument's {dtype}")
-    # detach() costs a new tensor object (~0.7 µs) and is only needed when autograd tracks `t`.
-    return t.detach() if t.requires_grad else t
+    return t
 
 
 def flag_tensor(t: object, name: str, like: torch.Tensor) -> torch.Tensor:

@@ -345,13 +345,9 @@ def check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
     (N, T, I), (N, H), (3H, I), (3H, H), (3H,), (3H,). Tensors keep their autograd history."""
     names = ("inputs", "h0", "weight_ih", "weight_hh", "bias_ih", "bias_hh")
     tensors = (inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh)
-    for name, t in zip(names, tensors):
-        if not isinstance(t, torch.Tensor):
-            raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-        if t.dtype not in v.FLOAT_DTYPES:
-            raise TypeError(f"{name}: expected dtype float32 or float64, got {t.dtype} (shape {v.shape_str(t)})")
-        if t.dtype != inputs.dtype:
-            raise TypeError(f"{name}: dtype {t.dtype} differs from inputs' {inputs.dtype}")
+    v.check_float_tensor(inputs, "inputs")
+    for name, t in zip(names[1:], tensors[1:]):
+        v.check_float_tensor(t, name, inputs.dtype)
     if inputs.dim() != 3:
         raise ValueError(f"inputs: expected shape (N, T, I), got {v.shape_str(inputs)}")
     if h0.dim() != 2 or h0.shape[0] != inputs.shape[0] or h0.shape[1] == 0:

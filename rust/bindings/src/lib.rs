@@ -665,13 +665,18 @@ fn lambda_returns<'py>(
 // ---------------------------------------------------------------------------------------------
 // GRU recurrence
 
-/// The dims of a GRU call from `gi` (N, T, 3H) and `h0` (N, H), both checked.
-fn gru_dims<T: Real + Element>(gi: &PyReadonlyArrayDyn<'_, T>, h0: &PyReadonlyArrayDyn<'_, T>) -> PyResult<kernels::GruDims> {
-    let (n, t) = (gi.shape()[0], gi.shape()[1]);
-    let hid = h0.shape()[1];
+/// The dims of a GRU call from a sequence array `seq` (N, T, width·H), named `seq_name`, and `h0`
+/// (N, H), both checked (`gi` has width 3, `dout` width 1).
+fn gru_dims<T: Real + Element>(
+    seq: &PyReadonlyArrayDyn<'_, T>,
+    seq_name: &str,
+    width: usize,
+    h0: &PyReadonlyArrayDyn<'_, T>,
+) -> PyResult<kernels::GruDims> {
+    let (n, t, hid) = (seq.shape()[0], seq.shape()[1], h0.shape()[1]);
     let dims = kernels::GruDims::new(n, t, hid).map_err(|e| PyValueError::new_err(e.to_string()))?;
     expect_shape(h0, "h0", &[n, hid])?;
-    expect_shape(gi, "gi", &[n, t, 3 * hid])?;
+    expect_shape(seq, seq_name, &[n, t, width * hid])?;
     Ok(dims)
 }
 
@@ -691,7 +696,7 @@ fn gru_forward_impl<'py, T: Real + Element>(
     save: bool,
 ) -> PyResult<GruForward<'py, T>> {
     let (giv, h0v) = (view::<T>(gi, "gi", 3)?, view::<T>(h0, "h0", 2)?);
-    let d = gru_dims(&giv, &h0v)?;
+    let d = gru_dims(&giv, "gi", 3, &h0v)?;
     let (wv, bv) = (view::<T>(weight_hh, "weight_hh", 2)?, view::<T>(bias_hh, "bias_hh", 1)?);
     expect_shape(&wv, "weight_hh", &[3 * d.hidden, d.hidden])?;
     expect_shape(&bv, "bias_hh", &[3 * d.hidden])?;
@@ -730,10 +735,8 @@ fn gru_backward_impl<'py, T: Real + Element>(
     weight_hh: &Bound<'py, PyAny>,
 ) -> PyResult<GruBackward<'py, T>> {
     let (doutv, h0v) = (view::<T>(dout, "dout", 3)?, view::<T>(h0, "h0", 2)?);
-    let (n, t, hid) = (doutv.shape()[0], doutv.shape()[1], h0v.shape()[1]);
-    let d = kernels::GruDims::new(n, t, hid).map_err(|e| PyValueError::new_err(e.to_string()))?;
-    expect_shape(&h0v, "h0", &[n, hid])?;
-    expect_shape(&doutv, "dout", &[n, t, hid])?;
+    let d = gru_dims(&doutv, "dout", 1, &h0v)?;
+    let (n, t, hid) = (d.rows, d.steps, d.hidden);
     let dlv = view::<T>(dh_last, "dh_last", 2)?;
     expect_shape(&dlv, "dh_last", &[n, hid])?;
     let outv = view::<T>(out, "out", 3)?;

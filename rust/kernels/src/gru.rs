@@ -145,17 +145,23 @@ struct ForwardArgs<'a, T> {
     d: GruDims,
 }
 
-/// The forward recurrence of the rows from `first` on (`out.len() / (T·H)` of them).
+/// The forward recurrence of the rows from `first` on (`out.len() / (T·H)` of them), with
+/// scratch `h` (m, H) and `gh` (m, 3H).
 #[inline(always)]
-fn forward_block_body<T: Real>(args: &ForwardArgs<'_, T>, first: usize, out: &mut [T], mut saved: Option<&mut [T]>) -> Result<()> {
+fn forward_block_body<T: Real>(
+    args: &ForwardArgs<'_, T>,
+    first: usize,
+    out: &mut [T],
+    mut saved: Option<&mut [T]>,
+    h: &mut [T],
+    gh: &mut [T],
+) {
     let GruDims { steps, hidden: hid, .. } = args.d;
-    let m = out.len() / (steps * hid);
-    let mut h = try_filled("gru_forward", m * hid, T::zero())?;
+    let m = h.len() / hid;
     h.copy_from_slice(&args.h0[first * hid..(first + m) * hid]);
-    let mut gh = try_filled("gru_forward", m * 3 * hid, T::zero())?;
     let w_t = MatRef::from_row_major_slice(args.w_hh, 3 * hid, hid).transpose(); // (H, 3H)
     for t in 0..steps {
-        product(&mut gh, Accum::Replace, &h, w_t, m); // (m, 3H) = h_(t-1)·W_hh^T
+        product(gh, Accum::Replace, h, w_t, m); // (m, 3H) = h_(t-1)·W_hh^T
         for i in 0..m {
             let row = first + i;
             let gi = &args.gi[(row * steps + t) * 3 * hid..][..3 * hid];
@@ -165,15 +171,9 @@ fn forward_block_body<T: Real>(args: &ForwardArgs<'_, T>, first: usize, out: &mu
             out[(i * steps + t) * hid..][..hid].copy_from_slice(h_row);
         }
     }
-    Ok(())
 }
 
-#[inline(always)]
-fn forward_block_inner<T: Real>(args: &ForwardArgs<'_, T>, first: usize, out: &mut [T], saved: Option<&mut [T]>, status: &mut Result<()>) {
-    *status = forward_block_body(args, first, out, saved);
-}
-
-simd_dispatch!(fn forward_block<T>(args: &ForwardArgs<'_, T>, first: usize, out: &mut [T], saved: Option<&mut [T]>, status: &mut Result<()>) => forward_block_inner);
+simd_dispatch!(fn forward_block<T>(args: &ForwardArgs<'_, T>, first: usize, out: &mut [T], saved: Option<&mut [T]>, h: &mut [T], gh: &mut [T]) => forward_block_body);
 
 /// The forward recurrence over every step (equations in the module docs).
 ///
@@ -194,21 +194,18 @@ pub fn gru_forward<T: Real>(gi: &[T], h0: &[T], w_hh: &[T], b_hh: &[T], d: GruDi
     }
     let args = ForwardArgs { gi, h0, w_hh, b_hh, d };
     let block = ROWS_PER_TASK * steps * hid;
-    let statuses = match saved {
-        Some(saved) => {
-            let items: Vec<_> = out.chunks_mut(block).zip(saved.chunks_mut(block * SAVED_PER_STEP)).collect();
-            for_each_item_set(items, |task, (o, s)| {
-                let mut status = Ok(());
-                forward_block(&args, task * ROWS_PER_TASK, o, Some(s), &mut status);
-                status
-            })
-        }
-        None => for_each_item_set(out.chunks_mut(block).collect(), |task, o| {
-            let mut status = Ok(());
-            forward_block(&args, task * ROWS_PER_TASK, o, None, &mut status);
-            status
-        }),
+    let saved_blocks: Vec<Option<&mut [T]>> = match saved {
+        Some(s) => s.chunks_mut(block * SAVED_PER_STEP).map(Some).collect(),
+        None => out.chunks(block).map(|_| None).collect(),
     };
+    let items: Vec<_> = out.chunks_mut(block).zip(saved_blocks).collect();
+    let statuses = for_each_item_set(items, |task, (o, s)| {
+        let m = o.len() / (steps * hid);
+        let mut h = try_filled("gru_forward", m * hid, T::zero())?;
+        let mut gh = try_filled("gru_forward", m * 3 * hid, T::zero())?;
+        forward_block(&args, task * ROWS_PER_TASK, o, s, &mut h, &mut gh);
+        Ok(())
+    });
     statuses.into_iter().collect()
 }
 
@@ -249,13 +246,13 @@ fn gradient_row<T: Real>(saved: &[T], h_prev: &[T], dh: &mut [T], dgi: &mut [T],
     }
 }
 
-/// The backward recurrence of the rows from `first` on: `dgi`, `dgh` (m, T, 3H), `dh0` (m, H).
+/// The backward recurrence of the rows from `first` on: `dgi`, `dgh` (m, T, 3H), `dh0` (m, H),
+/// with scratch `dgh_t` (m, 3H), step t's dgh.
 #[inline(always)]
-fn backward_block_body<T: Real>(args: &BackwardArgs<'_, T>, first: usize, dgi: &mut [T], dgh: &mut [T], dh0: &mut [T]) -> Result<()> {
+fn backward_block_body<T: Real>(args: &BackwardArgs<'_, T>, first: usize, dgi: &mut [T], dgh: &mut [T], dh0: &mut [T], dgh_t: &mut [T]) {
     let GruDims { steps, hidden: hid, .. } = args.d;
     let m = dh0.len() / hid;
     let w = MatRef::from_row_major_slice(args.w_hh, 3 * hid, hid); // (3H, H)
-    let mut dgh_t = try_filled("gru_backward", m * 3 * hid, T::zero())?; // (m, 3H) of step t
     dh0.copy_from_slice(&args.dh_last[first * hid..(first + m) * hid]); // the carry dL/dh_t
     for t in (0..steps).rev() {
         for i in 0..m {
@@ -270,24 +267,11 @@ fn backward_block_body<T: Real>(args: &BackwardArgs<'_, T>, first: usize, dgi: &
             gradient_row(saved, h_prev, dh, &mut dgi[at..at + 3 * hid], &mut dgh_t[i * 3 * hid..(i + 1) * 3 * hid]);
             dgh[at..at + 3 * hid].copy_from_slice(&dgh_t[i * 3 * hid..(i + 1) * 3 * hid]);
         }
-        product(dh0, Accum::Add, &dgh_t, w, m); // carry = dh ⊙ z + dgh_t·W_hh
+        product(dh0, Accum::Add, dgh_t, w, m); // carry = dh ⊙ z + dgh_t·W_hh
     }
-    Ok(())
 }
 
-#[inline(always)]
-fn backward_block_inner<T: Real>(
-    args: &BackwardArgs<'_, T>,
-    first: usize,
-    dgi: &mut [T],
-    dgh: &mut [T],
-    dh0: &mut [T],
-    status: &mut Result<()>,
-) {
-    *status = backward_block_body(args, first, dgi, dgh, dh0);
-}
-
-simd_dispatch!(fn backward_block<T>(args: &BackwardArgs<'_, T>, first: usize, dgi: &mut [T], dgh: &mut [T], dh0: &mut [T], status: &mut Result<()>) => backward_block_inner);
+simd_dispatch!(fn backward_block<T>(args: &BackwardArgs<'_, T>, first: usize, dgi: &mut [T], dgh: &mut [T], dh0: &mut [T], dgh_t: &mut [T]) => backward_block_body);
 
 /// The backward recurrence (BPTT) of [`gru_forward`].
 ///
@@ -339,9 +323,9 @@ pub fn gru_backward<T: Real>(
     }
     let items: Vec<_> = dgi.chunks_mut(block).zip(dgh.chunks_mut(block)).zip(dh0.chunks_mut(ROWS_PER_TASK * hid)).collect();
     let statuses = for_each_item_set(items, |task, ((a, b), c)| {
-        let mut status = Ok(());
-        backward_block(&args, task * ROWS_PER_TASK, a, b, c, &mut status);
-        status
+        let mut dgh_t = try_filled("gru_backward", c.len() * 3, T::zero())?;
+        backward_block(&args, task * ROWS_PER_TASK, a, b, c, &mut dgh_t);
+        Ok(())
     });
     statuses.into_iter().collect()
 }
