@@ -152,6 +152,24 @@ def test_no_graph_without_grad_and_backends_agree():
     torch.testing.assert_close(h_last, h_t, rtol=0, atol=1e-6)
 
 
+def test_inference_without_a_graph_equals_the_graph_path_bit_for_bit():
+    # under no_grad (or with no input needing a gradient) gru_sequence calls the kernel directly,
+    # without autograd.Function: the same numbers, and no graph
+    torch.manual_seed(9)
+    x, h0 = torch.randn(24, 3, 5), torch.randn(24, 7)
+    params = gru_params(5, 7, dtype=torch.float32)  # requires_grad
+    out_graph, h_graph = res_core.gru_sequence(x, h0, *params)
+    assert out_graph.grad_fn is not None
+    with torch.no_grad():
+        out_ng, h_ng = res_core.gru_sequence(x, h0, *params)
+    out_leaf, h_leaf = res_core.gru_sequence(x, h0, *[p.detach() for p in params])
+    for out, h in ((out_ng, h_ng), (out_leaf, h_leaf)):
+        assert out.grad_fn is None and not out.requires_grad and not h.requires_grad
+        assert torch.equal(out, out_graph.detach()) and torch.equal(h, h_graph.detach())
+    h_ng.add_(1.0)  # h_T has its own storage: writing it leaves out untouched
+    assert torch.equal(out_ng[:, -1], out_graph.detach()[:, -1])
+
+
 def test_results_do_not_depend_on_the_thread_count():
     torch.manual_seed(6)
     x = torch.randn(200, 5, 8, requires_grad=True)

@@ -33,6 +33,38 @@ def test_agent_shapes_and_step_equals_sequence():
     torch.testing.assert_close(h, h_seq, rtol=1e-5, atol=1e-6)
 
 
+def torch_inputs(obs, last, n_actions, n_agents):
+    """The DRQN input written with torch's one_hot and cat (the formula build_inputs had before)."""
+    onehot = torch.nn.functional.one_hot(last.clamp(min=0), n_actions).to(obs.dtype) * (last >= 0).unsqueeze(-1)
+    ids = torch.eye(n_agents, dtype=obs.dtype).expand(*obs.shape[:-2], n_agents, n_agents)
+    return torch.cat([obs, onehot, ids], dim=-1)
+
+
+@pytest.mark.parametrize("lead, dtype", [((8,), torch.float32), ((4, 26), torch.float32), ((2, 3), torch.float64), ((0, 5), torch.float32)])
+def test_build_inputs_equals_the_one_hot_formula(lead, dtype):
+    torch.manual_seed(3)
+    n, d, K = 3, 7, 5
+    agent = RNNAgent(d, n, K)
+    obs = torch.randn(*lead, n, d, dtype=dtype)
+    last = torch.randint(-1, K, (*lead, n))
+    got = agent.build_inputs(obs, last)
+    assert got.dtype == dtype and got.shape == (*lead, n, d + K + n)
+    assert torch.equal(got, torch_inputs(obs, last, K, n))
+
+
+def test_build_inputs_bad_input():
+    agent = RNNAgent(4, 2, 3)
+    obs = torch.zeros(5, 2, 4)
+    with pytest.raises(ValueError, match=r"last_actions must be in \[-1, 3\)"):
+        agent.build_inputs(obs, torch.full((5, 2), 3))
+    with pytest.raises(ValueError, match=r"last_actions must be in \[-1, 3\)"):
+        agent.build_inputs(obs, torch.full((5, 2), -2))
+    with pytest.raises(ValueError, match=r"expected obs \(\.\.\., 2, 4\)"):
+        agent.build_inputs(torch.zeros(5, 2, 5), torch.zeros(5, 2, dtype=torch.int64))
+    with pytest.raises(ValueError, match="same leading shape"):
+        agent.build_inputs(obs, torch.zeros(4, 2, dtype=torch.int64))
+
+
 def test_agents_share_parameters_but_ids_differ():
     torch.manual_seed(1)
     agent = RNNAgent(3, 2, 4, rnn_hidden_dim=8)

@@ -50,3 +50,9 @@ def gru_backward(dout: FloatArray, dh_last: FloatArray, h0: FloatArray, out: Flo
                  weight_hh: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H), saved (N, T, 4H), weight_hh (3H, H)
     -> (dgi (N·T·3H,), dgh (N·T·3H,), dh0 (N·H,))."""
+
+def drqn_step(inputs: FloatArray, hidden: FloatArray, fc1_weight: FloatArray, fc1_bias: FloatArray,
+              weight_ih: FloatArray, bias_ih: FloatArray, weight_hh: FloatArray, bias_hh: FloatArray,
+              fc2_weight: FloatArray, fc2_bias: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """inputs (M, I), hidden (M, H), fc1 (H, I) (H), GRU (3H, H) (3H) (3H, H) (3H), fc2 (K, H) (K)
+    -> (q (M·K,), next hidden (M·H,))."""

@@ -35,6 +35,7 @@ __all__ = [
     "td_lambda_targets",
     "lambda_returns",
     "gru_sequence",
+    "drqn_step",
     "set_num_threads",
     "get_num_threads",
 ]
@@ -425,7 +426,23 @@ def gru_sequence(inputs: torch.Tensor, h0: torch.Tensor, weight_ih: torch.Tensor
         return ref._gru_sequence(*args)
     x, h, w_ih, w_hh, b_ih, b_hh = args
     gi = torch.nn.functional.linear(x, w_ih, b_ih)  # (N, T, 3H)
-    return _GRURecurrence.apply(gi, h, w_hh, b_hh)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (gi, h, w_hh, b_hh)):
+        return _GRURecurrence.apply(gi, h, w_hh, b_hh)
+    # No graph to build (rollouts, target networks): the kernel without autograd.Function's
+    # bookkeeping, which costs ~3x the kernel itself at rollout size (24 rows, one step).
+    return _gru_recurrence(gi.detach(), h.detach(), w_hh.detach(), b_hh.detach(), save=False)[:2]
+
+
+def _gru_recurrence(gi: torch.Tensor, h0: torch.Tensor, weight_hh: torch.Tensor, bias_hh: torch.Tensor,
+                    save: bool) -> tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
+    """The Rust forward of the recurrence on detached tensors: (out (N, T, H), h_T (N, H), gates
+    (N, T, 4H) if ``save`` else None). h_T has its own storage."""
+    n, steps, hid = gi.shape[0], gi.shape[1], h0.shape[1]
+    out, saved = _core.gru_forward(_np(gi, (n, steps, 3 * hid)), _np(h0, (n, hid)), _np(weight_hh, (3 * hid, hid)),
+                                   _np(bias_hh, (3 * hid,)), save)
+    out = _from_np(out, (n, steps, hid))  # (N, T, H)
+    h_last = out[:, -1].clone() if steps else h0.clone()  # (N, H)
+    return out, h_last, (_from_np(saved, (n, steps, 4 * hid)) if save else None)
 
 
 class _GRURecurrence(torch.autograd.Function):
@@ -433,15 +450,11 @@ class _GRURecurrence(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, gi, h0, weight_hh, bias_hh):
-        n, steps, hid = gi.shape[0], gi.shape[1], h0.shape[1]
-        gi, h0, weight_hh, bias_hh = (t.detach() for t in (gi, h0, weight_hh, bias_hh))
+        h0, weight_hh = h0.detach(), weight_hh.detach()
         save = any(ctx.needs_input_grad)
-        out, saved = _core.gru_forward(_np(gi, (n, steps, 3 * hid)), _np(h0, (n, hid)), _np(weight_hh, (3 * hid, hid)),
-                                       _np(bias_hh, (3 * hid,)), save)
-        out = _from_np(out, (n, steps, hid))  # (N, T, H)
+        out, h_last, saved = _gru_recurrence(gi.detach(), h0, weight_hh, bias_hh.detach(), save)
         if save:
-            ctx.save_for_backward(h0, weight_hh, out, _from_np(saved, (n, steps, 4 * hid)))
-        h_last = out[:, -1].clone() if steps else h0.clone()  # (N, H), its own storage
+            ctx.save_for_backward(h0, weight_hh, out, saved)
         return out, h_last
 
     @staticmethod
@@ -459,3 +472,39 @@ class _GRURecurrence(torch.autograd.Function):
         d_weight_hh = dgh.t() @ h_prev  # (3H, H) = sum_t dgh_t^T h_(t-1)
         d_bias_hh = dgh.sum(dim=0)  # (3H,)
         return dgi, _from_np(dh0, (n, hid)), d_weight_hh, d_bias_hh
+
+
+def drqn_step(inputs: torch.Tensor, hidden: torch.Tensor, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
+              weight_ih: torch.Tensor, bias_ih: torch.Tensor, weight_hh: torch.Tensor, bias_hh: torch.Tensor,
+              fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, *, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """One acting step of PyMARL's DRQN agent (``RNNAgent``: fc -> ReLU -> GRU cell -> fc) for M
+    agents at once, in one native call; no gradient (rollouts; train with `gru_sequence`).
+
+        a  = relu(x·W_1^T + b_1)               (M, H)
+        h' = GRU cell(a·W_ih^T + b_ih, h)       (M, H)   (the equations of `gru_sequence`)
+        q  = h'·W_2^T + b_2                     (M, K)
+
+    A rollout step runs a few dozen rows (N environments x n agents), where the same network
+    through torch costs ~10 operator calls of fixed overhead; this is one. Its float32 results
+    agree with the torch path to rounding (~1e-6), not bit for bit (another matmul order).
+
+    Args:
+        inputs: (M, I) float32/float64, e.g. RNNAgent.build_inputs(...) reshaped to rows.
+        hidden: (M, H) the recurrent state.
+        fc1_weight (H, I), fc1_bias (H,), weight_ih (3H, H), bias_ih (3H,), weight_hh (3H, H),
+        bias_hh (3H,), fc2_weight (K, H), fc2_bias (K,): as ``nn.Linear`` / ``nn.GRU`` store them.
+    Returns:
+        q (M, K) and the next hidden state h' (M, H), inputs' dtype, without autograd history.
+    """
+    tensors = (inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias)
+    if backend == "torch" or not all(isinstance(t, torch.Tensor) and t.is_cpu for t in tensors):
+        args = ref.check_drqn_args(*tensors)
+        if v.backend_for(backend, *args) == "torch":
+            with torch.no_grad():
+                return ref._drqn_step(*args)
+    # The native module checks every array itself (dtype, dimensions, shapes, naming the argument):
+    # at rollout size the ten Python-side checks would cost twice the kernel.
+    x, h, w2 = (np.ascontiguousarray(t.detach().numpy()) for t in (inputs, hidden, fc2_weight))
+    arrays = [np.ascontiguousarray(t.detach().numpy()) for t in tensors[2:8]] + [w2, np.ascontiguousarray(fc2_bias.detach().numpy())]
+    q, h_next = _core.drqn_step(x, h, *arrays)
+    return _from_np(q, (x.shape[0], w2.shape[0])), _from_np(h_next, h.shape)

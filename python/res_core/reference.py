@@ -220,6 +220,13 @@ def _gru_sequence(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
     return out, h
 
 
+def _drqn_step(inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias):
+    """PyMARL's RNNAgent for one step: (M, I), (M, H) -> q (M, K), h' (M, H)."""
+    a = torch.relu(F.linear(inputs, fc1_weight, fc1_bias))  # (M, H)
+    _, h = _gru_sequence(a.unsqueeze(1), hidden, weight_ih, weight_hh, bias_ih, bias_hh)  # (M, H)
+    return F.linear(h, fc2_weight, fc2_bias), h  # (M, K), (M, H)
+
+
 # --------------------------------------------------------------------------------------------
 # Validation shared with res_core.ops
 
@@ -358,6 +365,30 @@ def check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
         if tuple(t.shape) != shape:
             raise ValueError(f"{name}: expected shape {shape} (H = {hid} from h0, I = {width} from inputs), got {v.shape_str(t)}")
     return tensors
+
+
+DRQN_PARAM_NAMES = ("fc1_weight", "fc1_bias", "weight_ih", "bias_ih", "weight_hh", "bias_hh", "fc2_weight", "fc2_bias")
+
+
+def check_drqn_args(inputs, hidden, *params):
+    """The ten arguments of `drqn_step`, checked and detached: one float dtype, one device, and
+    the shapes (M, I), (M, H), (H, I), (H,), (3H, H), (3H,), (3H, H), (3H,), (K, H), (K,)."""
+    x = v.float_tensor(inputs, "inputs")
+    h = v.float_tensor(hidden, "hidden", x.dtype)
+    ps = [v.float_tensor(p, name, x.dtype) for name, p in zip(DRQN_PARAM_NAMES, params)]
+    if x.dim() != 2:
+        raise ValueError(f"inputs: expected shape (M, I), got {v.shape_str(x)}")
+    if h.dim() != 2 or h.shape[0] != x.shape[0] or h.shape[1] == 0:
+        raise ValueError(f"hidden: expected shape (M, H) = ({x.shape[0]}, H >= 1) (M from inputs), got {v.shape_str(h)}")
+    if ps[6].dim() != 2 or ps[6].shape[0] == 0:
+        raise ValueError(f"fc2_weight: expected shape (K, H) with K >= 1, got {v.shape_str(ps[6])}")
+    width, hid, k = x.shape[1], h.shape[1], ps[6].shape[0]
+    shapes = ((hid, width), (hid,), (3 * hid, hid), (3 * hid,), (3 * hid, hid), (3 * hid,), (k, hid), (k,))
+    for name, p, shape in zip(DRQN_PARAM_NAMES, ps, shapes):
+        if tuple(p.shape) != shape:
+            raise ValueError(f"{name}: expected shape {shape} (I = {width} from inputs, H = {hid} from hidden, "
+                             f"K = {k} from fc2_weight), got {v.shape_str(p)}")
+    return (x, h, *ps)
 
 
 def td_lambda_as_pymarl(r, d, m, q):
@@ -510,3 +541,10 @@ def lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
 def gru_sequence(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
     """One-layer GRU over whole sequences, differentiable; see `res_core.gru_sequence`."""
     return _gru_sequence(*check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh))
+
+
+def drqn_step(inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias):
+    """One DRQN acting step, no gradient; see `res_core.drqn_step`."""
+    with torch.no_grad():
+        return _drqn_step(*check_drqn_args(inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh,
+                                           fc2_weight, fc2_bias))

@@ -8,10 +8,12 @@ The GRU's parameters live in an ``nn.GRU`` (its state_dict keys, its initialisat
 the whole-episode pass runs through `res_core.gru_sequence` (the recurrence and its backward in
 Rust: one kernel call instead of torch's ~10 operators and ~15 autograd nodes per step, the
 cost that dominated the learner update); on other devices through ``nn.GRU`` itself (cuDNN).
-Rollouts (sequence length 1) take the same path, so both compute the same function.
+Acting on CPU (``step`` without gradient) is one `res_core.drqn_step` call for all agents of all
+environments: the same function, to float rounding (~1e-6), at a fraction of the operator overhead.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -33,12 +35,26 @@ class RNNAgent(nn.Module):
         self.fc2 = nn.Linear(rnn_hidden_dim, n_actions)
 
     def build_inputs(self, obs: torch.Tensor, last_actions: torch.Tensor) -> torch.Tensor:
-        """obs (..., n, obs_dim) float, last_actions (..., n) int64 (-1 = none) -> (..., n, input_dim)."""
-        last_onehot = F.one_hot(last_actions.clamp(min=0), self.n_actions).to(obs.dtype)  # (..., n, K)
-        last_onehot = last_onehot * (last_actions >= 0).unsqueeze(-1).to(obs.dtype)  # zeros where no action yet
-        ids = torch.eye(self.n_agents, dtype=obs.dtype, device=obs.device)  # (n, n)
-        ids = ids.expand(*obs.shape[:-2], self.n_agents, self.n_agents)  # (..., n, n)
-        return torch.cat([obs, last_onehot, ids], dim=-1)  # (..., n, obs_dim + K + n)
+        """The DRQN input of every agent: [observation | one-hot of its last action | one-hot of its id].
+
+        obs (..., n, obs_dim) float, last_actions (..., n) int (-1 = none yet: a zero one-hot)
+        -> (..., n, obs_dim + K + n), obs' dtype and device.
+        """
+        d, K, n = self.obs_dim, self.n_actions, self.n_agents
+        # Built in numpy: four numpy operations cost ~20 us against ~125 us for the eight small
+        # torch operators of a one_hot/expand/cat at rollout size (8 envs x 3 agents), once per step.
+        obs_np = obs.detach().cpu().numpy()  # (..., n, d)
+        last = last_actions.detach().cpu().numpy()  # (..., n)
+        if obs_np.shape[-2:] != (n, d) or last.shape != obs_np.shape[:-1]:
+            raise ValueError(f"build_inputs: expected obs (..., {n}, {d}) and last_actions (..., {n}) with the same "
+                             f"leading shape, got {tuple(obs.shape)} and {tuple(last_actions.shape)}")
+        if last.size and not (-1 <= last.min() and last.max() < K):
+            raise ValueError(f"build_inputs: last_actions must be in [-1, {K}) (-1 = none), got [{last.min()}, {last.max()}]")
+        out = np.zeros(obs_np.shape[:-1] + (d + K + n,), obs_np.dtype)  # (..., n, d + K + n)
+        out[..., :d] = obs_np
+        out[..., d:d + K] = last[..., None] == np.arange(K)  # all False where last = -1
+        out[..., d + K:] = np.eye(n, dtype=obs_np.dtype)  # (n, n), broadcast over the leading axes
+        return torch.from_numpy(out).to(obs.device)
 
     def init_hidden(self, batch_size: int) -> torch.Tensor:
         """Zero hidden state for ``batch_size`` teams: (batch_size, n, H)."""
@@ -55,11 +71,13 @@ class RNNAgent(nn.Module):
         if inputs.device.type == "cpu":
             # batch-major rows, each agent's sequence contiguous (the kernel's layout); the copy
             # is taken on the narrow inputs, before fc1
+            # (F.linear on the parameters: the same operator as the modules' forward, without the
+            # module-call overhead that is a third of a rollout step's cost)
             x = inputs.transpose(1, 2).reshape(B * n, T, self.input_dim)  # (B*n, T, input_dim)
-            x = F.relu(self.fc1(x))  # (B*n, T, H)
+            x = F.relu(F.linear(x, self.fc1.weight, self.fc1.bias))  # (B*n, T, H)
             rnn = self.rnn
             out, h = ops.gru_sequence(x, h0, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
-            qs = self.fc2(out)  # (B*n, T, K)
+            qs = F.linear(out, self.fc2.weight, self.fc2.bias)  # (B*n, T, K)
             qs = qs.reshape(B, n, T, self.n_actions).transpose(1, 2)  # (B, T, n, K) (a view)
             return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
         x = F.relu(self.fc1(inputs))  # (B, T, n, H)
@@ -72,6 +90,16 @@ class RNNAgent(nn.Module):
         return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
 
     def step(self, inputs: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step: inputs (B, n, input_dim), hidden (B, n, H) -> agent_qs (B, n, K), hidden (B, n, H)."""
+        """One step: inputs (B, n, input_dim), hidden (B, n, H) -> agent_qs (B, n, K), hidden (B, n, H).
+
+        Acting (CPU, no gradient) is one `res_core.drqn_step` call; otherwise a sequence of one.
+        """
+        B, n, _ = inputs.shape
+        if inputs.device.type == "cpu" and not torch.is_grad_enabled():
+            rnn = self.rnn
+            qs, h = ops.drqn_step(inputs.reshape(B * n, self.input_dim), hidden.reshape(B * n, self.rnn_hidden_dim),
+                                  self.fc1.weight, self.fc1.bias, rnn.weight_ih_l0, rnn.bias_ih_l0,
+                                  rnn.weight_hh_l0, rnn.bias_hh_l0, self.fc2.weight, self.fc2.bias)  # (B*n, K), (B*n, H)
+            return qs.reshape(B, n, self.n_actions), h.reshape(B, n, self.rnn_hidden_dim)
         qs, h = self.forward(inputs.unsqueeze(1), hidden)  # (B, 1, n, K)
         return qs.squeeze(1), h  # (B, n, K), (B, n, H)

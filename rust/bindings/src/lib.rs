@@ -775,6 +775,81 @@ fn gru_backward<'py>(
     by_dtype!(dout, "dout", gru_backward_impl(py, dout, dh_last, h0, out, saved, weight_hh))
 }
 
+// ---------------------------------------------------------------------------------------------
+// DRQN acting step
+
+/// (q, next hidden); a struct, as a tuple of two `PyArray1<T>` would overlap `Target`'s `AnyOut`.
+struct DrqnStep<'py, T: Element>(Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>);
+
+impl<'py, T: Element> AnyOut<'py> for DrqnStep<'py, T> {
+    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>);
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.into_any())
+    }
+}
+
+const DRQN_PARAM_NAMES: [&str; 8] = ["fc1_weight", "fc1_bias", "weight_ih", "bias_ih", "weight_hh", "bias_hh", "fc2_weight", "fc2_bias"];
+
+fn drqn_step_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    inputs: &Bound<'py, PyAny>,
+    hidden: &Bound<'py, PyAny>,
+    params: [&Bound<'py, PyAny>; 8],
+) -> PyResult<DrqnStep<'py, T>> {
+    let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
+    let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
+    let pv: Vec<PyReadonlyArrayDyn<'py, T>> = params
+        .iter()
+        .zip(DRQN_PARAM_NAMES)
+        .map(|(p, name)| view::<T>(p, name, if name.contains("bias") { 1 } else { 2 }))
+        .collect::<PyResult<_>>()?;
+    let k = pv[6].shape()[0];
+    let d = kernels::DrqnDims::new(m, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    expect_shape(&hv, "hidden", &[m, h])?;
+    let shapes: [&[usize]; 8] = [&[h, i], &[h], &[3 * h, h], &[3 * h], &[3 * h, h], &[3 * h], &[k, h], &[k]];
+    for ((p, name), shape) in pv.iter().zip(DRQN_PARAM_NAMES).zip(shapes) {
+        expect_shape(p, name, shape)?;
+    }
+    let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAM_NAMES).map(|(p, name)| slice(p, name)).collect::<PyResult<_>>()?;
+    let p = kernels::DrqnParams {
+        fc1_weight: s[0],
+        fc1_bias: s[1],
+        weight_ih: s[2],
+        bias_ih: s[3],
+        weight_hh: s[4],
+        bias_hh: s[5],
+        fc2_weight: s[6],
+        fc2_bias: s[7],
+    };
+    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
+    let mut q = output("drqn_step", &[m, k], T::zero())?;
+    let mut h_next = output("drqn_step", &[m, h], T::zero())?;
+    run(py, false, || kernels::drqn_step(x, h0, &p, d, &mut q, &mut h_next))?;
+    Ok(DrqnStep(PyArray1::from_vec(py, q), PyArray1::from_vec(py, h_next)))
+}
+
+/// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), fc1_weight (H, I),
+/// fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H), bias_hh (3H), fc2_weight
+/// (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn drqn_step<'py>(
+    py: Python<'py>,
+    inputs: &Bound<'py, PyAny>,
+    hidden: &Bound<'py, PyAny>,
+    fc1_weight: &Bound<'py, PyAny>,
+    fc1_bias: &Bound<'py, PyAny>,
+    weight_ih: &Bound<'py, PyAny>,
+    bias_ih: &Bound<'py, PyAny>,
+    weight_hh: &Bound<'py, PyAny>,
+    bias_hh: &Bound<'py, PyAny>,
+    fc2_weight: &Bound<'py, PyAny>,
+    fc2_bias: &Bound<'py, PyAny>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
+    by_dtype!(inputs, "inputs", drqn_step_impl(py, inputs, hidden, params))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     register_fork_handler()?;
@@ -792,5 +867,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(lambda_returns, m)?)?;
     m.add_function(wrap_pyfunction!(gru_forward, m)?)?;
     m.add_function(wrap_pyfunction!(gru_backward, m)?)?;
+    m.add_function(wrap_pyfunction!(drqn_step, m)?)?;
     Ok(())
 }

@@ -3,6 +3,7 @@
 //!     cargo bench -p res_core_kernels --bench kernels            # everything
 //!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
 //!     cargo bench -p res_core_kernels --bench kernels -- gru     # the GRU recurrence only
+//!     cargo bench -p res_core_kernels --bench kernels -- drqn    # one acting step of the DRQN
 //!
 //! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
 //! K=16, E=32); each on 1 thread and on all cores, run the way the Python bindings run them:
@@ -14,8 +15,8 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
-    discounted_returns, gru_backward, gru_forward, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with,
-    td_lambda_targets, vdn_subspace_target, Dims, GruDims, QMixWeights, Real,
+    discounted_returns, drqn_step, gru_backward, gru_forward, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with,
+    td_lambda_targets, vdn_subspace_target, Dims, DrqnDims, DrqnParams, GruDims, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -228,12 +229,38 @@ fn bench_gru(c: &mut Criterion) {
     g.finish();
 }
 
+/// One acting step of the DRQN for 8 paper predator-prey envs (24 agents: I = 24, H = 64, K = 5),
+/// on the calling thread as the bindings run it.
+fn bench_drqn(c: &mut Criterion) {
+    let mut g = c.benchmark_group("drqn_step_f32_mpe");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(50);
+    let (m, i, h, k) = (24, 24, 64, 5);
+    let d = DrqnDims::new(m, i, h, k).unwrap();
+    let mut rng = Rng(12);
+    let w: Vec<Vec<f32>> = [h * i, h, 3 * h * h, 3 * h, 3 * h * h, 3 * h, k * h, k].iter().map(|&n| rng.vec(n, 0.2, 0.0)).collect();
+    let p = DrqnParams {
+        fc1_weight: &w[0],
+        fc1_bias: &w[1],
+        weight_ih: &w[2],
+        bias_ih: &w[3],
+        weight_hh: &w[4],
+        bias_hh: &w[5],
+        fc2_weight: &w[6],
+        fc2_bias: &w[7],
+    };
+    let (x, h0): (Vec<f32>, Vec<f32>) = (rng.vec(m * i, 1.0, 0.0), rng.vec(m * h, 0.5, 0.0));
+    let (mut q, mut h1) = (vec![0f32; m * k], vec![0f32; m * h]);
+    g.bench_function("step_24_agents", |bch| bch.iter(|| on_calling_thread(|| drqn_step(&x, &h0, &p, d, &mut q, &mut h1)).unwrap()));
+    g.finish();
+}
+
 fn all(c: &mut Criterion) {
     bench_exp(c);
     bench_qmix::<f32>(c, "f32");
     bench_qmix::<f64>(c, "f64");
     bench_small_ops(c);
     bench_gru(c);
+    bench_drqn(c);
 }
 
 criterion_group!(benches, all);

@@ -54,7 +54,7 @@ impl GruDims {
 }
 
 /// Checks that `name` holds exactly the elements of `shape` (the message shows the shape).
-fn check_shape(name: &str, len: usize, shape: &[usize]) -> Result<()> {
+pub(crate) fn check_shape(name: &str, len: usize, shape: &[usize]) -> Result<()> {
     let expected: usize = shape.iter().product();
     if len != expected {
         return Err(KernelError::Shape(format!("{name}: expected {expected} elements (shape {shape:?}), got {len}")));
@@ -94,7 +94,7 @@ fn tanh<T: Real>(x: T) -> T {
 }
 
 /// dst = lhs (m, k) · rhs (k, c) (`accum` = Replace) or dst += it (Add); all row-major slices.
-fn product<T: Real>(dst: &mut [T], accum: Accum, lhs: &[T], rhs: MatRef<'_, T>, m: usize) {
+pub(crate) fn product<T: Real>(dst: &mut [T], accum: Accum, lhs: &[T], rhs: MatRef<'_, T>, m: usize) {
     let (k, c) = (rhs.nrows(), rhs.ncols());
     let lhs = MatRef::from_row_major_slice(&lhs[..m * k], m, k);
     let mut dst = MatMut::from_row_major_slice_mut(&mut dst[..m * c], m, c);
@@ -105,7 +105,7 @@ fn product<T: Real>(dst: &mut [T], accum: Accum, lhs: &[T], rhs: MatRef<'_, T>, 
 /// h_(t-1)·W_hh^T (without b_hh), `h` (H) h_(t-1) on entry, h_t on return; `saved` (4H) gets
 /// r, z, n and gh[n] + b_hh[n] when given.
 #[inline(always)]
-fn gates_row<T: Real>(gi: &[T], gh: &[T], b_hh: &[T], h: &mut [T], saved: Option<&mut [T]>) {
+pub(crate) fn gates_row<T: Real>(gi: &[T], gh: &[T], b_hh: &[T], h: &mut [T], saved: Option<&mut [T]>) {
     let hid = h.len();
     // exact-length slices: the loops below then run without bounds checks, and vectorize
     let (gi_r, gi_z, gi_n) = (&gi[..hid], &gi[hid..2 * hid], &gi[2 * hid..3 * hid]);

@@ -7,6 +7,7 @@
 //! see [`tasks`]), one state per sequential loop, so results are bitwise independent of the
 //! thread count.
 
+pub mod drqn;
 pub mod error;
 pub mod gru;
 mod packed;
@@ -18,6 +19,7 @@ pub mod subspace;
 pub mod tasks;
 pub mod vdn;
 
+pub use drqn::{drqn_step, DrqnDims, DrqnParams};
 pub use error::{KernelError, Result};
 pub use gru::{gru_backward, gru_forward, GruDims};
 pub use qmix::{full_space_target, joint_action_count, qmix_subspace_target, QMixWeights};
