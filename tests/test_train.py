@@ -303,3 +303,32 @@ def test_epsilon_schedule_and_rollout_respects_avail(tmp_path):
     for k in range(20):
         ep, _ = run_episode(FakeEnv(), L.agent, k, 1.0, rng)
         assert not (ep.actions[0, :, 0] == 2).any()  # agent 0's action 2 is never available
+
+
+FAULTS_AFTER_REUSE = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "keep":
+    from res_core.train import keep_freed_memory
+    keep_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.ones(40 << 20, np.uint8); del a  # 40 MB: above glibc's largest dynamic mmap threshold (32 MB)
+f0 = faults()
+for _ in range(5):
+    a = np.ones(40 << 20, np.uint8); del a
+print(faults() - f0)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux" or __import__("platform").libc_ver()[0] != "glibc", reason="glibc's mallopt")
+def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
+    def faults(mode: str) -> int:
+        out = subprocess.run([sys.executable, "-c", FAULTS_AFTER_REUSE, mode], check=True, capture_output=True, text=True)
+        return int(out.stdout)
+    # by default every 40 MB block is a fresh mapping, faulted in again on every allocation (10 240
+    # small pages each, fewer where transparent huge pages back it); kept in the heap, the freed
+    # block is reused with its pages already mapped
+    default, keep = faults("default"), faults("keep")
+    assert keep < 50
+    assert default >= 10 * max(keep, 5)
