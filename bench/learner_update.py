@@ -51,6 +51,7 @@ def load_old_learner_class(ref: str, tmp: str):
     for name, path in (("agent", "nn/agent.py"), ("mixers", "nn/mixers.py"), ("learner", "learn/learner.py")):
         src = subprocess.run(["git", "-C", ROOT, "show", f"{ref}:python/res_core/{path}"], check=True,
                              capture_output=True, text=True).stdout
+        src = src.replace("from .. import ops", "from res_core import ops")  # agent.py, from the Rust GRU on
         if name == "learner":  # the old learner must build the old networks, not the working tree's
             src = src.replace("from res_core.nn import QMixer, RNNAgent, VDNMixer",
                               "from old_res_learner.agent import RNNAgent\nfrom old_res_learner.mixers import QMixer, VDNMixer")

@@ -1,22 +1,29 @@
 #!/usr/bin/env python
-"""End-to-end training speed of res-train: environment steps per second, side by side in one process.
+"""End-to-end training speed of res-train: environment steps per second, side by side in one run.
 
-    python bench/train_speed.py            # 3 interleaved rounds, 96 measured episodes each (~3 min)
+    python bench/train_speed.py            # 3 interleaved rounds, 96 measured episodes each (~6 min)
     python bench/train_speed.py --quick    # 1 round, 48 episodes
+    python bench/train_speed.py --issue-ref NONE   # without the issue-time baseline (no build)
 
 Setting: predator_prey, res_qmix, 1 thread (torch and res_core), batch_size 32, no test rounds
-during the measured interval. Variants (each a full res_core.train.train run):
+during the measured interval. Variants (each a full res_core.train.train run, in its own process):
 
-  * mpe2 (today)        env_suite=mpe2, one environment, scripted prey, one update per episode
+  * mpe2 at filing      the code issue 10 was filed against (``--issue-ref``, f78be1e): its only
+                        path, the mpe2 suite, one environment, scripted prey, one update per
+                        episode; a checkout of that commit with its own Rust extension, built once
+                        into target/issue-time (cargo, ~3 min)
+  * mpe2 (today)        this code, env_suite=mpe2: the same path with today's learner and agent
   * paper, episode N=8  env_suite=paper, 8 episodes in lockstep, MADDPG prey, one update per episode
                         (the paper's update-to-data ratio)
   * paper, episode N=1  the same, one episode at a time (the lockstep's own gain)
   * paper, parallel N=8 PyMARL's parallel runner: one update per 8 episodes
 
-Each run first fills the buffer with 32 episodes (no updates), then is resumed for the measured
-interval of ``--episodes`` episodes with updates: steps/s from the
-resumed call's wall-clock and process CPU time, and the share of its wall time spent in rollouts
-(env + opponents + acting: rollout_ms) and in learner updates (update_ms). Rounds rotate the variant
+Each run (bench/_train_run.py) first fills the buffer with 32 episodes (no updates), then is
+resumed for the measured interval of ``--episodes`` episodes with updates. The headline figure is
+res-train's own steps/s over that interval's training loop (what a long run sustains); the wall
+time of the whole resumed call (with its startup: checkpoint, buffer and opponent loading) and the
+process CPU time are reported beside it, with the share of the wall time spent in rollouts (env +
+opponents + acting: rollout_ms) and in learner updates (update_ms). Rounds rotate the variant
 order; medians over rounds.
 
 Part 2 profiles one learner update at B = 32 (paper predator_prey shapes): cProfile by learner
@@ -30,12 +37,14 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import dataclasses
 import json
 import os
 import pstats
+import shutil
 import statistics
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 
@@ -43,51 +52,65 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
-import res_core  # noqa: E402
 from res_core.learn.config import TrainConfig, resolve  # noqa: E402
 from res_core.learn.learner import Learner  # noqa: E402
-from res_core.train import train  # noqa: E402
 
 from _timing import machine_info, print_table, set_threads, write_json  # noqa: E402
 
 ENV, ALGO, WARMUP_EPISODES = "predator_prey", "res_qmix", 32
+ISSUE_REF = "f78be1ef767e60043918b8f2f6b919809635fb5b"  # main when issue 10 was filed ("today's path")
+ISSUE_VARIANT = "mpe2 at filing"
+BASELINE = "mpe2 (today)"
 VARIANTS = {
-    "mpe2 (today)": dict(env_suite="mpe2"),
+    ISSUE_VARIANT: {},  # that code has no env_suite: mpe2 was its only path
+    BASELINE: dict(env_suite="mpe2"),
     "paper, episode N=8": dict(env_suite="paper", runner="episode", batch_size_run=8),
     "paper, episode N=1": dict(env_suite="paper", runner="episode", batch_size_run=1),
     "paper, parallel N=8": dict(env_suite="paper", runner="parallel", batch_size_run=8),
 }
 
 
-def run_variant(name: str, episodes: int, tmp: str, round_index: int) -> dict:
-    """Fill the buffer (a run to 32 episodes, no updates), then resume it for ``episodes`` more:
-    that resumed call is the measured interval, timed in wall-clock and in process CPU seconds (one
-    thread: robust to other processes on a shared machine)."""
-    settings = VARIANTS[name]
-    t_warm, t_max = 25 * WARMUP_EPISODES, 25 * (WARMUP_EPISODES + episodes)
-    cfg = resolve(TrainConfig(env=ENV, algo=ALGO, t_max=t_warm, threads=1, test_nepisode=0, log_interval=t_max,
-                              save_interval=10**9, progress=False, epsilon_anneal_time=t_max,
-                              out=os.path.join(tmp, f"{name.replace(' ', '_').replace(',', '')}-r{round_index}"), **settings))
-    warm = train(cfg, plots=False)
-    warm_updates = warm.last_metrics["n_updates"]  # the update at episode 32 (the buffer just filled)
-    more = dataclasses.replace(cfg, t_max=t_max)
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    res = train(more, resume=True, plots=False)
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    rows = [json.loads(line) for line in open(os.path.join(cfg.out, "metrics.jsonl"))]
-    measured = rows[-1]  # the resumed call's one line (log_interval = t_max)
-    steps = res.t_env - t_warm
-    n_episodes = res.episode - WARMUP_EPISODES
-    n_rollouts = n_episodes / cfg.batch_size_run
-    n_updates = measured["n_updates"] - warm_updates
-    rollout_s = n_rollouts * measured["rollout_ms"] / 1000
-    update_s = n_updates * measured["update_ms"] / 1000  # update_ms: the mean over the resumed call's updates
-    return {"steps_per_s": steps / wall, "steps_per_cpu_s": steps / cpu, "rollout_share": rollout_s / wall,
-            "update_share": update_s / wall, "update_ms": measured["update_ms"],
-            "rollout_ms_per_episode": measured["rollout_ms"] / cfg.batch_size_run,
-            "updates_per_episode": n_updates / n_episodes, "wall_s": wall, "cpu_s": cpu}
+def build_issue_checkout(ref: str) -> str:
+    """The python/ directory of commit ``ref``, with its own native module, under target/issue-time/REF.
+
+    Extracted with ``git archive`` and built with ``cargo build --release`` (its own lock and
+    target directory) the first time; reused afterwards."""
+    base = os.path.join(ROOT, "target", "issue-time", ref[:12])
+    python_dir = os.path.join(base, "src", "python")
+    module = os.path.join(python_dir, "res_core", "_core.abi3.so")
+    if os.path.exists(module):
+        return python_dir
+    src = os.path.join(base, "src")
+    shutil.rmtree(src, ignore_errors=True)
+    os.makedirs(src)
+    archive = subprocess.run(["git", "-C", ROOT, "archive", "--format=tar", ref], check=True, capture_output=True).stdout
+    with tempfile.TemporaryFile() as f:
+        f.write(archive)
+        f.seek(0)
+        with tarfile.open(fileobj=f) as tar:
+            tar.extractall(src, filter="data")
+    print(f"building the native module of {ref[:12]} (cargo, once) ...", file=sys.stderr)
+    subprocess.run(["cargo", "build", "--release", "--locked", "-q", "-p", "res_core_bindings",
+                    "--target-dir", os.path.join(base, "cargo-target")], cwd=src, check=True)
+    shutil.copy(os.path.join(base, "cargo-target", "release", "lib_core.so"), module)
+    return python_dir
+
+
+def run_variant(name: str, episodes: int, tmp: str, round_index: int, issue_python: str | None) -> dict:
+    """One measured interval of variant ``name`` in a fresh process (bench/_train_run.py)."""
+    env = dict(os.environ)
+    if name == ISSUE_VARIANT:
+        env["PYTHONPATH"] = issue_python  # that commit's res_core, not the installed one
+    out = os.path.join(tmp, f"{name.replace(' ', '_').replace(',', '')}-r{round_index}")
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "_train_run.py"), out, str(episodes),
+                           str(WARMUP_EPISODES), json.dumps(VARIANTS[name])],
+                          env=env, capture_output=True, text=True, cwd=tmp)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{name}: bench/_train_run.py failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def profile_update(n_updates: int) -> dict:
@@ -167,29 +190,42 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=None)
     p.add_argument("--episodes", type=int, default=None, help="measured episodes per run (after the 32 warm-up ones)")
+    p.add_argument("--issue-ref", default=ISSUE_REF, help="commit of the issue-time baseline (NONE: leave it out)")
     args = p.parse_args()
     rounds = args.rounds or (1 if args.quick else 3)
     episodes = args.episodes or (48 if args.quick else 96)
     set_threads(1)
     names = list(VARIANTS)
+    issue_python = None
+    if args.issue_ref.upper() == "NONE":
+        names.remove(ISSUE_VARIANT)
+    else:
+        issue_python = build_issue_checkout(args.issue_ref)
     results: dict[str, list[dict]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             order = names[r % len(names):] + names[:r % len(names)]
             for name in order:
-                results[name].append(run_variant(name, episodes, tmp, r))
-                print(f"round {r} {name}: {results[name][-1]['steps_per_s']:.0f} steps/s", file=sys.stderr)
-    med = {n: {k: statistics.median(x[k] for x in rs) for k in rs[0]} for n, rs in results.items()}
-    base = med["mpe2 (today)"]["steps_per_s"]
-    base_cpu = med["mpe2 (today)"]["steps_per_cpu_s"]
-    rows = [[n, f"{m['steps_per_s']:.0f}", f"{m['steps_per_s'] / base:.1f}x", f"{m['steps_per_cpu_s']:.0f}",
-             f"{m['steps_per_cpu_s'] / base_cpu:.1f}x", f"{m['updates_per_episode']:.3f}",
-             f"{m['rollout_ms_per_episode']:.1f}", f"{m['update_ms']:.1f}" if m["update_ms"] else "-",
-             f"{100 * m['rollout_share']:.0f} %", f"{100 * m['update_share']:.0f} %"] for n, m in med.items()]
+                results[name].append(run_variant(name, episodes, tmp, r, issue_python))
+                print(f"round {r} {name}: {results[name][-1]['loop_steps_per_s']:.0f} steps/s", file=sys.stderr)
+
+    def median(rs: list[dict], key: str):
+        values = [x[key] for x in rs if x[key] is not None]
+        return statistics.median(values) if values else None
+
+    med = {n: {k: median(rs, k) for k in rs[0]} for n, rs in results.items()}
+    # per round, each variant over the baseline timed beside it: the ratio the noise hits least
+    ratios = {b: {n: statistics.median(x["loop_steps_per_s"] / y["loop_steps_per_s"] for x, y in zip(rs, results[b]))
+                  for n, rs in results.items()} for b in (ISSUE_VARIANT, BASELINE) if b in results}
+    pct = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
+    ms = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+    rows = [[n, f"{m['loop_steps_per_s']:.0f}", *(f"{ratios[b][n]:.1f}x" for b in ratios), f"{m['steps_per_s']:.0f}",
+             f"{m['steps_per_cpu_s']:.0f}", f"{m['updates_per_episode']:.3f}", ms(m["rollout_ms_per_episode"]),
+             ms(m["update_ms"]), pct(m["rollout_share"]), pct(m["update_share"])] for n, m in med.items()]
     print(f"\nres-train, {ENV}, {ALGO}, 1 thread, batch_size 32; {episodes} measured episodes after {WARMUP_EPISODES} "
-          f"warm-up ones; median of {rounds} round(s)\n")
-    print_table(["variant", "env steps/s (wall)", "vs today", "steps per CPU s", "vs today", "updates/episode", "rollout ms/episode", "update ms",
-                 "rollouts", "updates"], rows)
+          f"warm-up ones; median of {rounds} round(s); loadavg {os.getloadavg()[0]:.1f}\n")
+    print_table(["variant", "steps/s (loop)", *(f"vs {b}" for b in ratios), "steps/s (call)", "steps per CPU s",
+                 "updates/episode", "rollout ms/episode", "update ms", "rollouts", "updates"], rows)
     prof = profile_update(20 if args.quick else 50)
     print(f"\nlearner update at B = 32 (paper predator_prey): median {prof['update_ms_median']:.1f} ms; "
           "cumulative time per update by stage (cProfile):\n")
@@ -200,8 +236,8 @@ def main() -> None:
     print("\none greedy test round of 16 episodes (ms): " + ", ".join(f"{k}: {v:.0f}" for k, v in test.items()))
     write_json(os.path.join(HERE, "train_speed.json"), {
         "machine": machine_info(), "settings": {"env": ENV, "algo": ALGO, "rounds": rounds, "episodes": episodes,
-                                                "warmup_episodes": WARMUP_EPISODES},
-        "runs": results, "median": med, "update_profile": prof, "test_round_ms": test})
+                                                "warmup_episodes": WARMUP_EPISODES, "issue_ref": args.issue_ref},
+        "runs": results, "median": med, "loop_speedup_per_round": ratios, "update_profile": prof, "test_round_ms": test})
 
 
 if __name__ == "__main__":
