@@ -811,16 +811,7 @@ fn drqn_step_impl<'py, T: Real + Element>(
         expect_shape(p, name, shape)?;
     }
     let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAM_NAMES).map(|(p, name)| slice(p, name)).collect::<PyResult<_>>()?;
-    let p = kernels::DrqnParams {
-        fc1_weight: s[0],
-        fc1_bias: s[1],
-        weight_ih: s[2],
-        bias_ih: s[3],
-        weight_hh: s[4],
-        bias_hh: s[5],
-        fc2_weight: s[6],
-        fc2_bias: s[7],
-    };
+    let p = kernels::DrqnParams::from_slices([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]);
     let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
     let mut q = output("drqn_step", &[m, k], T::zero())?;
     let mut h_next = output("drqn_step", &[m, h], T::zero())?;

@@ -238,16 +238,7 @@ fn bench_drqn(c: &mut Criterion) {
     let d = DrqnDims::new(m, i, h, k).unwrap();
     let mut rng = Rng(12);
     let w: Vec<Vec<f32>> = [h * i, h, 3 * h * h, 3 * h, 3 * h * h, 3 * h, k * h, k].iter().map(|&n| rng.vec(n, 0.2, 0.0)).collect();
-    let p = DrqnParams {
-        fc1_weight: &w[0],
-        fc1_bias: &w[1],
-        weight_ih: &w[2],
-        bias_ih: &w[3],
-        weight_hh: &w[4],
-        bias_hh: &w[5],
-        fc2_weight: &w[6],
-        fc2_bias: &w[7],
-    };
+    let p = DrqnParams::from_slices(std::array::from_fn(|j| w[j].as_slice()));
     let (x, h0): (Vec<f32>, Vec<f32>) = (rng.vec(m * i, 1.0, 0.0), rng.vec(m * h, 0.5, 0.0));
     let (mut q, mut h1) = (vec![0f32; m * k], vec![0f32; m * h]);
     g.bench_function("step_24_agents", |bch| bch.iter(|| on_calling_thread(|| drqn_step(&x, &h0, &p, d, &mut q, &mut h1)).unwrap()));

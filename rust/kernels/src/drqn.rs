@@ -60,7 +60,14 @@ pub struct DrqnParams<'a, T> {
     pub fc2_bias: &'a [T],
 }
 
-impl<T> DrqnParams<'_, T> {
+impl<'a, T> DrqnParams<'a, T> {
+    /// From the eight buffers in the order of the fields (fc1 weight, fc1 bias, W_ih, b_ih, W_hh,
+    /// b_hh, fc2 weight, fc2 bias).
+    pub fn from_slices(w: [&'a [T]; 8]) -> Self {
+        let [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias] = w;
+        Self { fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias }
+    }
+
     fn check(&self, d: DrqnDims) -> Result<()> {
         let DrqnDims { inputs: i, hidden: h, actions: k, .. } = d;
         check_shape("fc1_weight", self.fc1_weight.len(), &[h, i])?;
@@ -140,16 +147,7 @@ pub fn drqn_step<T: Real>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn fill(len: usize, seed: u64, scale: f64) -> Vec<f64> {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        (0..len)
-            .map(|_| {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                scale * (((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5)
-            })
-            .collect()
-    }
+    use crate::gru::tests::fill;
 
     /// The network written per element: dot products in f64, the GRU cell as in Cho et al.
     fn reference(x: &[f64], h: &[f64], w: &[Vec<f64>; 8], d: DrqnDims) -> (Vec<f64>, Vec<f64>) {
@@ -180,20 +178,11 @@ mod tests {
     fn params(d: DrqnDims, seed: u64) -> [Vec<f64>; 8] {
         let DrqnDims { inputs: i, hidden: h, actions: k, .. } = d;
         let sizes = [h * i, h, 3 * h * h, 3 * h, 3 * h * h, 3 * h, k * h, k];
-        std::array::from_fn(|j| fill(sizes[j], seed + j as u64, 1.0))
+        std::array::from_fn(|j| fill(sizes[j], seed + j as u64, 0.5))
     }
 
     fn as_params<T>(w: &[Vec<T>; 8]) -> DrqnParams<'_, T> {
-        DrqnParams {
-            fc1_weight: &w[0],
-            fc1_bias: &w[1],
-            weight_ih: &w[2],
-            bias_ih: &w[3],
-            weight_hh: &w[4],
-            bias_hh: &w[5],
-            fc2_weight: &w[6],
-            fc2_bias: &w[7],
-        }
+        DrqnParams::from_slices(std::array::from_fn(|j| w[j].as_slice()))
     }
 
     #[test]
@@ -201,7 +190,7 @@ mod tests {
         for &(m, i, h, k) in &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] {
             let d = DrqnDims::new(m, i, h, k).unwrap();
             let w = params(d, 3);
-            let (x, h0) = (fill(m * i, 1, 4.0), fill(m * h, 2, 2.0));
+            let (x, h0) = (fill(m * i, 1, 2.0), fill(m * h, 2, 1.0));
             let (q_ref, h_ref) = reference(&x, &h0, &w, d);
             let (mut q, mut hn) = (vec![0.0; m * k], vec![0.0; m * h]);
             drqn_step(&x, &h0, &as_params(&w), d, &mut q, &mut hn).unwrap();

@@ -331,11 +331,11 @@ pub fn gru_backward<T: Real>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A deterministic pseudo-random fill in [-scale, scale].
-    fn fill(len: usize, seed: u64, scale: f64) -> Vec<f64> {
+    /// A deterministic pseudo-random fill in [-scale, scale] (also the DRQN step's tests).
+    pub(crate) fn fill(len: usize, seed: u64, scale: f64) -> Vec<f64> {
         let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (0..len)
             .map(|_| {
