@@ -116,9 +116,10 @@ def run_variant(name: str, episodes: int, tmp: str, round_index: int, issue_pyth
 def profile_update(n_updates: int) -> dict:
     """cProfile of Learner.train at B = 32 on paper predator_prey episodes, by stage; torch.profiler top ops."""
     from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.train import run_paper_episodes
+    from res_core.train import keep_freed_memory, run_paper_episodes
 
     set_threads(1)
+    keep_freed_memory()  # as res-train runs its updates
     cfg = resolve(TrainConfig(env=ENV, algo=ALGO, out="unused", threads=1))
     env = PaperVecEnv(ENV, 32)
     info = env.info
