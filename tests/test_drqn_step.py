@@ -134,3 +134,5 @@ def test_the_native_function_checks_its_arrays():
         _core.drqn_step(x, h, *params[:4], params[4].astype(np.float64), *params[5:])
     with pytest.raises(ValueError, match="fc1_weight: expected shape"):
         _core.drqn_step(np.zeros((5, 2), np.float32), h, *params)
+    with pytest.raises(ValueError, match="overflow the address space"):  # no rows, but W_hh (3H, H) cannot exist
+        _core.drqn_step(np.zeros((0, 3), np.float32), np.zeros((0, 2**60), np.float32), *params)

@@ -244,6 +244,8 @@ def test_the_native_functions_check_their_arrays():
     with pytest.raises(ValueError, match="saved: expected shape"):
         _core.gru_backward(np.zeros((2, 3, 5), np.float32), h0, h0, np.zeros((2, 3, 5), np.float32),
                            np.zeros((2, 3, 19), np.float32), w)
+    with pytest.raises(ValueError, match="overflows the address space"):  # no rows, but W_hh (3H, H) cannot exist
+        _core.gru_forward(np.zeros((0, 1, 3), np.float32), np.zeros((0, 2**60), np.float32), w, b, False)
     with pytest.raises(ValueError, match="h0: the hidden size must be at least 1"):
         _core.gru_forward(np.zeros((2, 3, 0), np.float32), np.zeros((2, 0), np.float32), np.zeros((0, 0), np.float32),
                           np.zeros(0, np.float32), False)

@@ -38,9 +38,19 @@ impl DrqnDims {
                 "the input, hidden and action sizes must be at least 1, got I = {inputs}, H = {hidden}, K = {actions}"
             )));
         }
-        // the largest buffers, (M, 3H) and (3H, max(I, H)), must be indexable
-        let widest = 3 * hidden.max(inputs).max(actions);
-        if rows.max(widest).checked_mul(widest).is_none_or(|x| x > isize::MAX as usize / 8) {
+        // every buffer, (M, I), (M, 3H), (M, K), (3H, H), (H, I) and (K, H), must be indexable:
+        // the products of sizes the kernel and the bindings form are then free of overflow
+        let buffers = hidden.checked_mul(3).and_then(|h3| {
+            Some([
+                rows.checked_mul(inputs)?,
+                rows.checked_mul(h3)?,
+                rows.checked_mul(actions)?,
+                h3.checked_mul(hidden)?,
+                hidden.checked_mul(inputs)?,
+                actions.checked_mul(hidden)?,
+            ])
+        });
+        if buffers.is_none_or(|b| b.iter().any(|&n| n > isize::MAX as usize)) {
             return Err(KernelError::Value(format!("M = {rows}, I = {inputs}, H = {hidden}, K = {actions} overflow the address space")));
         }
         Ok(Self { rows, inputs, hidden, actions })
@@ -231,6 +241,7 @@ mod tests {
         drqn_step::<f64>(&[], &[], &as_params(&w), d, &mut [], &mut []).unwrap();
         assert!(DrqnDims::new(1, 0, 3, 4).is_err() && DrqnDims::new(1, 2, 0, 4).is_err() && DrqnDims::new(1, 2, 3, 0).is_err());
         assert!(DrqnDims::new(usize::MAX / 2, 2, 3, 4).is_err());
+        assert!(DrqnDims::new(0, 2, usize::MAX / 2, 4).is_err()); // no rows, but 3H overflows
         let d = DrqnDims::new(2, 2, 3, 4).unwrap();
         let (x, h) = (vec![0.0; 4], vec![0.0; 6]);
         let (mut q, mut hn) = (vec![0.0; 8], vec![0.0; 6]);

@@ -45,8 +45,11 @@ impl GruDims {
         if hidden == 0 {
             return Err(KernelError::Shape("h0: the hidden size must be at least 1".into()));
         }
-        // the largest buffer, saved (N, T, 4H), must be indexable
-        if rows.checked_mul(steps).and_then(|x| x.checked_mul(SAVED_PER_STEP * hidden)).is_none_or(|x| x > isize::MAX as usize) {
+        // the largest buffers, saved (N, T, 4H) and weight_hh (3H, H), must be indexable: every
+        // product of sizes the kernels and bindings form is then free of overflow
+        let saved = rows.checked_mul(steps).and_then(|x| x.checked_mul(hidden.checked_mul(SAVED_PER_STEP)?));
+        let weights = hidden.checked_mul(3).and_then(|x| x.checked_mul(hidden));
+        if saved.is_none_or(|x| x > isize::MAX as usize) || weights.is_none_or(|x| x > isize::MAX as usize) {
             return Err(KernelError::Value(format!("N·T·4H = {rows}·{steps}·4·{hidden} overflows the address space")));
         }
         Ok(Self { rows, steps, hidden })
@@ -505,6 +508,7 @@ pub(crate) mod tests {
         assert_eq!(dh0, [1.0, 2.0, 3.0, 4.0], "with no step, dL/dh0 = dL/dh_T");
         assert!(GruDims::new(1, 1, 0).is_err());
         assert!(GruDims::new(usize::MAX / 2, 3, 2).is_err());
+        assert!(GruDims::new(0, 3, usize::MAX / 2).is_err()); // no rows, but 4H and 3H·H overflow
         let d = GruDims::new(2, 3, 2).unwrap();
         let err = gru_forward::<f64>(&[0.0; 5], &[0.0; 4], &[0.0; 12], &[0.0; 6], d, &mut [0.0; 12], None).unwrap_err();
         assert!(err.to_string().starts_with("gi: expected 36 elements"), "{err}");
