@@ -504,6 +504,6 @@ def drqn_step(inputs: torch.Tensor, hidden: torch.Tensor, fc1_weight: torch.Tens
                 return ref._drqn_step(*args)
     # The native module checks every array itself (dtype, dimensions, shapes, naming the argument):
     # at rollout size the ten Python-side checks would cost twice the kernel.
-    arrays = [np.ascontiguousarray(t.detach().numpy()) for t in tensors]
+    arrays = [_np(t.detach(), tuple(t.shape)) for t in tensors]
     q, h_next = _core.drqn_step(*arrays)
     return _from_np(q, (arrays[0].shape[0], arrays[8].shape[0])), _from_np(h_next, arrays[1].shape)  # (M, K), (M, H)

@@ -41,8 +41,8 @@ class RNNAgent(nn.Module):
         -> (..., n, obs_dim + K + n), obs' dtype and device.
         """
         d, K, n = self.obs_dim, self.n_actions, self.n_agents
-        # Built in numpy: four numpy operations cost ~20 us against ~125 us for the eight small
-        # torch operators of a one_hot/expand/cat at rollout size (8 envs x 3 agents), once per step.
+        # Built in numpy: at rollout size (8 envs x 3 agents, once per step) the four numpy
+        # operations take ~46 us against ~110 us for torch's one_hot/expand/cat (bench/acting_step.py).
         obs_np = obs.detach().cpu().numpy()  # (..., n, d)
         last = last_actions.detach().cpu().numpy()  # (..., n)
         if obs_np.shape[-2:] != (n, d) or last.shape != obs_np.shape[:-1]:
@@ -71,13 +71,11 @@ class RNNAgent(nn.Module):
         if inputs.device.type == "cpu":
             # batch-major rows, each agent's sequence contiguous (the kernel's layout); the copy
             # is taken on the narrow inputs, before fc1
-            # (F.linear on the parameters: the same operator as the modules' forward, without the
-            # module-call overhead that is a third of a rollout step's cost)
             x = inputs.transpose(1, 2).reshape(B * n, T, self.input_dim)  # (B*n, T, input_dim)
-            x = F.relu(F.linear(x, self.fc1.weight, self.fc1.bias))  # (B*n, T, H)
+            x = F.relu(self.fc1(x))  # (B*n, T, H)
             rnn = self.rnn
             out, h = ops.gru_sequence(x, h0, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
-            qs = F.linear(out, self.fc2.weight, self.fc2.bias)  # (B*n, T, K)
+            qs = self.fc2(out)  # (B*n, T, K)
             qs = qs.reshape(B, n, T, self.n_actions).transpose(1, 2)  # (B, T, n, K) (a view)
             return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
         x = F.relu(self.fc1(inputs))  # (B, T, n, H)

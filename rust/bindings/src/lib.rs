@@ -788,7 +788,17 @@ impl<'py, T: Element> AnyOut<'py> for DrqnStep<'py, T> {
     }
 }
 
-const DRQN_PARAM_NAMES: [&str; 8] = ["fc1_weight", "fc1_bias", "weight_ih", "bias_ih", "weight_hh", "bias_hh", "fc2_weight", "fc2_bias"];
+/// The parameters of `drqn_step`, in argument order, with their numbers of dimensions.
+const DRQN_PARAMS: [(&str, usize); 8] = [
+    ("fc1_weight", 2),
+    ("fc1_bias", 1),
+    ("weight_ih", 2),
+    ("bias_ih", 1),
+    ("weight_hh", 2),
+    ("bias_hh", 1),
+    ("fc2_weight", 2),
+    ("fc2_bias", 1),
+];
 
 fn drqn_step_impl<'py, T: Real + Element>(
     py: Python<'py>,
@@ -798,19 +808,16 @@ fn drqn_step_impl<'py, T: Real + Element>(
 ) -> PyResult<DrqnStep<'py, T>> {
     let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
     let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
-    let pv: Vec<PyReadonlyArrayDyn<'py, T>> = params
-        .iter()
-        .zip(DRQN_PARAM_NAMES)
-        .map(|(p, name)| view::<T>(p, name, if name.contains("bias") { 1 } else { 2 }))
-        .collect::<PyResult<_>>()?;
+    let pv: Vec<PyReadonlyArrayDyn<'py, T>> =
+        params.iter().zip(DRQN_PARAMS).map(|(p, (name, ndim))| view::<T>(p, name, ndim)).collect::<PyResult<_>>()?;
     let k = pv[6].shape()[0];
     let d = kernels::DrqnDims::new(m, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
     expect_shape(&hv, "hidden", &[m, h])?;
     let shapes: [&[usize]; 8] = [&[h, i], &[h], &[3 * h, h], &[3 * h], &[3 * h, h], &[3 * h], &[k, h], &[k]];
-    for ((p, name), shape) in pv.iter().zip(DRQN_PARAM_NAMES).zip(shapes) {
+    for ((p, (name, _)), shape) in pv.iter().zip(DRQN_PARAMS).zip(shapes) {
         expect_shape(p, name, shape)?;
     }
-    let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAM_NAMES).map(|(p, name)| slice(p, name)).collect::<PyResult<_>>()?;
+    let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAMS).map(|(p, (name, _))| slice(p, name)).collect::<PyResult<_>>()?;
     let p = kernels::DrqnParams::from_slices([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]);
     let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
     let mut q = output("drqn_step", &[m, k], T::zero())?;
