@@ -136,3 +136,106 @@ def test_the_native_function_checks_its_arrays():
         _core.drqn_step(np.zeros((5, 2), np.float32), h, *params)
     with pytest.raises(ValueError, match="overflow the address space"):  # no rows, but W_hh (3H, H) cannot exist
         _core.drqn_step(np.zeros((0, 3), np.float32), np.zeros((0, 2**60), np.float32), *params)
+
+
+def test_numpy_arrays_in_numpy_arrays_out():
+    # all-numpy arguments go straight to the native module: the same bits as the tensor call, and
+    # the float64 per-element network
+    torch.manual_seed(7)
+    x, h = 3 * torch.randn(6, 4, dtype=torch.float64), torch.randn(6, 5, dtype=torch.float64)
+    params = random_params(4, 5, 3, seed=7)
+    q, h_next = res_core.drqn_step(x.numpy(), h.numpy(), *(p.numpy() for p in params))
+    assert isinstance(q, np.ndarray) and q.shape == (6, 3) and h_next.shape == (6, 5)
+    q_t, h_t = res_core.drqn_step(x, h, *params)
+    np.testing.assert_array_equal(q, q_t.numpy())
+    np.testing.assert_array_equal(h_next, h_t.numpy())
+    q_ref, h_ref = network_loop(x, h, params)
+    np.testing.assert_allclose(q, q_ref.numpy(), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="weight_hh: the array must be C-contiguous"):
+        res_core.drqn_step(x.numpy(), h.numpy(), *(p.numpy() for p in params[:4]),
+                           np.asfortranarray(params[4].numpy()), *(p.numpy() for p in params[5:]))
+
+
+def rollout_inputs(seed: int, steps: int, N: int, n: int, obs_dim: int, K: int):
+    r = np.random.default_rng(seed)
+    obs = r.standard_normal((steps, N, n, obs_dim)).astype(np.float32)  # (T, N, n, d)
+    last = r.integers(-1, K, (steps, N, n))  # (T, N, n), -1 = no action yet
+    last[0] = -1
+    return obs, last
+
+
+def test_the_actor_is_build_inputs_and_step_bit_for_bit():
+    torch.manual_seed(5)
+    N, n, obs_dim, K = 4, 3, 16, 5
+    agent = RNNAgent(obs_dim, n, K)
+    actor = agent.actor(N)
+    obs, last = rollout_inputs(5, 6, N, n, obs_dim, K)
+    h, h_ref = actor.initial_hidden(), agent.init_hidden(N)
+    assert h.shape == (N, n, 64) and h.dtype == np.float32 and not h.any()
+    with torch.no_grad():
+        for t in range(len(obs)):
+            q, h = actor.step(obs[t], last[t], h)
+            q_ref, h_ref = agent.step(agent.build_inputs(torch.from_numpy(obs[t]), torch.from_numpy(last[t])), h_ref)
+            assert q.shape == (N, n, K) and isinstance(q, np.ndarray)
+            np.testing.assert_array_equal(q, q_ref.numpy())
+            np.testing.assert_array_equal(h, h_ref.numpy())
+
+
+def test_the_actor_in_float64_and_on_the_torch_backend_is_the_network():
+    # the actor's own input layout against the per-element float64 network on hand-built inputs
+    torch.manual_seed(6)
+    N, n, obs_dim, K = 2, 2, 3, 4
+    agent = RNNAgent(obs_dim, n, K, rnn_hidden_dim=5).double()
+    obs, last = rollout_inputs(6, 3, N, n, obs_dim, K)
+    for backend in ("auto", "torch"):
+        actor = agent.actor(N, backend=backend)
+        h = actor.initial_hidden()
+        assert h.dtype == np.float64
+        for t in range(len(obs)):
+            x = np.zeros((N, n, obs_dim + K + n))  # [observation | one-hot last action | one-hot id]
+            for e in range(N):
+                for a in range(n):
+                    x[e, a, :obs_dim] = obs[t, e, a]
+                    if last[t, e, a] >= 0:
+                        x[e, a, obs_dim + last[t, e, a]] = 1.0
+                    x[e, a, obs_dim + K + a] = 1.0
+            q_ref, h_ref = network_loop(torch.from_numpy(x.reshape(N * n, -1)), torch.from_numpy(h.reshape(N * n, -1)),
+                                        agent_params_of(agent))
+            q, h = actor.step(obs[t], last[t], h)
+            np.testing.assert_allclose(q.reshape(N * n, K), q_ref.numpy(), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(h.reshape(N * n, -1), h_ref.numpy(), rtol=1e-12, atol=1e-12)
+
+
+def agent_params_of(agent: RNNAgent) -> list[torch.Tensor]:
+    return [p.detach() for p in agent_params(agent)]
+
+
+def test_the_actor_sees_in_place_parameter_updates():
+    # its parameters are views of the agent's: an optimiser step (in place) is seen by the next step
+    torch.manual_seed(8)
+    agent = RNNAgent(4, 2, 3)
+    actor = agent.actor(1)
+    obs, last = np.ones((1, 2, 4), np.float32), np.zeros((1, 2), np.int64)
+    q_before, _ = actor.step(obs, last, actor.initial_hidden())
+    with torch.no_grad():
+        agent.fc2.bias.add_(1.0)
+        q_ref, _ = agent.step(agent.build_inputs(torch.from_numpy(obs), torch.from_numpy(last)), agent.init_hidden(1))
+    q_after, _ = actor.step(obs, last, actor.initial_hidden())
+    np.testing.assert_array_equal(q_after, q_ref.numpy())
+    np.testing.assert_allclose(q_after - q_before, 1.0, rtol=0, atol=1e-6)
+
+
+def test_the_actor_rejects_bad_input():
+    agent = RNNAgent(4, 2, 3)
+    actor = agent.actor(2)
+    obs, last, h = np.zeros((2, 2, 4), np.float32), np.zeros((2, 2), np.int64), actor.initial_hidden()
+    with pytest.raises(ValueError, match="expected obs"):
+        actor.step(obs[:1], last, h)
+    with pytest.raises(ValueError, match="expected obs"):
+        actor.step(obs, last, h[..., :-1])
+    with pytest.raises(ValueError, match=r"last_actions must be in \[-1, 3\)"):
+        actor.step(obs, last + 3, h)
+    with pytest.raises(ValueError, match=r"last_actions must be in \[-1, 3\)"):
+        actor.step(obs, last - 2, h)
+    with pytest.raises(ValueError, match="n_teams"):
+        agent.actor(-1)

@@ -474,9 +474,12 @@ class _GRURecurrence(torch.autograd.Function):
         return dgi, _from_np(dh0, (n, hid)), d_weight_hh, d_bias_hh
 
 
-def drqn_step(inputs: torch.Tensor, hidden: torch.Tensor, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
-              weight_ih: torch.Tensor, bias_ih: torch.Tensor, weight_hh: torch.Tensor, bias_hh: torch.Tensor,
-              fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, *, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarray,
+              fc1_weight: torch.Tensor | np.ndarray, fc1_bias: torch.Tensor | np.ndarray,
+              weight_ih: torch.Tensor | np.ndarray, bias_ih: torch.Tensor | np.ndarray,
+              weight_hh: torch.Tensor | np.ndarray, bias_hh: torch.Tensor | np.ndarray,
+              fc2_weight: torch.Tensor | np.ndarray, fc2_bias: torch.Tensor | np.ndarray, *,
+              backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor] | tuple[np.ndarray, np.ndarray]:
     """One acting step of PyMARL's DRQN agent (``RNNAgent``: fc -> ReLU -> GRU cell -> fc) for M
     agents at once, in one native call; no gradient (rollouts; train with `gru_sequence`).
 
@@ -488,7 +491,8 @@ def drqn_step(inputs: torch.Tensor, hidden: torch.Tensor, fc1_weight: torch.Tens
     through torch costs ~10 operator calls of fixed overhead; this is one. Its float32 results
     agree with the torch path to rounding (~1e-6), not bit for bit (another matmul order).
 
-    Args:
+    Args (all torch tensors, or all numpy arrays: then the results are numpy arrays too, and
+    the call skips the tensor conversions, ~30 µs of a rollout step; see `nn.DrqnActor`):
         inputs: (M, I) float32/float64, e.g. RNNAgent.build_inputs(...) reshaped to rows.
         hidden: (M, H) the recurrent state.
         fc1_weight (H, I), fc1_bias (H,), weight_ih (3H, H), bias_ih (3H,), weight_hh (3H, H),
@@ -497,6 +501,11 @@ def drqn_step(inputs: torch.Tensor, hidden: torch.Tensor, fc1_weight: torch.Tens
         q (M, K) and the next hidden state h' (M, H), inputs' dtype, without autograd history.
     """
     tensors = (inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias)
+    if backend != "torch" and all(isinstance(t, np.ndarray) for t in tensors):
+        # numpy in, numpy out (a rollout's arrays): straight to the native module, which checks
+        # dtype, dimensions, shapes and C-contiguity of each array, naming the argument
+        q, h_next = _core.drqn_step(*tensors)
+        return q.reshape(inputs.shape[0], fc2_weight.shape[0]), h_next.reshape(hidden.shape)  # (M, K), (M, H)
     if backend == "torch" or not all(isinstance(t, torch.Tensor) and t.is_cpu for t in tensors):
         args = ref.check_drqn_args(*tensors)
         if v.backend_for(backend, *args) == "torch":

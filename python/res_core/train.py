@@ -114,15 +114,15 @@ def run_episode(env, agent, seed: int, epsilon: float, rng: Optional[np.random.G
     info = env.info
     rec = EpisodeRecorder(info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
     env.reset(seed)
-    hidden = agent.init_hidden(1)  # (1, n, H)
+    actor = agent.actor(1, backend)
+    hidden = actor.initial_hidden()  # (1, n, H)
     last_actions = np.full(info.n_agents, -1, np.int64)  # (n,)
     episode_return = 0.0
     for _ in range(info.episode_limit):
         obs, state, avail = env.get_obs(), env.get_state(), env.get_avail_actions()
         rec.add_observation(obs, state, avail)
-        inputs = agent.build_inputs(torch.from_numpy(obs)[None], torch.from_numpy(last_actions)[None])  # (1, n, in)
-        qs, hidden = agent.step(inputs, hidden)  # (1, n, K)
-        actions = select_actions(qs[0], avail, epsilon, rng, backend)  # (n,)
+        qs, hidden = actor.step(obs[None], last_actions[None], hidden)  # (1, n, K)
+        actions = select_actions(torch.from_numpy(qs[0]), avail, epsilon, rng, backend)  # (n,)
         reward, terminated, step_info = env.step(actions)
         # PyMARL: a step that ends the episode by the time limit is not terminal (bootstrap from s').
         rec.add_transition(actions, reward, terminated and not step_info.get("episode_limit", False))
@@ -161,7 +161,7 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
                        restart_every: Optional[int] = None, backend: str = "auto") -> Rollout:
     """N = len(env_seeds) epsilon-greedy episodes of a PaperVecEnv in lockstep.
 
-    Per step, for all N episodes at once: one DRQN step on (N, n, input_dim), one
+    Per step, for all N episodes at once: one DRQN step on (N, n, input_dim) (``agent.actor``), one
     res_core.greedy_actions on the (N*n, K) stack, one opponent call on (N, nO, dO) float32,
     ``to_world(learner_actions (N, n), opponent_actions (N, nO)) -> (N, Na)`` (the action order), one
     ``env.step_world``. The first ``n_steps`` (T) steps are recorded; ``n_extra_steps`` (H) more are
@@ -202,20 +202,20 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
     rewards = np.zeros((N, L), np.float64)  # (N, T+H)
     real = np.zeros((N, L), np.float64)  # (N, T+H) 1 while the episode runs
     active = np.ones(N, np.bool_)  # (N,)
-    hidden = agent.init_hidden(N)  # (N, n, H)
+    actor = agent.actor(N, backend)
+    hidden = actor.initial_hidden()  # (N, n, H)
     last_actions = np.full((N, n), -1, np.int64)  # (N, n)
     executed = last_actions
     opp_idx = list(env.opponent_world_idx)
     for t in range(L):
         if restart_every is not None and t >= T and (t - T) % restart_every == 0:
-            hidden = agent.init_hidden(N)  # (N, n, H): a fresh episode of the policy, from the world as it is
+            hidden = actor.initial_hidden()  # (N, n, H): a fresh episode of the policy, from the world as it is
             last_actions = np.full((N, n), -1, np.int64)
         obs, avail = env.get_obs(), env.get_avail_actions()  # (N, n, d) float32, (N, n, K) bool
         if t <= T:  # o_t, s_t, avail_t (t = T: the s' of the last recorded step)
             obs_rec[:, t], state_rec[:, t], avail_rec[:, t] = obs, env.get_state(), avail
-        inputs = agent.build_inputs(torch.from_numpy(obs), torch.from_numpy(last_actions))  # (N, n, in)
-        qs, hidden = agent.step(inputs, hidden)  # (N, n, K)
-        chosen = res_core.greedy_actions(qs.reshape(N * n, K), torch.from_numpy(avail).reshape(N * n, K),
+        qs, hidden = actor.step(obs, last_actions, hidden)  # (N, n, K) numpy
+        chosen = res_core.greedy_actions(torch.from_numpy(qs).reshape(N * n, K), torch.from_numpy(avail).reshape(N * n, K),
                                          backend=backend).numpy().reshape(N, n)  # (N, n)
         if explore and t < T:
             random_actions = np.where(avail, scores[:, t], -1.0).argmax(axis=2)  # (N, n)

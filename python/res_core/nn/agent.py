@@ -10,6 +10,8 @@ Rust: one kernel call instead of torch's ~10 operators and ~15 autograd nodes pe
 cost that dominated the learner update); on other devices through ``nn.GRU`` itself (cuDNN).
 Acting on CPU (``step`` without gradient) is one `res_core.drqn_step` call for all agents of all
 environments: the same function, to float rounding (~1e-6), at a fraction of the operator overhead.
+A rollout acts through a ``DrqnActor`` (``RNNAgent.actor``): the same call on numpy arrays, with
+the parameters and the input buffer set up once per rollout instead of once per step.
 """
 from __future__ import annotations
 
@@ -87,6 +89,10 @@ class RNNAgent(nn.Module):
         qs = qs.reshape(T, B, n, self.n_actions).transpose(0, 1)  # (B, T, n, K) (a view)
         return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
 
+    def actor(self, n_teams: int, backend: str = "auto") -> "DrqnActor":
+        """A `DrqnActor` for ``n_teams`` teams: acting on numpy arrays, set up once per rollout."""
+        return DrqnActor(self, n_teams, backend)
+
     def step(self, inputs: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One step: inputs (B, n, input_dim), hidden (B, n, H) -> agent_qs (B, n, K), hidden (B, n, H).
 
@@ -101,3 +107,72 @@ class RNNAgent(nn.Module):
             return qs.reshape(B, n, self.n_actions), h.reshape(B, n, self.rnn_hidden_dim)
         qs, h = self.forward(inputs.unsqueeze(1), hidden)  # (B, 1, n, K)
         return qs.squeeze(1), h  # (B, n, K), (B, n, H)
+
+
+class DrqnActor:
+    """An `RNNAgent`'s acting step for N teams on numpy arrays, set up once per rollout.
+
+    ``step`` computes what ``agent.step(agent.build_inputs(obs, last_actions), hidden)`` computes,
+    bit for bit on CPU (the same `res_core.drqn_step` call on the same numbers), without its
+    per-step costs: the ten tensor-to-array conversions, the input tensor's allocation and the
+    torch wrappers (~110 of a lockstep step's ~700 µs at N = 8, bench/acting_step.py). The
+    parameters are numpy views of the agent's own (no copies: they see in-place updates); make a
+    new actor after replacing parameter tensors (``load_state_dict`` copies in place, so it does
+    not). On other devices, or with ``backend="torch"``, ``step`` runs `res_core.drqn_step`'s torch
+    path on the agent's device and returns numpy arrays all the same.
+
+    Args:
+        agent: the network.
+        n_teams: N, the leading size of every ``step`` argument.
+        backend: "auto" (the native kernel on CPU), "rust" or "torch", as for `res_core.drqn_step`.
+    """
+
+    def __init__(self, agent: RNNAgent, n_teams: int, backend: str = "auto"):
+        if isinstance(n_teams, bool) or not isinstance(n_teams, int) or n_teams < 0:
+            raise ValueError(f"n_teams: expected an int >= 0, got {n_teams!r}")
+        self.agent, self.n_teams = agent, n_teams
+        rnn = agent.rnn
+        self._params = (agent.fc1.weight, agent.fc1.bias, rnn.weight_ih_l0, rnn.bias_ih_l0,
+                        rnn.weight_hh_l0, rnn.bias_hh_l0, agent.fc2.weight, agent.fc2.bias)
+        self.dtype = agent.fc1.weight.dtype
+        self.native = backend != "torch" and all(p.device.type == "cpu" for p in self._params)
+        self.backend = backend
+        if self.native:
+            self._params = tuple(p.detach().numpy() for p in self._params)  # views, C-contiguous
+        d, K, n = agent.obs_dim, agent.n_actions, agent.n_agents
+        np_dtype = torch.empty((), dtype=self.dtype).numpy().dtype
+        self._inputs = np.zeros((n_teams, n, d + K + n), np_dtype)  # (N, n, I), rewritten by every step
+        self._inputs[..., d + K:] = np.eye(n, dtype=np_dtype)  # the agent ids never change
+        self._action_ids = np.arange(K)
+
+    def initial_hidden(self) -> np.ndarray:
+        """Zero hidden state: (N, n, H), the parameters' dtype."""
+        return np.zeros((self.n_teams, self.agent.n_agents, self.agent.rnn_hidden_dim), self._inputs.dtype)
+
+    def step(self, obs: np.ndarray, last_actions: np.ndarray, hidden: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step of every agent of every team.
+
+        obs (N, n, obs_dim) float, last_actions (N, n) int in [-1, K) (-1 = none yet), hidden
+        (N, n, H) -> utilities (N, n, K) and the next hidden state (N, n, H), the parameters' dtype.
+        """
+        agent, N = self.agent, self.n_teams
+        d, K, n, H = agent.obs_dim, agent.n_actions, agent.n_agents, agent.rnn_hidden_dim
+        obs, last, hidden = np.asarray(obs), np.asarray(last_actions), np.asarray(hidden)
+        if obs.shape != (N, n, d) or last.shape != (N, n) or hidden.shape != (N, n, H):
+            raise ValueError(f"DrqnActor.step: expected obs {(N, n, d)}, last_actions {(N, n)} and hidden {(N, n, H)}, "
+                             f"got {obs.shape}, {last.shape} and {hidden.shape}")
+        if last.size and not (-1 <= last.min() and last.max() < K):
+            raise ValueError(f"DrqnActor.step: last_actions must be in [-1, {K}) (-1 = none), got [{last.min()}, {last.max()}]")
+        inputs = self._inputs  # (N, n, d + K + n), the layout of RNNAgent.build_inputs
+        inputs[..., :d] = obs
+        inputs[..., d:d + K] = last[..., None] == self._action_ids  # all False where last = -1
+        rows, hid = inputs.reshape(N * n, d + K + n), hidden.reshape(N * n, H)  # (N·n, I), (N·n, H)
+        if self.native:
+            q, h = ops.drqn_step(rows, np.ascontiguousarray(hid, self._inputs.dtype), *self._params,
+                                 backend=self.backend)  # (N·n, K), (N·n, H)
+        else:
+            device = self._params[0].device
+            q, h = ops.drqn_step(torch.from_numpy(rows).to(device), torch.from_numpy(np.ascontiguousarray(hid)).to(device),
+                                 *self._params, backend=self.backend)
+            q, h = q.cpu().numpy(), h.cpu().numpy()
+        return q.reshape(N, n, K), h.reshape(N, n, H)

@@ -34,16 +34,21 @@ class QMixer(nn.Module):
     def weights(self, states: torch.Tensor) -> "res_core.QMixWeights":
         """states (..., state_dim) -> QMixWeights(w1 (..., n, E), b1 (..., E), w2 (..., E), b2 (...))."""
         lead = states.shape[:-1]
-        w1 = torch.abs(self.hyper_w_1(states)).reshape(*lead, self.n_agents, self.embed_dim)  # (..., n, E)
-        b1 = self.hyper_b_1(states)  # (..., E)
-        w2 = torch.abs(self.hyper_w_final(states))  # (..., E)
-        b2 = self.V(states).squeeze(-1)  # (...)
+        # One row per state: on a non-contiguous (..., S) slice such as states[:, 1:], nn.Linear
+        # runs a bmm with the weight expanded per batch, ~2x slower than one addmm.
+        flat = states.reshape(-1, self.state_dim)  # (M, S)
+        w1 = torch.abs(self.hyper_w_1(flat)).reshape(*lead, self.n_agents, self.embed_dim)  # (..., n, E)
+        b1 = self.hyper_b_1(flat).reshape(*lead, self.embed_dim)  # (..., E)
+        w2 = torch.abs(self.hyper_w_final(flat)).reshape(*lead, self.embed_dim)  # (..., E)
+        b2 = self.V(flat).reshape(lead)  # (...)
         return res_core.QMixWeights(w1, b1, w2, b2)
 
     @staticmethod
     def mix(agent_qs: torch.Tensor, w: "res_core.QMixWeights") -> torch.Tensor:
         """agent_qs (..., n) with weights of the same leading shape -> Q_tot (...)."""
-        hidden = F.elu(torch.einsum("...n,...ne->...e", agent_qs, w.w1) + w.b1)  # (..., E)
+        # q·w1 as a broadcast product and sum over n: with n ~ 3 the einsum's batched matmul of
+        # (1, n)·(n, E) blocks costs ~2.5x more, forward and backward
+        hidden = F.elu((agent_qs.unsqueeze(-1) * w.w1).sum(-2) + w.b1)  # (..., n, E) -> (..., E)
         return (hidden * w.w2).sum(-1) + w.b2  # (...)
 
     def forward(self, agent_qs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
