@@ -10,6 +10,7 @@ from . import ops
 from .ops import (
     QMixWeights,
     discounted_returns,
+    drqn_sequence,
     drqn_step,
     full_space_target,
     get_num_threads,

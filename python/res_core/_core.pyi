@@ -56,3 +56,19 @@ def drqn_step(inputs: FloatArray, hidden: FloatArray, fc1_weight: FloatArray, fc
               fc2_weight: FloatArray, fc2_bias: FloatArray) -> tuple[FloatArray, FloatArray]:
     """inputs (M, I), hidden (M, H), fc1 (H, I) (H), GRU (3H, H) (3H) (3H, H) (3H), fc2 (K, H) (K)
     -> (q (M·K,), next hidden (M·H,))."""
+
+def drqn_sequence_forward(inputs: FloatArray, h0: FloatArray, fc1_weight: FloatArray, fc1_bias: FloatArray,
+                          weight_ih: FloatArray, bias_ih: FloatArray, weight_hh: FloatArray, bias_hh: FloatArray,
+                          fc2_weight: FloatArray, fc2_bias: FloatArray,
+                          save: bool) -> tuple[FloatArray, FloatArray, Optional[FloatArray], Optional[FloatArray]]:
+    """inputs (N, T, I), h0 (N, H), the parameters as for drqn_step -> (q (N·T·K,), out (N·T·H,),
+    activations (N·T·H,) and gates (N·T·4H,) if save else None)."""
+
+def drqn_sequence_backward(dq: FloatArray, dh_last: FloatArray, inputs: FloatArray, h0: FloatArray,
+                           fc1_weight: FloatArray, fc1_bias: FloatArray, weight_ih: FloatArray, bias_ih: FloatArray,
+                           weight_hh: FloatArray, bias_hh: FloatArray, fc2_weight: FloatArray, fc2_bias: FloatArray,
+                           activations: FloatArray, out: FloatArray, gates: FloatArray,
+                           input_grad: bool) -> tuple[Optional[FloatArray], FloatArray, FloatArray]:
+    """dq (N, T, K), dh_last (N, H), the forward's arguments and saved arrays (N, T, H), (N, T, H),
+    (N, T, 4H) -> (dx (N·T·I,) if input_grad else None, dh0 (N·H,), the eight parameter gradients
+    concatenated in their order)."""

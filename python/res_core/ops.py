@@ -35,6 +35,7 @@ __all__ = [
     "td_lambda_targets",
     "lambda_returns",
     "gru_sequence",
+    "drqn_sequence",
     "drqn_step",
     "set_num_threads",
     "get_num_threads",
@@ -472,6 +473,86 @@ class _GRURecurrence(torch.autograd.Function):
         d_weight_hh = dgh.t() @ h_prev  # (3H, H) = sum_t dgh_t^T h_(t-1)
         d_bias_hh = dgh.sum(dim=0)  # (3H,)
         return dgi, _from_np(dh0, (n, hid)), d_weight_hh, d_bias_hh
+
+
+def drqn_sequence(inputs: torch.Tensor, h0: torch.Tensor, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
+                  weight_ih: torch.Tensor, bias_ih: torch.Tensor, weight_hh: torch.Tensor, bias_hh: torch.Tensor,
+                  fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, *,
+                  backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """PyMARL's DRQN agent (``RNNAgent``: fc -> ReLU -> GRU -> fc) over whole sequences,
+    differentiable, forward and backward one native call each: the learner's pass over a batch.
+
+        a_t = relu(x_t·W_1^T + b_1)                  (N, T, H)
+        h_t = GRU cell(a_t·W_ih^T + b_ih, h_(t-1))    (N, T, H)   (the equations of `gru_sequence`)
+        q_t = h_t·W_2^T + b_2                        (N, T, K)
+
+    Gradients reach all ten arguments (first order only). Through torch the backward of this
+    network is ~20 operators and autograd nodes around the recurrence, each a pass over an
+    (N·T, 3H) array in memory; the kernel runs it per block of 32 sequences on buffers of the
+    block's size, summing the weight gradients block by block in a fixed order (the same bits on
+    any thread count). Its float32 results agree with the torch layers to rounding (~1e-6).
+
+    Args:
+        inputs: (N, T, I) float32/float64, N independent sequences (e.g. B·n agents), T steps.
+        h0: (N, H) initial hidden state.
+        fc1_weight (H, I), fc1_bias (H,), weight_ih (3H, H), bias_ih (3H,), weight_hh (3H, H),
+        bias_hh (3H,), fc2_weight (K, H), fc2_bias (K,): as ``nn.Linear`` / ``nn.GRU`` store them.
+    Returns:
+        q (N, T, K) and h_T (N, H) (h0 when T = 0), inputs' dtype.
+    """
+    args = ref.check_drqn_args(inputs, h0, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh,
+                               fc2_weight, fc2_bias, sequence=True)
+    if v.backend_for(backend, *args) == "torch":
+        return ref._drqn_sequence(*args)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in args):
+        return _DrqnSequence.apply(*args)
+    q, out, _, _ = _drqn_sequence_forward([t.detach() for t in args], save=False)
+    return q, _last_hidden(out, args[1])
+
+
+def _drqn_sequence_forward(args: list[torch.Tensor], save: bool):
+    """The native forward on detached tensors: (q (N, T, K), out (N, T, H), activations (N, T, H)
+    and gates (N, T, 4H) if ``save`` else None)."""
+    x, h0, params = args[0], args[1], args[2:]
+    n, steps, width = x.shape
+    hid, k = h0.shape[1], params[6].shape[0]
+    arrays = [_np(x, (n, steps, width)), _np(h0, (n, hid))] + [_np(p, tuple(p.shape)) for p in params]
+    q, out, act, gates = _core.drqn_sequence_forward(*arrays, save)
+    saved = (_from_np(act, (n, steps, hid)), _from_np(gates, (n, steps, 4 * hid))) if save else (None, None)
+    return _from_np(q, (n, steps, k)), _from_np(out, (n, steps, hid)), *saved
+
+
+def _last_hidden(out: torch.Tensor, h0: torch.Tensor) -> torch.Tensor:
+    """h_T (N, H) with its own storage: out[:, -1], or h0 when T = 0."""
+    return out[:, -1].clone() if out.shape[1] else h0.detach().clone()
+
+
+class _DrqnSequence(torch.autograd.Function):
+    """`drqn_sequence` with its native backward: (inputs, h0, 8 parameters) -> (q, h_T)."""
+
+    @staticmethod
+    def forward(ctx, *args):
+        detached = [t.detach() for t in args]
+        q, out, act, gates = _drqn_sequence_forward(detached, save=True)
+        ctx.save_for_backward(*detached, act, out, gates)
+        return q, _last_hidden(out, args[1])
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dq, dh_last):
+        *args, act, out, gates = ctx.saved_tensors
+        x, h0, params = args[0], args[1], args[2:]
+        n, steps, width = x.shape
+        hid, k = h0.shape[1], params[6].shape[0]
+        dq = torch.zeros(n, steps, k, dtype=x.dtype) if dq is None else dq
+        dh_last = torch.zeros_like(h0) if dh_last is None else dh_last
+        dx, dh0, grads = _core.drqn_sequence_backward(
+            _np(dq, (n, steps, k)), _np(dh_last, (n, hid)), _np(x, (n, steps, width)), _np(h0, (n, hid)),
+            *(_np(p, tuple(p.shape)) for p in params), _np(act, (n, steps, hid)), _np(out, (n, steps, hid)),
+            _np(gates, (n, steps, 4 * hid)), bool(ctx.needs_input_grad[0]))
+        grads = torch.from_numpy(grads).split([p.numel() for p in params])  # flat, in the parameters' order
+        return (None if dx is None else _from_np(dx, (n, steps, width)), _from_np(dh0, (n, hid)),
+                *(g.view(p.shape) for g, p in zip(grads, params)))
 
 
 def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarray,

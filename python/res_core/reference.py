@@ -37,6 +37,8 @@ __all__ = [
     "td_lambda_targets",
     "lambda_returns",
     "gru_sequence",
+    "drqn_sequence",
+    "drqn_step",
 ]
 
 
@@ -227,6 +229,13 @@ def _drqn_step(inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_
     return F.linear(h, fc2_weight, fc2_bias), h  # (M, K), (M, H)
 
 
+def _drqn_sequence(inputs, h0, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias):
+    """PyMARL's RNNAgent over whole sequences; differentiable. (N, T, I), (N, H) -> q (N, T, K), h_T (N, H)."""
+    a = torch.relu(F.linear(inputs, fc1_weight, fc1_bias))  # (N, T, H)
+    out, h = _gru_sequence(a, h0, weight_ih, weight_hh, bias_ih, bias_hh)  # (N, T, H), (N, H)
+    return F.linear(out, fc2_weight, fc2_bias), h  # (N, T, K), (N, H)
+
+
 # --------------------------------------------------------------------------------------------
 # Validation shared with res_core.ops
 
@@ -370,23 +379,29 @@ def check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
 DRQN_PARAM_NAMES = ("fc1_weight", "fc1_bias", "weight_ih", "bias_ih", "weight_hh", "bias_hh", "fc2_weight", "fc2_bias")
 
 
-def check_drqn_args(inputs, hidden, *params):
+def check_drqn_args(inputs, hidden, *params, sequence: bool = False):
     """The ten arguments of `drqn_step`, checked and detached: one float dtype, one device, and
-    the shapes (M, I), (M, H), (H, I), (H,), (3H, H), (3H,), (3H, H), (3H,), (K, H), (K,)."""
-    x = v.float_tensor(inputs, "inputs")
-    h = v.float_tensor(hidden, "hidden", x.dtype)
-    ps = [v.float_tensor(p, name, x.dtype) for name, p in zip(DRQN_PARAM_NAMES, params)]
-    if x.dim() != 2:
-        raise ValueError(f"inputs: expected shape (M, I), got {v.shape_str(x)}")
+    the shapes (M, I), (M, H), (H, I), (H,), (3H, H), (3H,), (3H, H), (3H,), (K, H), (K,).
+
+    sequence=True: those of `drqn_sequence`, inputs (N, T, I) and h0 (N, H), with their autograd
+    history kept."""
+    tensor = v.check_float_tensor if sequence else v.float_tensor
+    hidden_name, rows = ("h0", "N") if sequence else ("hidden", "M")
+    x = tensor(inputs, "inputs")
+    h = tensor(hidden, hidden_name, x.dtype)
+    ps = [tensor(p, name, x.dtype) for name, p in zip(DRQN_PARAM_NAMES, params)]
+    if x.dim() != (3 if sequence else 2):
+        raise ValueError(f"inputs: expected shape {'(N, T, I)' if sequence else '(M, I)'}, got {v.shape_str(x)}")
     if h.dim() != 2 or h.shape[0] != x.shape[0] or h.shape[1] == 0:
-        raise ValueError(f"hidden: expected shape (M, H) = ({x.shape[0]}, H >= 1) (M from inputs), got {v.shape_str(h)}")
+        raise ValueError(f"{hidden_name}: expected shape ({rows}, H) = ({x.shape[0]}, H >= 1) ({rows} from inputs), "
+                         f"got {v.shape_str(h)}")
     if ps[6].dim() != 2 or ps[6].shape[0] == 0:
         raise ValueError(f"fc2_weight: expected shape (K, H) with K >= 1, got {v.shape_str(ps[6])}")
-    width, hid, k = x.shape[1], h.shape[1], ps[6].shape[0]
+    width, hid, k = x.shape[-1], h.shape[1], ps[6].shape[0]
     shapes = ((hid, width), (hid,), (3 * hid, hid), (3 * hid,), (3 * hid, hid), (3 * hid,), (k, hid), (k,))
     for name, p, shape in zip(DRQN_PARAM_NAMES, ps, shapes):
         if tuple(p.shape) != shape:
-            raise ValueError(f"{name}: expected shape {shape} (I = {width} from inputs, H = {hid} from hidden, "
+            raise ValueError(f"{name}: expected shape {shape} (I = {width} from inputs, H = {hid} from {hidden_name}, "
                              f"K = {k} from fc2_weight), got {v.shape_str(p)}")
     return (x, h, *ps)
 
@@ -541,6 +556,12 @@ def lambda_returns(rewards, next_values, terminated, mask, gamma, td_lambda):
 def gru_sequence(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh):
     """One-layer GRU over whole sequences, differentiable; see `res_core.gru_sequence`."""
     return _gru_sequence(*check_gru_args(inputs, h0, weight_ih, weight_hh, bias_ih, bias_hh))
+
+
+def drqn_sequence(inputs, h0, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias):
+    """The DRQN over whole sequences, differentiable; see `res_core.drqn_sequence`."""
+    return _drqn_sequence(*check_drqn_args(inputs, h0, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh,
+                                           fc2_weight, fc2_bias, sequence=True))
 
 
 def drqn_step(inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias):

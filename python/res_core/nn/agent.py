@@ -5,9 +5,9 @@ the one-hot of its previous action (zeros at t = 0) and its own one-hot id, so o
 serves every agent.
 
 The GRU's parameters live in an ``nn.GRU`` (its state_dict keys, its initialisation). On CPU
-the whole-episode pass runs through `res_core.gru_sequence` (the recurrence and its backward in
-Rust: one kernel call instead of torch's ~10 operators and ~15 autograd nodes per step, the
-cost that dominated the learner update); on other devices through ``nn.GRU`` itself (cuDNN).
+the whole-episode pass is one `res_core.drqn_sequence` call each way (the network and its
+backward in Rust, instead of torch's layers around the recurrence: the cost that dominated the
+learner update); on other devices it runs through the torch layers and ``nn.GRU`` (cuDNN).
 Acting on CPU (``step`` without gradient) is one `res_core.drqn_step` call for all agents of all
 environments: the same function, to float rounding (~1e-6), at a fraction of the operator overhead.
 A rollout acts through a ``DrqnActor`` (``RNNAgent.actor``): the same call on numpy arrays, with
@@ -71,13 +71,11 @@ class RNNAgent(nn.Module):
         H = self.rnn_hidden_dim
         h0 = hidden.reshape(B * n, H)  # (B*n, H), row b*n + a = agent a of team b
         if inputs.device.type == "cpu":
-            # batch-major rows, each agent's sequence contiguous (the kernel's layout); the copy
-            # is taken on the narrow inputs, before fc1
+            # batch-major rows, each agent's sequence contiguous (the kernel's layout)
             x = inputs.transpose(1, 2).reshape(B * n, T, self.input_dim)  # (B*n, T, input_dim)
-            x = F.relu(self.fc1(x))  # (B*n, T, H)
             rnn = self.rnn
-            out, h = ops.gru_sequence(x, h0, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
-            qs = self.fc2(out)  # (B*n, T, K)
+            qs, h = ops.drqn_sequence(x, h0, self.fc1.weight, self.fc1.bias, rnn.weight_ih_l0, rnn.bias_ih_l0,
+                                      rnn.weight_hh_l0, rnn.bias_hh_l0, self.fc2.weight, self.fc2.bias)  # (B*n, T, K)
             qs = qs.reshape(B, n, T, self.n_actions).transpose(1, 2)  # (B, T, n, K) (a view)
             return qs, h.reshape(B, n, H)  # (B, T, n, K), (B, n, H)
         x = F.relu(self.fc1(inputs))  # (B, T, n, H)

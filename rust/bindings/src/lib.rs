@@ -800,6 +800,31 @@ const DRQN_PARAMS: [(&str, usize); 8] = [
     ("fc2_bias", 1),
 ];
 
+/// Views of the eight DRQN parameters (`DRQN_PARAMS` order), each checked for its ndim, and K
+/// (fc2_weight's rows). Their shapes are checked by [`drqn_param_slices`] once the dims are known.
+fn drqn_param_views<'py, T: Real + Element>(params: [&Bound<'py, PyAny>; 8]) -> PyResult<(Vec<PyReadonlyArrayDyn<'py, T>>, usize)> {
+    let pv: Vec<PyReadonlyArrayDyn<'py, T>> =
+        params.iter().zip(DRQN_PARAMS).map(|(p, (name, ndim))| view::<T>(p, name, ndim)).collect::<PyResult<_>>()?;
+    let k = pv[6].shape()[0];
+    Ok((pv, k))
+}
+
+/// The parameters' slices, once each view has the shape of I inputs, H hidden units, K actions
+/// (the dims struct that validated i, h, k was built first, so 3H cannot overflow).
+fn drqn_param_slices<'a, T: Real + Element>(
+    pv: &'a [PyReadonlyArrayDyn<'_, T>],
+    i: usize,
+    h: usize,
+    k: usize,
+) -> PyResult<kernels::DrqnParams<'a, T>> {
+    let shapes: [&[usize]; 8] = [&[h, i], &[h], &[3 * h, h], &[3 * h], &[3 * h, h], &[3 * h], &[k, h], &[k]];
+    for ((p, (name, _)), shape) in pv.iter().zip(DRQN_PARAMS).zip(shapes) {
+        expect_shape(p, name, shape)?;
+    }
+    let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAMS).map(|(p, (name, _))| slice(p, name)).collect::<PyResult<_>>()?;
+    Ok(kernels::DrqnParams::from_slices([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]))
+}
+
 fn drqn_step_impl<'py, T: Real + Element>(
     py: Python<'py>,
     inputs: &Bound<'py, PyAny>,
@@ -808,17 +833,10 @@ fn drqn_step_impl<'py, T: Real + Element>(
 ) -> PyResult<DrqnStep<'py, T>> {
     let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
     let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
-    let pv: Vec<PyReadonlyArrayDyn<'py, T>> =
-        params.iter().zip(DRQN_PARAMS).map(|(p, (name, ndim))| view::<T>(p, name, ndim)).collect::<PyResult<_>>()?;
-    let k = pv[6].shape()[0];
+    let (pv, k) = drqn_param_views::<T>(params)?;
     let d = kernels::DrqnDims::new(m, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
     expect_shape(&hv, "hidden", &[m, h])?;
-    let shapes: [&[usize]; 8] = [&[h, i], &[h], &[3 * h, h], &[3 * h], &[3 * h, h], &[3 * h], &[k, h], &[k]];
-    for ((p, (name, _)), shape) in pv.iter().zip(DRQN_PARAMS).zip(shapes) {
-        expect_shape(p, name, shape)?;
-    }
-    let s: Vec<&[T]> = pv.iter().zip(DRQN_PARAMS).map(|(p, (name, _))| slice(p, name)).collect::<PyResult<_>>()?;
-    let p = kernels::DrqnParams::from_slices([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]);
+    let p = drqn_param_slices(&pv, i, h, k)?;
     let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
     let mut q = output("drqn_step", &[m, k], T::zero())?;
     let mut h_next = output("drqn_step", &[m, h], T::zero())?;
@@ -848,6 +866,174 @@ fn drqn_step<'py>(
     by_dtype!(inputs, "inputs", drqn_step_impl(py, inputs, hidden, params))
 }
 
+// ---------------------------------------------------------------------------------------------
+// DRQN over whole sequences
+
+/// (q, out, saved activations, saved gates); a struct for `AnyOut`, as `DrqnStep`.
+struct DrqnSequenceForward<'py, T: Element>(
+    Bound<'py, PyArray1<T>>,
+    Bound<'py, PyArray1<T>>,
+    Option<Bound<'py, PyArray1<T>>>,
+    Option<Bound<'py, PyArray1<T>>>,
+);
+
+/// `DrqnSequenceForward` as Python objects.
+type AnySequenceForward<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>, Option<Bound<'py, PyAny>>, Option<Bound<'py, PyAny>>);
+
+impl<'py, T: Element> AnyOut<'py> for DrqnSequenceForward<'py, T> {
+    type Out = AnySequenceForward<'py>;
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.into_any(), self.2.map(Bound::into_any), self.3.map(Bound::into_any))
+    }
+}
+
+/// The dims of a sequence call from `inputs` (N, T, I), `h0` (N, H) and K, with h0's shape checked.
+fn drqn_sequence_dims<T: Real + Element>(
+    xv: &PyReadonlyArrayDyn<'_, T>,
+    hv: &PyReadonlyArrayDyn<'_, T>,
+    k: usize,
+) -> PyResult<kernels::DrqnSequenceDims> {
+    let (n, t, i, h) = (xv.shape()[0], xv.shape()[1], xv.shape()[2], hv.shape()[1]);
+    let d = kernels::DrqnSequenceDims::new(n, t, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    expect_shape(hv, "h0", &[n, h])?;
+    Ok(d)
+}
+
+fn drqn_sequence_forward_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    inputs: &Bound<'py, PyAny>,
+    h0: &Bound<'py, PyAny>,
+    params: [&Bound<'py, PyAny>; 8],
+    save: bool,
+) -> PyResult<DrqnSequenceForward<'py, T>> {
+    let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
+    let (pv, k) = drqn_param_views::<T>(params)?;
+    let d = drqn_sequence_dims(&xv, &hv, k)?;
+    let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
+    let p = drqn_param_slices(&pv, i, h, k)?;
+    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
+    let what = "drqn_sequence_forward";
+    let mut q = output(what, &[n, t, k], T::zero())?;
+    let mut out = output(what, &[n, t, h], T::zero())?;
+    let mut saved = if save {
+        Some((output(what, &[n, t, h], T::zero())?, output(what, &[n, t, kernels::gru::SAVED_PER_STEP * h], T::zero())?))
+    } else {
+        None
+    };
+    run(py, worth_sharing_rows(n), || {
+        let s = saved.as_mut().map(|(a, g)| kernels::DrqnSaved { activations: a, gates: g });
+        kernels::drqn_sequence_forward(x, h0, &p, d, &mut q, &mut out, s)
+    })?;
+    let (a, g) = match saved {
+        Some((a, g)) => (Some(PyArray1::from_vec(py, a)), Some(PyArray1::from_vec(py, g))),
+        None => (None, None),
+    };
+    Ok(DrqnSequenceForward(PyArray1::from_vec(py, q), PyArray1::from_vec(py, out), a, g))
+}
+
+/// The DRQN over whole sequences: inputs (N, T, I), h0 (N, H), the eight parameters as for
+/// `drqn_step` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save` the activations
+/// flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn drqn_sequence_forward<'py>(
+    py: Python<'py>,
+    inputs: &Bound<'py, PyAny>,
+    h0: &Bound<'py, PyAny>,
+    fc1_weight: &Bound<'py, PyAny>,
+    fc1_bias: &Bound<'py, PyAny>,
+    weight_ih: &Bound<'py, PyAny>,
+    bias_ih: &Bound<'py, PyAny>,
+    weight_hh: &Bound<'py, PyAny>,
+    bias_hh: &Bound<'py, PyAny>,
+    fc2_weight: &Bound<'py, PyAny>,
+    fc2_bias: &Bound<'py, PyAny>,
+    save: bool,
+) -> PyResult<AnySequenceForward<'py>> {
+    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
+    by_dtype!(inputs, "inputs", drqn_sequence_forward_impl(py, inputs, h0, params, save))
+}
+
+/// (dx or None, dh0, the parameter gradients flat); a struct for `AnyOut`.
+struct DrqnSequenceBackward<'py, T: Element>(Option<Bound<'py, PyArray1<T>>>, Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>);
+
+/// `DrqnSequenceBackward` as Python objects.
+type AnySequenceBackward<'py> = (Option<Bound<'py, PyAny>>, Bound<'py, PyAny>, Bound<'py, PyAny>);
+
+impl<'py, T: Element> AnyOut<'py> for DrqnSequenceBackward<'py, T> {
+    type Out = AnySequenceBackward<'py>;
+    fn any(self) -> Self::Out {
+        (self.0.map(Bound::into_any), self.1.into_any(), self.2.into_any())
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drqn_sequence_backward_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    dq: &Bound<'py, PyAny>,
+    dh_last: &Bound<'py, PyAny>,
+    inputs: &Bound<'py, PyAny>,
+    h0: &Bound<'py, PyAny>,
+    params: [&Bound<'py, PyAny>; 8],
+    saved: [&Bound<'py, PyAny>; 3],
+    input_grad: bool,
+) -> PyResult<DrqnSequenceBackward<'py, T>> {
+    let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
+    let (pv, k) = drqn_param_views::<T>(params)?;
+    let d = drqn_sequence_dims(&xv, &hv, k)?;
+    let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
+    let p = drqn_param_slices(&pv, i, h, k)?;
+    let (dqv, dlv) = (view::<T>(dq, "dq", 3)?, view::<T>(dh_last, "dh_last", 2)?);
+    expect_shape(&dqv, "dq", &[n, t, k])?;
+    expect_shape(&dlv, "dh_last", &[n, h])?;
+    let names = ["activations", "out", "gates"];
+    let widths = [h, h, kernels::gru::SAVED_PER_STEP * h];
+    let sv: Vec<PyReadonlyArrayDyn<'py, T>> = saved.iter().zip(names).map(|(a, name)| view::<T>(a, name, 3)).collect::<PyResult<_>>()?;
+    for ((a, name), width) in sv.iter().zip(names).zip(widths) {
+        expect_shape(a, name, &[n, t, width])?;
+    }
+    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
+    let (g_q, g_last) = (slice(&dqv, "dq")?, slice(&dlv, "dh_last")?);
+    let (a, o, g) = (slice(&sv[0], names[0])?, slice(&sv[1], names[1])?, slice(&sv[2], names[2])?);
+    let what = "drqn_sequence_backward";
+    let mut dx = if input_grad { Some(output(what, &[n, t, i], T::zero())?) } else { None };
+    let mut dh0 = output(what, &[n, h], T::zero())?;
+    let mut grads = output(what, &[d.param_sizes().iter().sum()], T::zero())?;
+    run(py, worth_sharing_rows(n), || {
+        kernels::drqn_sequence_backward(g_q, g_last, x, h0, &p, a, o, g, d, dx.as_deref_mut(), &mut dh0, &mut grads)
+    })?;
+    Ok(DrqnSequenceBackward(dx.map(|v| PyArray1::from_vec(py, v)), PyArray1::from_vec(py, dh0), PyArray1::from_vec(py, grads)))
+}
+
+/// The backward of `drqn_sequence_forward`: dq (N, T, K), dh_last (N, H), the forward's inputs,
+/// h0, parameters, activations, out and gates -> (dx flat (N·T·I) if `input_grad` else None,
+/// dh0 flat (N·H), the eight parameter gradients concatenated flat, in the parameters' order).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn drqn_sequence_backward<'py>(
+    py: Python<'py>,
+    dq: &Bound<'py, PyAny>,
+    dh_last: &Bound<'py, PyAny>,
+    inputs: &Bound<'py, PyAny>,
+    h0: &Bound<'py, PyAny>,
+    fc1_weight: &Bound<'py, PyAny>,
+    fc1_bias: &Bound<'py, PyAny>,
+    weight_ih: &Bound<'py, PyAny>,
+    bias_ih: &Bound<'py, PyAny>,
+    weight_hh: &Bound<'py, PyAny>,
+    bias_hh: &Bound<'py, PyAny>,
+    fc2_weight: &Bound<'py, PyAny>,
+    fc2_bias: &Bound<'py, PyAny>,
+    activations: &Bound<'py, PyAny>,
+    out: &Bound<'py, PyAny>,
+    gates: &Bound<'py, PyAny>,
+    input_grad: bool,
+) -> PyResult<AnySequenceBackward<'py>> {
+    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
+    let saved = [activations, out, gates];
+    by_dtype!(dq, "dq", drqn_sequence_backward_impl(py, dq, dh_last, inputs, h0, params, saved, input_grad))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     register_fork_handler()?;
@@ -866,5 +1052,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(gru_forward, m)?)?;
     m.add_function(wrap_pyfunction!(gru_backward, m)?)?;
     m.add_function(wrap_pyfunction!(drqn_step, m)?)?;
+    m.add_function(wrap_pyfunction!(drqn_sequence_forward, m)?)?;
+    m.add_function(wrap_pyfunction!(drqn_sequence_backward, m)?)?;
     Ok(())
 }

@@ -79,7 +79,11 @@ impl<'a, T> DrqnParams<'a, T> {
     }
 
     fn check(&self, d: DrqnDims) -> Result<()> {
-        let DrqnDims { inputs: i, hidden: h, actions: k, .. } = d;
+        self.check_sizes(d.inputs, d.hidden, d.actions)
+    }
+
+    /// Every buffer holds the elements of its shape for I inputs, H hidden units, K actions.
+    pub(crate) fn check_sizes(&self, i: usize, h: usize, k: usize) -> Result<()> {
         check_shape("fc1_weight", self.fc1_weight.len(), &[h, i])?;
         check_shape("fc1_bias", self.fc1_bias.len(), &[h])?;
         check_shape("weight_ih", self.weight_ih.len(), &[3 * h, h])?;
@@ -93,10 +97,21 @@ impl<'a, T> DrqnParams<'a, T> {
 
 /// `dst` (m, c) += `bias` (c) on every row.
 #[inline(always)]
-fn add_bias<T: Real>(dst: &mut [T], bias: &[T]) {
+pub(crate) fn add_bias<T: Real>(dst: &mut [T], bias: &[T]) {
     for row in dst.chunks_exact_mut(bias.len()) {
         for (v, &b) in row.iter_mut().zip(bias) {
             *v += b;
+        }
+    }
+}
+
+/// `dst` (m, c) = relu(`dst` + `bias` (c)) on every row; NaN stays NaN, as in torch.
+#[inline(always)]
+pub(crate) fn add_bias_relu<T: Real>(dst: &mut [T], bias: &[T]) {
+    for row in dst.chunks_exact_mut(bias.len()) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            let z = *v + b;
+            *v = if z < T::zero() { T::zero() } else { z };
         }
     }
 }
@@ -112,10 +127,7 @@ fn step_body<T: Real>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, s: &
     let DrqnDims { rows: m, inputs, hidden: hid, actions } = d;
     let w1_t = MatRef::from_row_major_slice(p.fc1_weight, hid, inputs).transpose(); // (I, H)
     product(&mut s.a, Accum::Replace, x, w1_t, m); // (M, H)
-    for (v, &b) in s.a.chunks_exact_mut(hid).flat_map(|row| row.iter_mut().zip(p.fc1_bias)) {
-        let z = *v + b;
-        *v = if z < T::zero() { T::zero() } else { z }; // relu; NaN stays NaN, as in torch
-    }
+    add_bias_relu(&mut s.a, p.fc1_bias);
     let w_ih_t = MatRef::from_row_major_slice(p.weight_ih, 3 * hid, hid).transpose(); // (H, 3H)
     product(&mut s.gi, Accum::Replace, &s.a, w_ih_t, m); // (M, 3H)
     add_bias(&mut s.gi, p.bias_ih);

@@ -140,18 +140,19 @@ pub(crate) fn gates_row<T: Real>(gi: &[T], gh: &[T], b_hh: &[T], h: &mut [T], sa
     }
 }
 
-struct ForwardArgs<'a, T> {
-    gi: &'a [T],
-    h0: &'a [T],
-    w_hh: &'a [T],
-    b_hh: &'a [T],
-    d: GruDims,
+pub(crate) struct ForwardArgs<'a, T> {
+    pub(crate) gi: &'a [T],
+    pub(crate) h0: &'a [T],
+    pub(crate) w_hh: &'a [T],
+    pub(crate) b_hh: &'a [T],
+    pub(crate) d: GruDims,
 }
 
 /// The forward recurrence of the rows from `first` on (`out.len() / (T·H)` of them), with
-/// scratch `h` (m, H) and `gh` (m, 3H).
+/// scratch `h` (m, H) and `gh` (m, 3H). Rows index `args.gi` and `args.h0` from `first`, the
+/// outputs from 0 (`crate::drqn_sequence` passes a block's own buffers and `first` = 0).
 #[inline(always)]
-fn forward_block_body<T: Real>(
+pub(crate) fn forward_block_body<T: Real>(
     args: &ForwardArgs<'_, T>,
     first: usize,
     out: &mut [T],
@@ -212,14 +213,14 @@ pub fn gru_forward<T: Real>(gi: &[T], h0: &[T], w_hh: &[T], b_hh: &[T], d: GruDi
     statuses.into_iter().collect()
 }
 
-struct BackwardArgs<'a, T> {
-    dout: &'a [T],
-    dh_last: &'a [T],
-    h0: &'a [T],
-    out: &'a [T],
-    saved: &'a [T],
-    w_hh: &'a [T],
-    d: GruDims,
+pub(crate) struct BackwardArgs<'a, T> {
+    pub(crate) dout: &'a [T],
+    pub(crate) dh_last: &'a [T],
+    pub(crate) h0: &'a [T],
+    pub(crate) out: &'a [T],
+    pub(crate) saved: &'a [T],
+    pub(crate) w_hh: &'a [T],
+    pub(crate) d: GruDims,
 }
 
 /// One row's gradient at step t: `dh` (H) dL/dh_t on entry (the step's output gradient plus the
@@ -252,7 +253,14 @@ fn gradient_row<T: Real>(saved: &[T], h_prev: &[T], dh: &mut [T], dgi: &mut [T],
 /// The backward recurrence of the rows from `first` on: `dgi`, `dgh` (m, T, 3H), `dh0` (m, H),
 /// with scratch `dgh_t` (m, 3H), step t's dgh.
 #[inline(always)]
-fn backward_block_body<T: Real>(args: &BackwardArgs<'_, T>, first: usize, dgi: &mut [T], dgh: &mut [T], dh0: &mut [T], dgh_t: &mut [T]) {
+pub(crate) fn backward_block_body<T: Real>(
+    args: &BackwardArgs<'_, T>,
+    first: usize,
+    dgi: &mut [T],
+    dgh: &mut [T],
+    dh0: &mut [T],
+    dgh_t: &mut [T],
+) {
     let GruDims { steps, hidden: hid, .. } = args.d;
     let m = dh0.len() / hid;
     let w = MatRef::from_row_major_slice(args.w_hh, 3 * hid, hid); // (3H, H)

@@ -8,6 +8,7 @@
 //! thread count.
 
 pub mod drqn;
+pub mod drqn_sequence;
 pub mod error;
 pub mod gru;
 mod packed;
@@ -20,6 +21,7 @@ pub mod tasks;
 pub mod vdn;
 
 pub use drqn::{drqn_step, DrqnDims, DrqnParams};
+pub use drqn_sequence::{drqn_sequence_backward, drqn_sequence_forward, DrqnSaved, DrqnSequenceDims};
 pub use error::{KernelError, Result};
 pub use gru::{gru_backward, gru_forward, GruDims};
 pub use qmix::{full_space_target, joint_action_count, qmix_subspace_target, QMixWeights};
