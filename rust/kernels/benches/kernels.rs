@@ -3,7 +3,7 @@
 //!     cargo bench -p res_core_kernels --bench kernels            # everything
 //!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
 //!     cargo bench -p res_core_kernels --bench kernels -- gru     # the GRU recurrence only
-//!     cargo bench -p res_core_kernels --bench kernels -- drqn    # one acting step of the DRQN
+//!     cargo bench -p res_core_kernels --bench kernels -- drqn    # the DRQN: acting step, sequences
 //!
 //! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
 //! K=16, E=32); each on 1 thread and on all cores, run the way the Python bindings run them:
@@ -15,8 +15,9 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
-    discounted_returns, drqn_step, gru_backward, gru_forward, on_calling_thread, qmix_subspace_target, softmax_value, tasks::sharing_with,
-    td_lambda_targets, vdn_subspace_target, Dims, DrqnDims, DrqnParams, GruDims, QMixWeights, Real,
+    discounted_returns, drqn_sequence_backward, drqn_sequence_forward, drqn_step, gru_backward, gru_forward, on_calling_thread,
+    qmix_subspace_target, softmax_value, tasks::sharing_with, td_lambda_targets, vdn_subspace_target, Dims, DrqnDims, DrqnParams,
+    DrqnSaved, DrqnSequenceDims, GruDims, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -245,6 +246,41 @@ fn bench_drqn(c: &mut Criterion) {
     g.finish();
 }
 
+/// The learner's DRQN passes at the paper's MPE size: 96 sequences (32 teams of 3), T = 26,
+/// I = 24, H = 64, K = 5: forward with and without saving, and the backward.
+fn bench_drqn_sequence(c: &mut Criterion) {
+    let mut g = c.benchmark_group("drqn_sequence_f32_mpe");
+    g.measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500)).sample_size(30);
+    let (n, t, i, h, k) = (96, 26, 24, 64, 5);
+    let d = DrqnSequenceDims::new(n, t, i, h, k).unwrap();
+    let mut rng = Rng(13);
+    let w: Vec<Vec<f32>> = d.param_sizes().iter().map(|&len| rng.vec(len, 0.2, 0.0)).collect();
+    let p = DrqnParams::from_slices(std::array::from_fn(|j| w[j].as_slice()));
+    let (x, h0, dq): (Vec<f32>, Vec<f32>, Vec<f32>) = (rng.vec(n * t * i, 1.0, 0.0), vec![0f32; n * h], rng.vec(n * t * k, 1.0, 0.0));
+    let (mut q, mut out, mut act, mut gates) = (vec![0f32; n * t * k], vec![0f32; n * t * h], vec![0f32; n * t * h], vec![0f32; n * t * 4 * h]);
+    drqn_sequence_forward(&x, &h0, &p, d, &mut q, &mut out, Some(DrqnSaved { activations: &mut act, gates: &mut gates })).unwrap();
+    let (mut dh0, mut grads) = (vec![0f32; n * h], vec![0f32; d.param_sizes().iter().sum()]);
+    for threads in pools() {
+        g.bench_function(BenchmarkId::new("forward_saving", &threads.name), |bch| {
+            bch.iter(|| {
+                threads.run(|| {
+                    let saved = DrqnSaved { activations: &mut act, gates: &mut gates };
+                    drqn_sequence_forward(&x, &h0, &p, d, &mut q, &mut out, Some(saved)).unwrap()
+                })
+            })
+        });
+        g.bench_function(BenchmarkId::new("forward", &threads.name), |bch| {
+            bch.iter(|| threads.run(|| drqn_sequence_forward(&x, &h0, &p, d, &mut q, &mut out, None).unwrap()))
+        });
+        g.bench_function(BenchmarkId::new("backward", &threads.name), |bch| {
+            bch.iter(|| {
+                threads.run(|| drqn_sequence_backward(&dq, &h0, &x, &h0, &p, &act, &out, &gates, d, None, &mut dh0, &mut grads).unwrap())
+            })
+        });
+    }
+    g.finish();
+}
+
 fn all(c: &mut Criterion) {
     bench_exp(c);
     bench_qmix::<f32>(c, "f32");
@@ -252,6 +288,7 @@ fn all(c: &mut Criterion) {
     bench_small_ops(c);
     bench_gru(c);
     bench_drqn(c);
+    bench_drqn_sequence(c);
 }
 
 criterion_group!(benches, all);
