@@ -10,7 +10,8 @@ One training step on a batch of B episodes of T transitions (batch-major, PyMARL
     loss = masked mean (q_tot - y)^2 + lambda masked mean reg(q_tot - R_t)^2
            reg = identity (RE) or max(., 0) (RE+)
 
-Everything res_core computes is on the no-gradient side: autograd never crosses into Rust.
+The targets res_core computes are on the no-gradient side. Autograd crosses into Rust in one
+place: the current DRQN's pass over the batch (`res_core.drqn_sequence`, via RNNAgent on CPU).
 """
 from __future__ import annotations
 
