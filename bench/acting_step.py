@@ -9,6 +9,8 @@ Variants, each timed in every round in a rotated order (1 thread, no gradient):
   inputs: numpy       RNNAgent.build_inputs
   step: sequence      a sequence of one through RNNAgent.forward (gru_sequence), the old acting path
   step: drqn_step     RNNAgent.step: res_core.drqn_step, one native call
+  inputs + step       build_inputs then RNNAgent.step: a rollout step before DrqnActor
+  DrqnActor.step      the same on numpy arrays, parameters and input buffer set up once per rollout
 
 Medians and quartiles of µs per call over rounds. Writes bench/acting_step.json.
 """
@@ -45,17 +47,23 @@ def main() -> None:
     agent = RNNAgent(OBS_DIM, N_AGENTS, N_ACTIONS)
     obs, last = torch.randn(B, N_AGENTS, OBS_DIM), torch.randint(-1, N_ACTIONS, (B, N_AGENTS))
     inputs, hidden = agent.build_inputs(obs, last), torch.randn(B, N_AGENTS, agent.rnn_hidden_dim)
+    actor = agent.actor(B)
+    obs_np, last_np, hidden_np = obs.numpy(), last.numpy(), hidden.numpy()
     variants = {
         "inputs: torch one_hot/cat": lambda: torch_inputs(obs, last),
         "inputs: numpy (build_inputs)": lambda: agent.build_inputs(obs, last),
         "step: sequence of one (gru_sequence)": lambda: agent.forward(inputs.unsqueeze(1), hidden),
         "step: drqn_step (RNNAgent.step)": lambda: agent.step(inputs, hidden),
+        "inputs + step (build_inputs, RNNAgent.step)": lambda: agent.step(agent.build_inputs(obs, last), hidden),
+        "inputs + step (DrqnActor.step, numpy)": lambda: actor.step(obs_np, last_np, hidden_np),
     }
     rounds, number = 40, 200
     samples: dict[str, list[float]] = {k: [] for k in variants}
     names = list(variants)
     with torch.no_grad():
         assert torch.equal(torch_inputs(obs, last), agent.build_inputs(obs, last))
+        q_actor, _ = actor.step(obs_np, last_np, hidden_np)
+        assert torch.equal(torch.from_numpy(q_actor), agent.step(inputs, hidden)[0])
         for r in range(rounds):
             for name in names[r % len(names):] + names[:r % len(names)]:
                 f = variants[name]

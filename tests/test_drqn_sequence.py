@@ -162,28 +162,34 @@ def test_bad_input_names_the_argument(backend):
 def test_the_native_functions_check_their_arrays():
     params = [p.numpy() for p in random_params(3, 4, 2, dtype=torch.float32)]
     x, h0 = np.zeros((5, 2, 3), np.float32), np.zeros((5, 4), np.float32)
-    q, out, act, gates = _core.drqn_sequence_forward(x, h0, *params, True)
+    q, out, act, gates = _core.drqn_sequence_forward(x, h0, *params, save=True)
     assert q.shape == (20,) and out.shape == (40,) and act.shape == (40,) and gates.shape == (160,)
-    assert _core.drqn_sequence_forward(x, h0, *params, False)[2:] == (None, None)
+    assert _core.drqn_sequence_forward(x, h0, *params, save=False)[2:] == (None, None)
     with pytest.raises(ValueError, match="inputs: the array must be C-contiguous"):
-        _core.drqn_sequence_forward(np.asfortranarray(x), h0, *params, False)
+        _core.drqn_sequence_forward(np.asfortranarray(x), h0, *params, save=False)
     with pytest.raises(ValueError, match="inputs: expected 3 dimensions"):
-        _core.drqn_sequence_forward(x[0], h0, *params, False)
+        _core.drqn_sequence_forward(x[0], h0, *params, save=False)
     with pytest.raises(TypeError, match="weight_hh: expected dtype float32"):
-        _core.drqn_sequence_forward(x, h0, *params[:4], params[4].astype(np.float64), *params[5:], False)
+        _core.drqn_sequence_forward(x, h0, *params[:4], params[4].astype(np.float64), *params[5:], save=False)
     with pytest.raises(ValueError, match="h0: expected shape"):
-        _core.drqn_sequence_forward(x, h0[:4], *params, False)
+        _core.drqn_sequence_forward(x, h0[:4], *params, save=False)
     with pytest.raises(ValueError, match="overflow the address space"):  # no rows, but W_hh (3H, H) cannot exist
-        _core.drqn_sequence_forward(np.zeros((0, 2, 3), np.float32), np.zeros((0, 2**60), np.float32), *params, False)
-    saved = (act.reshape(5, 2, 4), out.reshape(5, 2, 4), gates.reshape(5, 2, 16))
+        _core.drqn_sequence_forward(np.zeros((0, 2, 3), np.float32), np.zeros((0, 2**60), np.float32), *params, save=False)
+    saved = dict(activations=act.reshape(5, 2, 4), out=out.reshape(5, 2, 4), gates=gates.reshape(5, 2, 16))
     dq = np.zeros((5, 2, 2), np.float32)
-    dx, dh0, grads = _core.drqn_sequence_backward(dq, h0, x, h0, *params, *saved, True)
+    dx, dh0, grads = _core.drqn_sequence_backward(dq, h0, x, h0, *params, **saved, input_grad=True)
     assert dx.shape == (30,) and dh0.shape == (20,) and grads.shape == (sum(p.size for p in params),)
     with pytest.raises(ValueError, match="gates: expected shape"):
-        _core.drqn_sequence_backward(dq, h0, x, h0, *params, *saved[:2], gates.reshape(5, 2, 16)[:, :, :15].copy(), False)
+        _core.drqn_sequence_backward(dq, h0, x, h0, *params, **{**saved, "gates": saved["gates"][:, :, :15].copy()},
+                                     input_grad=False)
     with pytest.raises(ValueError, match="dq: expected shape"):
-        _core.drqn_sequence_backward(dq[:, :, :1].copy(), h0, x, h0, *params, *saved, False)
+        _core.drqn_sequence_backward(dq[:, :, :1].copy(), h0, x, h0, *params, **saved, input_grad=False)
     with pytest.raises(ValueError, match="dh_last: expected shape"):
-        _core.drqn_sequence_backward(dq, h0[:4], x, h0, *params, *saved, False)
+        _core.drqn_sequence_backward(dq, h0[:4], x, h0, *params, **saved, input_grad=False)
     with pytest.raises(TypeError, match="activations: expected dtype float32"):
-        _core.drqn_sequence_backward(dq, h0, x, h0, *params, saved[0].astype(np.float64), *saved[1:], False)
+        _core.drqn_sequence_backward(dq, h0, x, h0, *params, **{**saved, "activations": saved["activations"].astype(np.float64)},
+                                     input_grad=False)
+    with pytest.raises(TypeError, match=r"expected the 8 DRQN parameters \(fc1_weight, .*\), got 7 arrays"):
+        _core.drqn_sequence_backward(dq, h0, x, h0, *params[:7], **saved, input_grad=False)
+    with pytest.raises(TypeError, match="got 9 arrays"):
+        _core.drqn_sequence_forward(x, h0, *params, params[0], save=False)

@@ -51,23 +51,18 @@ def gru_backward(dout: FloatArray, dh_last: FloatArray, h0: FloatArray, out: Flo
     """dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H), saved (N, T, 4H), weight_hh (3H, H)
     -> (dgi (N·T·3H,), dgh (N·T·3H,), dh0 (N·H,))."""
 
-def drqn_step(inputs: FloatArray, hidden: FloatArray, fc1_weight: FloatArray, fc1_bias: FloatArray,
-              weight_ih: FloatArray, bias_ih: FloatArray, weight_hh: FloatArray, bias_hh: FloatArray,
-              fc2_weight: FloatArray, fc2_bias: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """inputs (M, I), hidden (M, H), fc1 (H, I) (H), GRU (3H, H) (3H) (3H, H) (3H), fc2 (K, H) (K)
+def drqn_step(inputs: FloatArray, hidden: FloatArray, *params: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """inputs (M, I), hidden (M, H), then the eight parameters fc1_weight (H, I), fc1_bias (H),
+    weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H), bias_hh (3H), fc2_weight (K, H), fc2_bias (K)
     -> (q (M·K,), next hidden (M·H,))."""
 
-def drqn_sequence_forward(inputs: FloatArray, h0: FloatArray, fc1_weight: FloatArray, fc1_bias: FloatArray,
-                          weight_ih: FloatArray, bias_ih: FloatArray, weight_hh: FloatArray, bias_hh: FloatArray,
-                          fc2_weight: FloatArray, fc2_bias: FloatArray,
+def drqn_sequence_forward(inputs: FloatArray, h0: FloatArray, *params: FloatArray,
                           save: bool) -> tuple[FloatArray, FloatArray, Optional[FloatArray], Optional[FloatArray]]:
-    """inputs (N, T, I), h0 (N, H), the parameters as for drqn_step -> (q (N·T·K,), out (N·T·H,),
+    """inputs (N, T, I), h0 (N, H), the eight parameters as for drqn_step -> (q (N·T·K,), out (N·T·H,),
     activations (N·T·H,) and gates (N·T·4H,) if save else None)."""
 
 def drqn_sequence_backward(dq: FloatArray, dh_last: FloatArray, inputs: FloatArray, h0: FloatArray,
-                           fc1_weight: FloatArray, fc1_bias: FloatArray, weight_ih: FloatArray, bias_ih: FloatArray,
-                           weight_hh: FloatArray, bias_hh: FloatArray, fc2_weight: FloatArray, fc2_bias: FloatArray,
-                           activations: FloatArray, out: FloatArray, gates: FloatArray,
+                           *params: FloatArray, activations: FloatArray, out: FloatArray, gates: FloatArray,
                            input_grad: bool) -> tuple[Optional[FloatArray], FloatArray, FloatArray]:
     """dq (N, T, K), dh_last (N, H), the forward's arguments and saved arrays (N, T, H), (N, T, H),
     (N, T, 4H) -> (dx (N·T·I,) if input_grad else None, dh0 (N·H,), the eight parameter gradients

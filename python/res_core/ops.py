@@ -517,7 +517,7 @@ def _drqn_sequence_forward(args: list[torch.Tensor], save: bool):
     n, steps, width = x.shape
     hid, k = h0.shape[1], params[6].shape[0]
     arrays = [_np(x, (n, steps, width)), _np(h0, (n, hid))] + [_np(p, tuple(p.shape)) for p in params]
-    q, out, act, gates = _core.drqn_sequence_forward(*arrays, save)
+    q, out, act, gates = _core.drqn_sequence_forward(*arrays, save=save)
     saved = (_from_np(act, (n, steps, hid)), _from_np(gates, (n, steps, 4 * hid))) if save else (None, None)
     return _from_np(q, (n, steps, k)), _from_np(out, (n, steps, hid)), *saved
 
@@ -548,8 +548,8 @@ class _DrqnSequence(torch.autograd.Function):
         dh_last = torch.zeros_like(h0) if dh_last is None else dh_last
         dx, dh0, grads = _core.drqn_sequence_backward(
             _np(dq, (n, steps, k)), _np(dh_last, (n, hid)), _np(x, (n, steps, width)), _np(h0, (n, hid)),
-            *(_np(p, tuple(p.shape)) for p in params), _np(act, (n, steps, hid)), _np(out, (n, steps, hid)),
-            _np(gates, (n, steps, 4 * hid)), bool(ctx.needs_input_grad[0]))
+            *(_np(p, tuple(p.shape)) for p in params), activations=_np(act, (n, steps, hid)),
+            out=_np(out, (n, steps, hid)), gates=_np(gates, (n, steps, 4 * hid)), input_grad=bool(ctx.needs_input_grad[0]))
         grads = torch.from_numpy(grads).split([p.numel() for p in params])  # flat, in the parameters' order
         return (None if dx is None else _from_np(dx, (n, steps, width)), _from_np(dh0, (n, hid)),
                 *(g.view(p.shape) for g, p in zip(grads, params)))

@@ -15,6 +15,7 @@ use std::sync::{Arc, RwLock};
 use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyTuple;
 use rayon::{ThreadPool, ThreadPoolBuilder};
 use res_core_kernels as kernels;
 use res_core_kernels::tasks::{STATES_PER_TASK, STEPS_PER_TASK};
@@ -800,11 +801,21 @@ const DRQN_PARAMS: [(&str, usize); 8] = [
     ("fc2_bias", 1),
 ];
 
-/// Views of the eight DRQN parameters (`DRQN_PARAMS` order), each checked for its ndim, and K
-/// (fc2_weight's rows). Their shapes are checked by [`drqn_param_slices`] once the dims are known.
-fn drqn_param_views<'py, T: Real + Element>(params: [&Bound<'py, PyAny>; 8]) -> PyResult<(Vec<PyReadonlyArrayDyn<'py, T>>, usize)> {
+/// Views of the eight DRQN parameters, a function's `*params` in `DRQN_PARAMS` order, each
+/// checked for its ndim, and K (fc2_weight's rows). Their shapes are checked by
+/// [`drqn_param_slices`] once the dims are known.
+fn drqn_param_views<'py, T: Real + Element>(params: &Bound<'py, PyTuple>) -> PyResult<(Vec<PyReadonlyArrayDyn<'py, T>>, usize)> {
+    if params.len() != DRQN_PARAMS.len() {
+        let names: Vec<&str> = DRQN_PARAMS.iter().map(|(name, _)| *name).collect();
+        return Err(PyTypeError::new_err(format!(
+            "expected the {} DRQN parameters ({}), got {} arrays",
+            DRQN_PARAMS.len(),
+            names.join(", "),
+            params.len()
+        )));
+    }
     let pv: Vec<PyReadonlyArrayDyn<'py, T>> =
-        params.iter().zip(DRQN_PARAMS).map(|(p, (name, ndim))| view::<T>(p, name, ndim)).collect::<PyResult<_>>()?;
+        params.iter().zip(DRQN_PARAMS).map(|(p, (name, ndim))| view::<T>(&p, name, ndim)).collect::<PyResult<_>>()?;
     let k = pv[6].shape()[0];
     Ok((pv, k))
 }
@@ -829,7 +840,7 @@ fn drqn_step_impl<'py, T: Real + Element>(
     py: Python<'py>,
     inputs: &Bound<'py, PyAny>,
     hidden: &Bound<'py, PyAny>,
-    params: [&Bound<'py, PyAny>; 8],
+    params: &Bound<'py, PyTuple>,
 ) -> PyResult<DrqnStep<'py, T>> {
     let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
     let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
@@ -844,25 +855,17 @@ fn drqn_step_impl<'py, T: Real + Element>(
     Ok(DrqnStep(PyArray1::from_vec(py, q), PyArray1::from_vec(py, h_next)))
 }
 
-/// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), fc1_weight (H, I),
-/// fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H), bias_hh (3H), fc2_weight
-/// (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
+/// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), then the eight
+/// parameters fc1_weight (H, I), fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H),
+/// bias_hh (3H), fc2_weight (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
 #[pyfunction]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (inputs, hidden, *params))]
 fn drqn_step<'py>(
     py: Python<'py>,
     inputs: &Bound<'py, PyAny>,
     hidden: &Bound<'py, PyAny>,
-    fc1_weight: &Bound<'py, PyAny>,
-    fc1_bias: &Bound<'py, PyAny>,
-    weight_ih: &Bound<'py, PyAny>,
-    bias_ih: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-    bias_hh: &Bound<'py, PyAny>,
-    fc2_weight: &Bound<'py, PyAny>,
-    fc2_bias: &Bound<'py, PyAny>,
+    params: &Bound<'py, PyTuple>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
     by_dtype!(inputs, "inputs", drqn_step_impl(py, inputs, hidden, params))
 }
 
@@ -903,7 +906,7 @@ fn drqn_sequence_forward_impl<'py, T: Real + Element>(
     py: Python<'py>,
     inputs: &Bound<'py, PyAny>,
     h0: &Bound<'py, PyAny>,
-    params: [&Bound<'py, PyAny>; 8],
+    params: &Bound<'py, PyTuple>,
     save: bool,
 ) -> PyResult<DrqnSequenceForward<'py, T>> {
     let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
@@ -932,25 +935,17 @@ fn drqn_sequence_forward_impl<'py, T: Real + Element>(
 }
 
 /// The DRQN over whole sequences: inputs (N, T, I), h0 (N, H), the eight parameters as for
-/// `drqn_step` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save` the activations
-/// flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
+/// `drqn_step`, keyword `save` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save`
+/// the activations flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
 #[pyfunction]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (inputs, h0, *params, save))]
 fn drqn_sequence_forward<'py>(
     py: Python<'py>,
     inputs: &Bound<'py, PyAny>,
     h0: &Bound<'py, PyAny>,
-    fc1_weight: &Bound<'py, PyAny>,
-    fc1_bias: &Bound<'py, PyAny>,
-    weight_ih: &Bound<'py, PyAny>,
-    bias_ih: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-    bias_hh: &Bound<'py, PyAny>,
-    fc2_weight: &Bound<'py, PyAny>,
-    fc2_bias: &Bound<'py, PyAny>,
+    params: &Bound<'py, PyTuple>,
     save: bool,
 ) -> PyResult<AnySequenceForward<'py>> {
-    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
     by_dtype!(inputs, "inputs", drqn_sequence_forward_impl(py, inputs, h0, params, save))
 }
 
@@ -974,7 +969,7 @@ fn drqn_sequence_backward_impl<'py, T: Real + Element>(
     dh_last: &Bound<'py, PyAny>,
     inputs: &Bound<'py, PyAny>,
     h0: &Bound<'py, PyAny>,
-    params: [&Bound<'py, PyAny>; 8],
+    params: &Bound<'py, PyTuple>,
     saved: [&Bound<'py, PyAny>; 3],
     input_grad: bool,
 ) -> PyResult<DrqnSequenceBackward<'py, T>> {
@@ -1006,9 +1001,11 @@ fn drqn_sequence_backward_impl<'py, T: Real + Element>(
 }
 
 /// The backward of `drqn_sequence_forward`: dq (N, T, K), dh_last (N, H), the forward's inputs,
-/// h0, parameters, activations, out and gates -> (dx flat (N·T·I) if `input_grad` else None,
-/// dh0 flat (N·H), the eight parameter gradients concatenated flat, in the parameters' order).
+/// h0 and parameters, keywords `activations`, `out`, `gates` (what the forward saved) and
+/// `input_grad` -> (dx flat (N·T·I) if `input_grad` else None, dh0 flat (N·H), the eight parameter
+/// gradients concatenated flat, in the parameters' order).
 #[pyfunction]
+#[pyo3(signature = (dq, dh_last, inputs, h0, *params, activations, out, gates, input_grad))]
 #[allow(clippy::too_many_arguments)]
 fn drqn_sequence_backward<'py>(
     py: Python<'py>,
@@ -1016,20 +1013,12 @@ fn drqn_sequence_backward<'py>(
     dh_last: &Bound<'py, PyAny>,
     inputs: &Bound<'py, PyAny>,
     h0: &Bound<'py, PyAny>,
-    fc1_weight: &Bound<'py, PyAny>,
-    fc1_bias: &Bound<'py, PyAny>,
-    weight_ih: &Bound<'py, PyAny>,
-    bias_ih: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-    bias_hh: &Bound<'py, PyAny>,
-    fc2_weight: &Bound<'py, PyAny>,
-    fc2_bias: &Bound<'py, PyAny>,
+    params: &Bound<'py, PyTuple>,
     activations: &Bound<'py, PyAny>,
     out: &Bound<'py, PyAny>,
     gates: &Bound<'py, PyAny>,
     input_grad: bool,
 ) -> PyResult<AnySequenceBackward<'py>> {
-    let params = [fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias];
     let saved = [activations, out, gates];
     by_dtype!(dq, "dq", drqn_sequence_backward_impl(py, dq, dh_last, inputs, h0, params, saved, input_grad))
 }

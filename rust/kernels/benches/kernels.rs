@@ -257,7 +257,8 @@ fn bench_drqn_sequence(c: &mut Criterion) {
     let w: Vec<Vec<f32>> = d.param_sizes().iter().map(|&len| rng.vec(len, 0.2, 0.0)).collect();
     let p = DrqnParams::from_slices(std::array::from_fn(|j| w[j].as_slice()));
     let (x, h0, dq): (Vec<f32>, Vec<f32>, Vec<f32>) = (rng.vec(n * t * i, 1.0, 0.0), vec![0f32; n * h], rng.vec(n * t * k, 1.0, 0.0));
-    let (mut q, mut out, mut act, mut gates) = (vec![0f32; n * t * k], vec![0f32; n * t * h], vec![0f32; n * t * h], vec![0f32; n * t * 4 * h]);
+    let (mut q, mut out, mut act, mut gates) =
+        (vec![0f32; n * t * k], vec![0f32; n * t * h], vec![0f32; n * t * h], vec![0f32; n * t * 4 * h]);
     drqn_sequence_forward(&x, &h0, &p, d, &mut q, &mut out, Some(DrqnSaved { activations: &mut act, gates: &mut gates })).unwrap();
     let (mut dh0, mut grads) = (vec![0f32; n * h], vec![0f32; d.param_sizes().iter().sum()]);
     for threads in pools() {

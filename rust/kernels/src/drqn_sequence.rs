@@ -27,6 +27,7 @@ use crate::gru::{
     backward_block_body, check_shape, forward_block_body, product, BackwardArgs, ForwardArgs, GruDims, ROWS_PER_TASK, SAVED_PER_STEP,
 };
 use crate::real::{simd_dispatch, Real};
+use crate::scratch;
 use crate::tasks::for_each_item_set;
 
 /// Sizes of a batch of sequences through the DRQN: N rows (sequences), T steps, I inputs, H hidden
@@ -115,7 +116,7 @@ struct SequenceArgs<'a, T> {
 }
 
 /// Scratch of one forward block of m rows: a (m·T, H) when not saved, gi (m·T, 3H), h (m, H),
-/// gh (m, 3H).
+/// gh (m, 3H); from the thread's pool (`crate::scratch`): each is written before it is read.
 struct ForwardScratch<T> {
     a: Vec<T>,
     gi: Vec<T>,
@@ -194,13 +195,16 @@ pub fn drqn_sequence_forward<T: Real>(
     let items: Vec<_> = q.chunks_mut(rows_of(actions)).zip(out.chunks_mut(rows_of(hid))).zip(saved_blocks).collect();
     let statuses = for_each_item_set(items, |task, ((q, o), s)| {
         let m = o.len() / (steps * hid);
+        let what = "drqn_sequence_forward";
         let mut scratch = ForwardScratch {
-            a: try_filled("drqn_sequence_forward", if keep_activations { 0 } else { m * steps * hid }, T::zero())?,
-            gi: try_filled("drqn_sequence_forward", m * steps * 3 * hid, T::zero())?,
-            h: try_filled("drqn_sequence_forward", m * hid, T::zero())?,
-            gh: try_filled("drqn_sequence_forward", m * 3 * hid, T::zero())?,
+            a: scratch::take(what, if keep_activations { 0 } else { m * steps * hid }, T::zero())?,
+            gi: scratch::take(what, m * steps * 3 * hid, T::zero())?,
+            h: scratch::take(what, m * hid, T::zero())?,
+            gh: scratch::take(what, m * 3 * hid, T::zero())?,
         };
         forward_task(&args, task * ROWS_PER_TASK, q, o, s, &mut scratch);
+        let ForwardScratch { a, gi, h, gh } = scratch;
+        [a, gi, h, gh].into_iter().for_each(scratch::give);
         Ok(())
     });
     statuses.into_iter().collect()
@@ -215,7 +219,8 @@ struct BackwardInputs<'a, T> {
 }
 
 /// Scratch of one backward block of m rows: d_out, h_prev, d_a (m·T, H); dgi, dgh (m·T, 3H);
-/// dgh_t (m, 3H).
+/// dgh_t (m, 3H); from the thread's pool (`crate::scratch`): each is written before it is read
+/// (products that replace their destination, the BPTT's rows, h_prev's rows).
 struct BackwardScratch<T> {
     dout: Vec<T>,
     h_prev: Vec<T>,
@@ -355,15 +360,18 @@ pub fn drqn_sequence_backward<T: Real>(
     let parts = for_each_item_set(items, |task, (dh0, dx)| -> Result<Vec<T>> {
         let mt = dh0.len() / hid * steps;
         let mut part = try_filled("drqn_sequence_backward", total, T::zero())?;
+        let what = "drqn_sequence_backward";
         let mut s = BackwardScratch {
-            dout: try_filled("drqn_sequence_backward", mt * hid, T::zero())?,
-            h_prev: try_filled("drqn_sequence_backward", mt * hid, T::zero())?,
-            da: try_filled("drqn_sequence_backward", mt * hid, T::zero())?,
-            dgi: try_filled("drqn_sequence_backward", mt * 3 * hid, T::zero())?,
-            dgh: try_filled("drqn_sequence_backward", mt * 3 * hid, T::zero())?,
-            dgh_t: try_filled("drqn_sequence_backward", dh0.len() * 3, T::zero())?,
+            dout: scratch::take(what, mt * hid, T::zero())?,
+            h_prev: scratch::take(what, mt * hid, T::zero())?,
+            da: scratch::take(what, mt * hid, T::zero())?,
+            dgi: scratch::take(what, mt * 3 * hid, T::zero())?,
+            dgh: scratch::take(what, mt * 3 * hid, T::zero())?,
+            dgh_t: scratch::take(what, dh0.len() * 3, T::zero())?,
         };
         backward_task(&args, &inputs_b, task * ROWS_PER_TASK, dx, dh0, &mut part, &mut s);
+        let BackwardScratch { dout, h_prev, da, dgi, dgh, dgh_t } = s;
+        [dout, h_prev, da, dgi, dgh, dgh_t].into_iter().for_each(scratch::give);
         Ok(part)
     });
     for part in parts {
@@ -528,6 +536,36 @@ mod tests {
         assert!(pooled == alone, "thread count changed a bit");
         let (q, _, dh0, grads) = backward(false);
         assert!(q == pooled.0 && dh0 == pooled.2 && grads == pooled.3);
+    }
+
+    #[test]
+    fn stale_scratch_from_another_batch_changes_nothing() {
+        // the same batch through a thread whose scratch pool is empty and through one whose pool
+        // holds another batch's buffers (crate::scratch hands them out unwiped)
+        let d = DrqnSequenceDims::new(40, 4, 5, 6, 3).unwrap();
+        let w = params(d, 21);
+        let batch = |seed: u64| (fill(d.rows * d.steps * d.inputs, seed, 2.0), fill(d.rows * d.hidden, seed + 1, 1.0));
+        let total: usize = d.param_sizes().iter().sum();
+        let run = move |x: &[f64], h0: &[f64]| {
+            let r = run_forward(x, h0, &w, d);
+            let (mut dx, mut dh0, mut grads) = (vec![0.0; x.len()], vec![0.0; h0.len()], vec![0.0; total]);
+            let cq = fill(d.rows * d.steps * d.actions, 3, 1.0);
+            drqn_sequence_backward(&cq, h0, x, h0, &as_params(&w), &r.a, &r.out, &r.gates, d, Some(&mut dx), &mut dh0, &mut grads).unwrap();
+            (r.q, dx, dh0, grads)
+        };
+        let ((x1, h1), (x2, h2)) = (batch(1), batch(7));
+        let fresh = std::thread::scope(|s| s.spawn(|| crate::tasks::on_calling_thread(|| run(&x2, &h2))).join().unwrap());
+        let reused = std::thread::scope(|s| {
+            s.spawn(|| {
+                crate::tasks::on_calling_thread(|| {
+                    run(&x1, &h1);
+                    run(&x2, &h2)
+                })
+            })
+            .join()
+            .unwrap()
+        });
+        assert!(fresh == reused);
     }
 
     #[test]

@@ -15,6 +15,7 @@ mod packed;
 pub mod qmix;
 pub mod real;
 pub mod returns;
+mod scratch;
 pub mod softmax;
 pub mod subspace;
 pub mod tasks;
