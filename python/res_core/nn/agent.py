@@ -113,7 +113,7 @@ class DrqnActor:
     ``step`` computes what ``agent.step(agent.build_inputs(obs, last_actions), hidden)`` computes,
     bit for bit on CPU (the same `res_core.drqn_step` call on the same numbers), without its
     per-step costs: the ten tensor-to-array conversions, the input tensor's allocation and the
-    torch wrappers (~110 of a lockstep step's ~700 µs at N = 8, bench/acting_step.py). The
+    torch wrappers (at N = 8, 285 against 92 µs per step: bench/acting_step.py). The
     parameters are numpy views of the agent's own (no copies: they see in-place updates); make a
     new actor after replacing parameter tensors (``load_state_dict`` copies in place, so it does
     not). On other devices, or with ``backend="torch"``, ``step`` runs `res_core.drqn_step`'s torch
