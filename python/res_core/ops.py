@@ -434,6 +434,11 @@ def gru_sequence(inputs: torch.Tensor, h0: torch.Tensor, weight_ih: torch.Tensor
     return _gru_recurrence(gi.detach(), h.detach(), w_hh.detach(), b_hh.detach(), save=False)[:2]
 
 
+def _last_hidden(out: torch.Tensor, h0: torch.Tensor) -> torch.Tensor:
+    """h_T (N, H) with its own storage: out[:, -1], or h0 when T = 0."""
+    return out[:, -1].clone() if out.shape[1] else h0.detach().clone()
+
+
 def _gru_recurrence(gi: torch.Tensor, h0: torch.Tensor, weight_hh: torch.Tensor, bias_hh: torch.Tensor,
                     save: bool) -> tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
     """The Rust forward of the recurrence on detached tensors: (out (N, T, H), h_T (N, H), gates
@@ -442,8 +447,7 @@ def _gru_recurrence(gi: torch.Tensor, h0: torch.Tensor, weight_hh: torch.Tensor,
     out, saved = _core.gru_forward(_np(gi, (n, steps, 3 * hid)), _np(h0, (n, hid)), _np(weight_hh, (3 * hid, hid)),
                                    _np(bias_hh, (3 * hid,)), save)
     out = _from_np(out, (n, steps, hid))  # (N, T, H)
-    h_last = out[:, -1].clone() if steps else h0.clone()  # (N, H)
-    return out, h_last, (_from_np(saved, (n, steps, 4 * hid)) if save else None)
+    return out, _last_hidden(out, h0), (_from_np(saved, (n, steps, 4 * hid)) if save else None)
 
 
 class _GRURecurrence(torch.autograd.Function):
@@ -520,11 +524,6 @@ def _drqn_sequence_forward(args: list[torch.Tensor], save: bool):
     q, out, act, gates = _core.drqn_sequence_forward(*arrays, save=save)
     saved = (_from_np(act, (n, steps, hid)), _from_np(gates, (n, steps, 4 * hid))) if save else (None, None)
     return _from_np(q, (n, steps, k)), _from_np(out, (n, steps, hid)), *saved
-
-
-def _last_hidden(out: torch.Tensor, h0: torch.Tensor) -> torch.Tensor:
-    """h_T (N, H) with its own storage: out[:, -1], or h0 when T = 0."""
-    return out[:, -1].clone() if out.shape[1] else h0.detach().clone()
 
 
 class _DrqnSequence(torch.autograd.Function):

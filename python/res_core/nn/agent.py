@@ -23,6 +23,19 @@ from torch import nn
 from .. import ops
 
 
+def write_inputs(out: np.ndarray, obs: np.ndarray, last_actions: np.ndarray, n_actions: int, caller: str) -> np.ndarray:
+    """Writes the first two blocks of the DRQN input layout into ``out`` (..., n, d + K + n):
+    [observation | one-hot of the last action | (agent id: the caller's)], after checking that
+    last_actions (..., n) is in [-1, K) (-1 = none yet: a zero one-hot). Returns ``out``."""
+    d, K = obs.shape[-1], n_actions
+    if last_actions.size and not (-1 <= last_actions.min() and last_actions.max() < K):
+        raise ValueError(f"{caller}: last_actions must be in [-1, {K}) (-1 = none), "
+                         f"got [{last_actions.min()}, {last_actions.max()}]")
+    out[..., :d] = obs
+    out[..., d:d + K] = last_actions[..., None] == np.arange(K)  # all False where last = -1
+    return out
+
+
 class RNNAgent(nn.Module):
     def __init__(self, obs_dim: int, n_agents: int, n_actions: int, rnn_hidden_dim: int = 64):
         super().__init__()
@@ -50,12 +63,9 @@ class RNNAgent(nn.Module):
         if obs_np.shape[-2:] != (n, d) or last.shape != obs_np.shape[:-1]:
             raise ValueError(f"build_inputs: expected obs (..., {n}, {d}) and last_actions (..., {n}) with the same "
                              f"leading shape, got {tuple(obs.shape)} and {tuple(last_actions.shape)}")
-        if last.size and not (-1 <= last.min() and last.max() < K):
-            raise ValueError(f"build_inputs: last_actions must be in [-1, {K}) (-1 = none), got [{last.min()}, {last.max()}]")
-        out = np.zeros(obs_np.shape[:-1] + (d + K + n,), obs_np.dtype)  # (..., n, d + K + n)
-        out[..., :d] = obs_np
-        out[..., d:d + K] = last[..., None] == np.arange(K)  # all False where last = -1
+        out = np.empty(obs_np.shape[:-1] + (d + K + n,), obs_np.dtype)  # (..., n, d + K + n)
         out[..., d + K:] = np.eye(n, dtype=obs_np.dtype)  # (n, n), broadcast over the leading axes
+        write_inputs(out, obs_np, last, K, "build_inputs")
         return torch.from_numpy(out).to(obs.device)
 
     def init_hidden(self, batch_size: int) -> torch.Tensor:
@@ -141,7 +151,6 @@ class DrqnActor:
         np_dtype = torch.empty((), dtype=self.dtype).numpy().dtype
         self._inputs = np.zeros((n_teams, n, d + K + n), np_dtype)  # (N, n, I), rewritten by every step
         self._inputs[..., d + K:] = np.eye(n, dtype=np_dtype)  # the agent ids never change
-        self._action_ids = np.arange(K)
 
     def initial_hidden(self) -> np.ndarray:
         """Zero hidden state: (N, n, H), the parameters' dtype."""
@@ -159,11 +168,7 @@ class DrqnActor:
         if obs.shape != (N, n, d) or last.shape != (N, n) or hidden.shape != (N, n, H):
             raise ValueError(f"DrqnActor.step: expected obs {(N, n, d)}, last_actions {(N, n)} and hidden {(N, n, H)}, "
                              f"got {obs.shape}, {last.shape} and {hidden.shape}")
-        if last.size and not (-1 <= last.min() and last.max() < K):
-            raise ValueError(f"DrqnActor.step: last_actions must be in [-1, {K}) (-1 = none), got [{last.min()}, {last.max()}]")
-        inputs = self._inputs  # (N, n, d + K + n), the layout of RNNAgent.build_inputs
-        inputs[..., :d] = obs
-        inputs[..., d:d + K] = last[..., None] == self._action_ids  # all False where last = -1
+        inputs = write_inputs(self._inputs, obs, last, K, "DrqnActor.step")  # (N, n, d + K + n), ids set once
         rows, hid = inputs.reshape(N * n, d + K + n), hidden.reshape(N * n, H)  # (N·n, I), (N·n, H)
         if self.native:
             q, h = ops.drqn_step(rows, np.ascontiguousarray(hid, self._inputs.dtype), *self._params,

@@ -21,7 +21,7 @@
 
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::drqn::{add_bias, add_bias_relu, DrqnParams};
+use crate::drqn::{add_bias, add_bias_relu, DrqnDims, DrqnParams};
 use crate::error::{try_filled, KernelError, Result};
 use crate::gru::{
     backward_block_body, check_shape, forward_block_body, product, BackwardArgs, ForwardArgs, GruDims, ROWS_PER_TASK, SAVED_PER_STEP,
@@ -48,20 +48,12 @@ impl DrqnSequenceDims {
                 "the input, hidden and action sizes must be at least 1, got I = {inputs}, H = {hidden}, K = {actions}"
             )));
         }
-        // every buffer, (N, T, I), (N, T, 4H), (N, T, K), (3H, H), (H, I), (K, H), must be
-        // indexable: the products of sizes the kernels and the bindings form are then free of overflow
-        let buffers = hidden.checked_mul(SAVED_PER_STEP).and_then(|h4| {
-            let nt = rows.checked_mul(steps)?;
-            Some([
-                nt.checked_mul(inputs)?,
-                nt.checked_mul(h4)?,
-                nt.checked_mul(actions)?,
-                h4.checked_mul(hidden)?,
-                hidden.checked_mul(inputs)?,
-                actions.checked_mul(hidden)?,
-            ])
-        });
-        if buffers.is_none_or(|b| b.iter().any(|&n| n > isize::MAX as usize)) {
+        // every buffer must be indexable: those of one DRQN step over the N·T rows (N·T·I,
+        // N·T·3H, N·T·K, the weights) and the GRU's saved gates (N, T, 4H); the products of sizes
+        // the kernels and the bindings form are then free of overflow
+        let fits = rows.checked_mul(steps).is_some_and(|nt| DrqnDims::new(nt, inputs, hidden, actions).is_ok())
+            && GruDims::new(rows, steps, hidden).is_ok();
+        if !fits {
             return Err(KernelError::Value(format!(
                 "N = {rows}, T = {steps}, I = {inputs}, H = {hidden}, K = {actions} overflow the address space"
             )));
