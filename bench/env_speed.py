@@ -11,7 +11,9 @@ after every 25th step (both sides pay their resets):
   * mpe2:   ``<task>_v3.parallel_env(max_cycles=25, continuous_actions=False)``, one environment,
             ``step({agent: action})`` through its PettingZoo wrappers (simple_tag_v3,
             simple_world_comm_v3, simple_adversary_v3, simple_crypto_v3);
-  * paper N: ``PaperVecEnv(task, N).step_world(actions)`` for N environments at once.
+  * paper N: ``PaperVecEnv(task, N).step_world(actions)`` for N environments at once, with the
+            native physics step (the default); "numpy physics" rows use its numpy reference
+            transcription (``physics="numpy"``, bit-identical) at the same N.
 
 Reported: median time per call, environment steps per second (N / time per call) and the ratio of
 that to mpe2's steps per second (the issue's figure: >= 50x at N = 64). Writes bench/env_speed.json.
@@ -34,6 +36,7 @@ from _timing import fmt_ratio, fmt_time, machine_info, print_table, time_row, wr
 
 LIMIT = 25
 N_VALUES = (1, 8, 64)
+NUMPY_N_VALUES = (8, 64)  # the reference physics, side by side
 N_PREDRAWN = 4096  # steps of pre-drawn random actions, cycled
 MPE2_MODULE = {
     "predator_prey": "simple_tag_v3",
@@ -76,8 +79,8 @@ class Mpe2Stepper:
 class PaperStepper:
     """One PaperVecEnv of N environments: each call is one batched step (reset after 25)."""
 
-    def __init__(self, task: str, n_envs: int, seed: int = 0) -> None:
-        self.env = PaperVecEnv(task, n_envs)
+    def __init__(self, task: str, n_envs: int, seed: int = 0, physics: str = "native") -> None:
+        self.env = PaperVecEnv(task, n_envs, physics=physics)
         self.n = n_envs
         self.episode = 0
         self.env.reset(np.arange(n_envs))
@@ -107,6 +110,8 @@ def main() -> None:
         variants = {"mpe2 (1 env)": Mpe2Stepper(task)}
         for n in N_VALUES:
             variants[f"paper N={n}"] = PaperStepper(task, n)
+        for n in NUMPY_N_VALUES:
+            variants[f"paper N={n}, numpy physics"] = PaperStepper(task, n, physics="numpy")
         timings = time_row(variants, min_sample_s=0.02, rounds=rounds, budget_s=budget)
         mpe2_sps = 1.0 / timings["mpe2 (1 env)"].median
         for name, tm in timings.items():

@@ -52,11 +52,13 @@ FLOAT_KEYS = ("init_pos", "init_vel", "init_comm", "init_state", "pos", "vel", "
 DISCRETE_KEYS = ("done", "limit_flag", "goal_idx", "key_idx")
 
 
+@pytest.mark.parametrize("physics_backend", ["native", "numpy"])
 @pytest.mark.parametrize("name", FILES)
-def test_replay_matches_reference(name):
+def test_replay_matches_reference(name, physics_backend):
     d = load(name)
     task = TASK_OF[str(d["task"])]
-    out = replay(task, d["seeds"], d["actions"], episode_limit=data_limit(d))
+    out = replay(task, d["seeds"], d["actions"], episode_limit=data_limit(d),
+                 physics=physics_backend)
     for key in FLOAT_KEYS:
         assert out[key].shape == d[key].shape, key
         assert out[key].dtype == np.float64, key

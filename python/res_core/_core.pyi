@@ -67,3 +67,17 @@ def drqn_sequence_backward(dq: FloatArray, dh_last: FloatArray, inputs: FloatArr
     """dq (N, T, K), dh_last (N, H), the forward's arguments and saved arrays (N, T, H), (N, T, H),
     (N, T, 4H) -> (dx (N·T·I,) if input_grad else None, dh0 (N·H,), the eight parameter gradients
     concatenated in their order)."""
+
+def particle_step(pos: npt.NDArray[np.float64], vel: npt.NDArray[np.float64],
+                  actions: npt.NDArray[np.int64], force_table: npt.NDArray[np.float64],
+                  contact_dist: npt.NDArray[np.float64], max_speed: npt.NDArray[np.float64],
+                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
+                             npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """One physics step of N particle worlds, bit-identical to ``res_core.envs.paper.physics``.
+
+    pos (N, Ne, 2), vel (N, Na, 2) float64, actions (N, Na) int64 in [0, K), force_table
+    (Na, K, 2), contact_dist (Na, nC) = s_a + s_b of the collider prefix (nC = 0: no contacts),
+    max_speed (Na,) float64 (+inf: no cap), all C-contiguous -> (pos (N, Ne, 2), vel (N, Na, 2),
+    rel (N, Na, Ne, 2) = p_j − p_a, dist (N, Na, Ne)) after the step:
+    F_a = T[a, u_a] − Σ_b C·(p_b − p_a)/r_ab·k·logaddexp(0, −(r_ab − r_min)/k),
+    v_a = 0.75·v_a + F_a·dt, capped to max_speed, p_a += v_a·dt (spec §1.3-§1.5)."""

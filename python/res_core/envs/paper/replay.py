@@ -21,6 +21,8 @@ def replay(
     seeds: np.ndarray,
     actions: np.ndarray,
     episode_limit: int | None = EPISODE_LIMIT,
+    *,
+    physics: str = "native",
 ) -> dict[str, np.ndarray]:
     """Reset E episodes from ``seeds`` and replay ``actions``, recording what the data README lists.
 
@@ -34,6 +36,7 @@ def replay(
         actions: (E, T, Na) integers in [0, K), T >= 1.
         episode_limit: 25 (then T <= 25 and ``done[:, t]`` is True when t + 1 reaches it), or None
             (no limit: any T, ``done`` all False).
+        physics: :class:`PaperVecEnv`'s physics backend, ``native`` or ``numpy`` (bit-identical).
 
     Returns:
         dict of numpy arrays, shapes as in the reference data:
@@ -62,7 +65,7 @@ def replay(
         raise ValueError(
             f"actions: T={n_steps} steps exceed episode_limit={limit} (use episode_limit=None)"
         )
-    env = PaperVecEnv(task, n_ep, episode_limit=limit)
+    env = PaperVecEnv(task, n_ep, episode_limit=limit, physics=physics)
     env.reset(seeds)
     ne, na, dc, s = spec.n_entities, spec.n_agents_world, spec.dim_c, spec.state_dim
     out: dict[str, np.ndarray] = {

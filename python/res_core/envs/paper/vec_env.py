@@ -1,9 +1,12 @@
-"""N lockstep environments of one paper task (spec §1-§4), numpy float64.
+"""N lockstep environments of one paper task (spec §1-§4), float64.
 
-One :class:`PaperVecEnv` holds N copies of the world as stacked arrays and advances them together;
-the only Python loops on the step path are the short ordered folds whose order matters for
-bit-exactness (force accumulation over the colliding partners, the terms of each reward sum),
-each iteration one numpy operation over all N environments. Resets loop over the N seeds.
+One :class:`PaperVecEnv` holds N copies of the world as stacked arrays and advances them together.
+The physics step (§1.3-§1.5) runs in the Rust kernels (``_core.particle_step``, one call for all N
+worlds) or, with ``physics="numpy"``, in its numpy transcription (:mod:`.physics`), which is the
+reference: both give bit-identical worlds. Rewards, observations and state are numpy; their only
+Python loops are the short ordered folds whose order matters for bit-exactness (the terms of each
+reward sum), each iteration one numpy operation over all N environments. Resets loop over the N
+seeds.
 """
 
 from __future__ import annotations
@@ -12,14 +15,20 @@ import numbers
 
 import numpy as np
 
-from res_core.envs.paper import physics
+from res_core import _core
+from res_core.envs.paper import physics as numpy_physics
 from res_core.envs.paper.tasks import PaperTask, WorldArrays, get_task
 from res_core.envs.spec import EnvInfo
 
-__all__ = ["PaperVecEnv", "EPISODE_LIMIT", "MAX_SEED", "check_seeds", "check_episode_limit"]
+__all__ = [
+    "PaperVecEnv", "EPISODE_LIMIT", "MAX_SEED", "PHYSICS_BACKENDS", "check_seeds",
+    "check_episode_limit",
+]
 
 EPISODE_LIMIT: int = 25  #: the wrapper's limit (§4.3)
 MAX_SEED: int = 2**32 - 1  #: the largest seed ``np.random.RandomState`` accepts
+#: ``native``: the Rust kernel (default); ``numpy``: the reference transcription. Bit-identical.
+PHYSICS_BACKENDS: tuple[str, ...] = ("native", "numpy")
 
 
 def check_seeds(seeds: object, name: str = "seeds", n: int | None = None) -> np.ndarray:
@@ -52,7 +61,8 @@ def check_episode_limit(episode_limit: object) -> int | None:
 
 
 def check_actions(actions: object, name: str, shape: tuple[int, ...], n_actions: int) -> np.ndarray:
-    """Validate integer actions of an exact shape with values in [0, n_actions) -> int64 array."""
+    """Validate integer actions of an exact shape with values in [0, n_actions) -> C-contiguous
+    int64 array (what the native physics step takes)."""
     a = np.asarray(actions)
     if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
         raise TypeError(f"{name}: expected integer actions, got dtype {a.dtype}")
@@ -61,7 +71,7 @@ def check_actions(actions: object, name: str, shape: tuple[int, ...], n_actions:
     if a.size and (a.min() < 0 or a.max() >= n_actions):
         bad = a[(a < 0) | (a >= n_actions)].ravel()[0]
         raise ValueError(f"{name}: action indices must be in [0, {n_actions}), got {bad}")
-    return a.astype(np.int64, copy=False)
+    return np.ascontiguousarray(a, dtype=np.int64)
 
 
 class PaperVecEnv:
@@ -73,6 +83,8 @@ class PaperVecEnv:
         n_envs: N >= 1.
         episode_limit: 25 (PyMARL's limit: the step that reaches it reports
             ``episode_limit_reached``; stepping further raises), or None for no limit (run past 25).
+        physics: ``native`` (the Rust kernel, about 10x faster at N = 8) or ``numpy`` (the
+            reference transcription of the fork's ``core.py``); the two are bit-identical.
 
     Attributes:
         info: :class:`~res_core.envs.spec.EnvInfo` of the learner team (n_agents = learners,
@@ -89,10 +101,20 @@ class PaperVecEnv:
     only by the limit, which is a truncation (bootstrap from the post-limit state).
     """
 
-    def __init__(self, task: str, n_envs: int, *, episode_limit: int | None = EPISODE_LIMIT) -> None:
+    def __init__(
+        self,
+        task: str,
+        n_envs: int,
+        *,
+        episode_limit: int | None = EPISODE_LIMIT,
+        physics: str = "native",
+    ) -> None:
         self.task: PaperTask = get_task(task)
         if isinstance(n_envs, bool) or not isinstance(n_envs, numbers.Integral) or int(n_envs) < 1:
             raise ValueError(f"n_envs: expected a positive int, got {n_envs!r}")
+        if physics not in PHYSICS_BACKENDS:
+            raise ValueError(f"physics: expected one of {PHYSICS_BACKENDS}, got {physics!r}")
+        self.physics: str = physics
         self.n_envs: int = int(n_envs)
         limit = check_episode_limit(episode_limit)
         spec = self.task
@@ -115,7 +137,7 @@ class PaperVecEnv:
         # static step tables
         na = self.n_world_agents
         self._agent_rows = np.arange(na)[None, :]  # (1, Na)
-        self._force_table = physics.action_force_table(
+        self._force_table = numpy_physics.action_force_table(
             spec.accel, spec.movable[:na], spec.n_actions
         )  # (Na, K, 2)
         self._any_movable = bool(spec.movable[:na].any())
@@ -158,7 +180,7 @@ class PaperVecEnv:
             goal_idx=goal,
             key_idx=key,
         )
-        w.rel, w.dist = physics.pairwise_geometry(w.pos, na)
+        w.rel, w.dist = numpy_physics.pairwise_geometry(w.pos, na)
         self._w = w
         self._state = spec.state(w)
         self.rewards = np.zeros((n, na))
@@ -188,19 +210,23 @@ class PaperVecEnv:
         spec = self.task
         a = check_actions(world_actions, "world_actions", (self.n_envs, self.n_world_agents),
                           spec.n_actions)
-        if self._any_movable:
+        if self._any_movable and self.physics == "native":
+            w.pos, w.vel, w.rel, w.dist = _core.particle_step(
+                w.pos, w.vel, a, self._force_table, self._contact_dist, self._max_speed
+            )  # (N, Ne, 2), (N, Na, 2), (N, Na, Ne, 2), (N, Na, Ne)
+        elif self._any_movable:
             force = self._force_table[self._agent_rows, a]  # (N, Na, 2)
             if spec.n_colliders:
-                force = physics.add_contact_forces(
+                force = numpy_physics.add_contact_forces(
                     force, w.rel, w.dist, spec.n_colliders, self._contact_dist,
                     self._self_pair_one,
                 )
             na = self.n_world_agents
-            new_pos, w.vel = physics.integrate(
+            new_pos, w.vel = numpy_physics.integrate(
                 w.pos[:, :na], w.vel, force, self._max_speed, self._cap_divisor
             )
             w.pos[:, :na] = new_pos
-            w.rel, w.dist = physics.pairwise_geometry(w.pos, na)
+            w.rel, w.dist = numpy_physics.pairwise_geometry(w.pos, na)
         if self._speakers.size:
             w.comm[:, self._speakers] = self._onehot[a[:, self._speakers]]  # (N, nS, dc)
         self._state = spec.state(w)
