@@ -1044,6 +1044,9 @@ fn particle_table_views<'py>(
     Ok(([fv, cv, sv], k, nc))
 }
 
+/// (pos, vel, rel, dist) after a particle step.
+type ParticleStepOut<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>);
+
 /// One physics step of N particle worlds (the fork's core.py, bit-identical to
 /// res_core.envs.paper.physics): pos (N, Ne, 2) float64, vel (N, Na, 2) float64, actions (N, Na)
 /// int64 in [0, K), force_table (Na, K, 2), contact_dist (Na, nC), max_speed (Na,) float64
@@ -1057,7 +1060,7 @@ fn particle_step<'py>(
     force_table: &Bound<'py, PyAny>,
     contact_dist: &Bound<'py, PyAny>,
     max_speed: &Bound<'py, PyAny>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+) -> PyResult<ParticleStepOut<'py>> {
     let (pv, vv, av) = (view::<f64>(pos, "pos", 3)?, view::<f64>(vel, "vel", 3)?, view::<i64>(actions, "actions", 2)?);
     let (n, ne, na) = (pv.shape()[0], pv.shape()[1], vv.shape()[1]);
     expect_shape(&pv, "pos", &[n, ne, 2])?;
@@ -1065,8 +1068,11 @@ fn particle_step<'py>(
     expect_shape(&av, "actions", &[n, na])?;
     let ([fv, cv, sv], k, nc) = particle_table_views(force_table, contact_dist, max_speed, na)?;
     let d = kernels::ParticleDims::new(n, na, ne, nc, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
-    let tables =
-        kernels::ParticleTables { force: slice(&fv, "force_table")?, contact_dist: slice(&cv, "contact_dist")?, max_speed: slice(&sv, "max_speed")? };
+    let tables = kernels::ParticleTables {
+        force: slice(&fv, "force_table")?,
+        contact_dist: slice(&cv, "contact_dist")?,
+        max_speed: slice(&sv, "max_speed")?,
+    };
     let (p, v, u) = (slice(&pv, "pos")?, slice(&vv, "vel")?, slice(&av, "actions")?);
     let mut new_pos = output("particle_step", &[n, ne, 2], 0.0)?;
     let mut new_vel = output("particle_step", &[n, na, 2], 0.0)?;

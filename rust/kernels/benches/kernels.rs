@@ -4,6 +4,7 @@
 //!     cargo bench -p res_core_kernels --bench kernels -- exp     # the exp throughput only
 //!     cargo bench -p res_core_kernels --bench kernels -- gru     # the GRU recurrence only
 //!     cargo bench -p res_core_kernels --bench kernels -- drqn    # the DRQN: acting step, sequences
+//!     cargo bench -p res_core_kernels --bench kernels -- particle  # the paper env's physics step
 //!
 //! Sizes as bench/ops.py: MPE (B=32, T=25, n=3, K=5, E=32) and SMAC-like (B=32, T=120, n=10,
 //! K=16, E=32); each on 1 thread and on all cores, run the way the Python bindings run them:
@@ -16,8 +17,8 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use res_core_kernels::{
     discounted_returns, drqn_sequence_backward, drqn_sequence_forward, drqn_step, gru_backward, gru_forward, on_calling_thread,
-    qmix_subspace_target, softmax_value, tasks::sharing_with, td_lambda_targets, vdn_subspace_target, Dims, DrqnDims, DrqnParams,
-    DrqnSaved, DrqnSequenceDims, GruDims, QMixWeights, Real,
+    particle_step, qmix_subspace_target, softmax_value, tasks::sharing_with, td_lambda_targets, vdn_subspace_target, Dims, DrqnDims,
+    DrqnParams, DrqnSaved, DrqnSequenceDims, GruDims, ParticleDims, ParticleOut, ParticleTables, QMixWeights, Real,
 };
 
 /// xorshift64*: deterministic inputs without a rand dependency.
@@ -282,6 +283,37 @@ fn bench_drqn_sequence(c: &mut Criterion) {
     g.finish();
 }
 
+/// One physics step of N predator-prey worlds (4 agents, 6 entities, all colliding, K = 5),
+/// positions in a 0.5 box so that some pairs touch; N = 8 (the lockstep runner) and 64.
+fn bench_particle(c: &mut Criterion) {
+    let mut g = c.benchmark_group("particle_step_predator_prey");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(50);
+    let (na, ne, k) = (4, 6, 5);
+    let dirs = [[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]];
+    let accel = [3.0, 3.0, 3.0, 4.0];
+    let force: Vec<f64> = accel.iter().flat_map(|a| dirs.iter().flat_map(move |d| [a * a * d[0], a * a * d[1]])).collect();
+    let size = [0.075, 0.075, 0.075, 0.05, 0.2, 0.2];
+    let contact: Vec<f64> = (0..na).flat_map(|a| (0..ne).map(move |b| size[a] + size[b])).collect();
+    let caps = [1.0, 1.0, 1.0, 1.3];
+    let t = ParticleTables { force: &force, contact_dist: &contact, max_speed: &caps };
+    let mut rng = Rng(14);
+    for n in [8usize, 64] {
+        let d = ParticleDims::new(n, na, ne, ne, k).unwrap();
+        let (pos, vel) = (rng.vec(n * ne * 2, 0.5, 0.0), rng.vec(n * na * 2, 1.0, 0.0));
+        let actions: Vec<i64> = (0..n * na).map(|i| (i % k) as i64).collect();
+        let (mut p, mut v, mut r, mut s) =
+            (vec![0.0; n * ne * 2], vec![0.0; n * na * 2], vec![0.0; n * na * ne * 2], vec![0.0; n * na * ne]);
+        g.throughput(Throughput::Elements(n as u64));
+        g.bench_function(BenchmarkId::new("worlds", n), |bch| {
+            bch.iter(|| {
+                let out = ParticleOut { pos: &mut p, vel: &mut v, rel: &mut r, dist: &mut s };
+                particle_step(d, t, black_box(&actions), &pos, &vel, out).unwrap()
+            })
+        });
+    }
+    g.finish();
+}
+
 fn all(c: &mut Criterion) {
     bench_exp(c);
     bench_qmix::<f32>(c, "f32");
@@ -290,6 +322,7 @@ fn all(c: &mut Criterion) {
     bench_gru(c);
     bench_drqn(c);
     bench_drqn_sequence(c);
+    bench_particle(c);
 }
 
 criterion_group!(benches, all);

@@ -67,7 +67,9 @@ impl ParticleDims {
         let largest = envs.checked_mul(agents).and_then(|x| x.checked_mul(entities)).and_then(|x| x.checked_mul(2));
         let table = agents.checked_mul(actions).and_then(|x| x.checked_mul(2));
         if largest.zip(table).is_none_or(|(a, b)| a.max(b) > isize::MAX as usize / 8) {
-            return Err(KernelError::Value(format!("N = {envs}, Na = {agents}, Ne = {entities}, K = {actions} overflow the address space")));
+            return Err(KernelError::Value(format!(
+                "N = {envs}, Na = {agents}, Ne = {entities}, K = {actions} overflow the address space"
+            )));
         }
         Ok(Self { envs, agents, entities, colliders, actions })
     }
@@ -95,7 +97,7 @@ impl ParticleTables<'_> {
         if let Some(x) = self.contact_dist.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
             return Err(KernelError::Value(format!("contact_dist: entries must be finite and >= 0, got {x}")));
         }
-        if let Some(x) = self.max_speed.iter().find(|x| !(**x > 0.0)) {
+        if let Some(x) = self.max_speed.iter().find(|x| x.is_nan() || **x <= 0.0) {
             return Err(KernelError::Value(format!("max_speed: caps must be > 0 (+inf for none), got {x}")));
         }
         Ok(())
@@ -146,7 +148,14 @@ fn geometry(pos: &[f64], agents: usize, rel: &mut [f64], dist: &mut [f64]) {
 
 /// One step of every world (the module's equations): reads `pos`, `vel` and the world-order
 /// `actions` (each in [0, K), checked before anything is written), writes `out`.
-pub fn particle_step(d: ParticleDims, t: ParticleTables<'_>, actions: &[i64], pos: &[f64], vel: &[f64], out: ParticleOut<'_>) -> Result<()> {
+pub fn particle_step(
+    d: ParticleDims,
+    t: ParticleTables<'_>,
+    actions: &[i64],
+    pos: &[f64],
+    vel: &[f64],
+    out: ParticleOut<'_>,
+) -> Result<()> {
     let (n, na, ne, nc, k) = (d.envs, d.agents, d.entities, d.colliders, d.actions);
     t.check(d)?;
     check_len("actions", actions.len(), n * na)?;
@@ -223,12 +232,16 @@ mod tests {
     /// Two agents (accel 3, cap 1) and one landmark, all colliding, sizes 0.1, 0.1, 0.2.
     fn tables() -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         let dirs = [[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]];
-        let force: Vec<f64> = (0..2).flat_map(|_| dirs.iter().flat_map(|d| [(1.0 * 3.0) * (3.0 * d[0]), (1.0 * 3.0) * (3.0 * d[1])])).collect();
+        let force: Vec<f64> =
+            (0..2).flat_map(|_| dirs.iter().flat_map(|d| [(1.0 * 3.0) * (3.0 * d[0]), (1.0 * 3.0) * (3.0 * d[1])])).collect();
         let contact = vec![0.2, 0.2, 0.3, 0.2, 0.2, 0.3];
         (force, contact, vec![1.0, 1.0])
     }
 
-    fn run(pos: &[f64], vel: &[f64], actions: &[i64]) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>)> {
+    /// (pos, vel, rel, dist) after the step.
+    type Step = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
+
+    fn run(pos: &[f64], vel: &[f64], actions: &[i64]) -> Result<Step> {
         let (force, contact, cap) = tables();
         let n = actions.len() / 2;
         let d = ParticleDims::new(n, 2, 3, 3, 5)?;
@@ -270,8 +283,8 @@ mod tests {
 
     #[test]
     fn logaddexp_matches_its_definition() {
-        for x in [-700.0, -30.0, -1.5, -1e-9, 0.0, 1e-9, 0.7, 30.0, 700.0] {
-            let exact = if x < 0.0 { (x as f64).exp().ln_1p() } else { x + (-x as f64).exp().ln_1p() };
+        for x in [-700.0f64, -30.0, -1.5, -1e-9, 0.0, 1e-9, 0.7, 30.0, 700.0] {
+            let exact: f64 = if x < 0.0 { f64::exp(x).ln_1p() } else { x + f64::exp(-x).ln_1p() };
             assert_eq!(logaddexp_zero(x), exact);
         }
         assert_eq!(logaddexp_zero(0.0), LN_2);

@@ -1,5 +1,7 @@
 """The RES paper's four particle tasks, as the authors' MPE fork computes them, batched over N
-environments in numpy float64 (spec: ``paper-particle-tasks.md``; reference data: ``tests/data/paper_mpe``).
+environments in float64: the physics step in the Rust kernels, bit-identical to its numpy transcription
+(:mod:`.physics`), the rest in numpy (spec: ``paper-particle-tasks.md``; reference data:
+``tests/data/paper_mpe``).
 
 =====================  ================  =====================  ===================
 our name               authors' scenario learners (world idx)   opponents (world idx)

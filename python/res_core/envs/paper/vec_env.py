@@ -83,8 +83,9 @@ class PaperVecEnv:
         n_envs: N >= 1.
         episode_limit: 25 (PyMARL's limit: the step that reaches it reports
             ``episode_limit_reached``; stepping further raises), or None for no limit (run past 25).
-        physics: ``native`` (the Rust kernel, about 10x faster at N = 8) or ``numpy`` (the
-            reference transcription of the fork's ``core.py``); the two are bit-identical.
+        physics: ``native`` (the Rust kernel; a whole predator_prey step at N = 8 takes ~84 µs
+            against ~152 µs) or ``numpy`` (the reference transcription of the fork's
+            ``core.py``); the two are bit-identical.
 
     Attributes:
         info: :class:`~res_core.envs.spec.EnvInfo` of the learner team (n_agents = learners,
