@@ -9,6 +9,10 @@ writes it, so that replays are bit-exact:
 * integration ``v ← 0.75·v; v ← v + F·dt; clip speed (divide, then multiply); p ← p + v·dt``,
   velocity first (§1.5).
 
+This numpy version is the readable reference (``PaperVecEnv(..., physics="numpy")``). The default
+step is its Rust transcription, ``_core.particle_step`` (rust/kernels/src/particle.rs), with the
+same constants and operation order; tests/test_particle_native.py checks the two bit for bit.
+
 Shape symbols: N environments, Na agents, Ne entities (agents first, then landmarks), K actions.
 """
 
