@@ -78,21 +78,30 @@ def fixed_batch(learner: Learner):
                               n_steps=25, epsilon=0.5).batch  # (B, T+1, ...)
 
 
+def zero_grads(learner) -> None:
+    """Clear a learner's gradients, whichever optimiser it has (torch's or the flat one)."""
+    opt = learner.optimiser
+    if isinstance(opt, torch.optim.Optimizer):
+        opt.zero_grad(set_to_none=True)
+    else:
+        opt.zero_grad()  # FlatRMSprop: zeros in place, the gradients stay views of its buffer
+
+
 def check_same(new: Learner, old, batch) -> dict:
     """Loss, stats and gradients of both learners from the same parameters: max abs differences."""
     out = {}
     loss_new, stats_new = new.loss(batch)
     loss_old, stats_old = old.loss(batch)
-    new.optimiser.zero_grad(set_to_none=True)
-    old.optimiser.zero_grad(set_to_none=True)
+    zero_grads(new)
+    zero_grads(old)
     loss_new.backward()
     loss_old.backward()
     out["loss"] = abs(loss_new.item() - loss_old.item())
     out["stats"] = max(abs(stats_new[k] - stats_old[k]) for k in stats_old)
     out["grad"] = max((p.grad - q.grad).abs().max().item() for p, q in zip(new.params, old.params))
     out["grad_scale"] = max(q.grad.abs().max().item() for q in old.params)
-    new.optimiser.zero_grad(set_to_none=True)
-    old.optimiser.zero_grad(set_to_none=True)
+    zero_grads(new)
+    zero_grads(old)
     return out
 
 

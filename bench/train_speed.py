@@ -148,8 +148,8 @@ def profile_update(n_updates: int) -> dict:
               ("learner.py", "target_values"): "target_values (res_core subspace target)",
               ("learner.py", "loss"): "loss (all forward work)",
               ("_tensor.py", "backward"): "backward",
-              ("clip_grad.py", "clip_grad_norm_"): "clip_grad_norm_",
-              ("optimizer.py", "wrapper"): "optimiser.step (RMSprop)"}
+              ("flat_rmsprop.py", "clip_grad_norm_"): "clip_grad_norm_ (flat buffer)",
+              ("flat_rmsprop.py", "step"): "optimiser.step (RMSprop, flat buffer)"}
     for (file, line, func), (cc, nc, tt, ct, callers) in stats.stats.items():
         for (wf, wfunc), label in wanted.items():
             if file.endswith(wf) and func == wfunc:

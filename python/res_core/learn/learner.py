@@ -24,6 +24,7 @@ import torch
 import res_core
 from res_core.learn.buffer import EpisodeBatch
 from res_core.learn.config import TrainConfig
+from res_core.learn.flat_rmsprop import FlatRMSprop
 from res_core.nn import QMixer, RNNAgent, VDNMixer
 from res_core.rundir import normalized_bias
 
@@ -46,10 +47,9 @@ class Learner:
         for p in list(self.target_agent.parameters()) + list(self.target_mixer.parameters()):
             p.requires_grad_(False)
         self.params = list(self.agent.parameters()) + list(self.mixer.parameters())
-        # foreach: one multi-tensor kernel per RMSprop stage over all ~20 parameters instead of a
-        # Python loop (the CPU default is the loop); the same update rule.
-        self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps,
-                                             foreach=True)
+        # PyMARL's clip + RMSprop, bit for bit, with the parameters in one flat buffer: one kernel per
+        # stage instead of one per tensor (the targets were copied above, before the move)
+        self.optimiser = FlatRMSprop(self.params, lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps)
         self.last_target_update_episode = 0
         self.n_updates = 0
         if cfg.target == "full" and n_actions ** n_agents > cfg.full_space_max_joint_actions:
@@ -191,9 +191,9 @@ class Learner:
         loss, stats = self.loss(batch)
         if not math.isfinite(stats["loss"]):
             raise NonFiniteLossError(f"non-finite loss ({stats['loss']}) (td_loss={stats['td_loss']}, reg_loss={stats['reg_loss']})")
-        self.optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_norm_clip, foreach=True)  # one norm kernel
+        self.optimiser.zero_grad()
+        loss.backward()  # accumulates into the optimiser's flat gradient buffer
+        grad_norm = self.optimiser.clip_grad_norm_(self.cfg.grad_norm_clip)
         stats["grad_norm"] = float(grad_norm)
         if not math.isfinite(stats["grad_norm"]):
             raise NonFiniteLossError(f"non-finite gradient norm ({stats['grad_norm']}) at loss {stats['loss']}")
