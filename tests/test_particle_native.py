@@ -18,9 +18,7 @@ MOVING_TASKS = [t for t in TASK_NAMES if get_task(t).movable[: get_task(t).n_age
 def task_tables(task: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(force_table (Na, K, 2), contact_dist (Na, nC), max_speed (Na,)) as the env builds them."""
     spec = get_task(task)
-    na = spec.n_agents_world
-    force = physics.action_force_table(spec.accel, spec.movable[:na], spec.n_actions)
-    return force, spec.contact_dist(), np.nan_to_num(spec.max_speed, nan=np.inf)
+    return spec.force_table(), spec.contact_dist(), spec.speed_caps()
 
 
 def numpy_step(task, pos, vel, actions):

@@ -204,6 +204,15 @@ class PaperTask:
         na, nc = self.n_agents_world, self.n_colliders
         return self.size[:na, None] + self.size[None, :nc]
 
+    def force_table(self) -> np.ndarray:
+        """(Na, K, 2) float64 action force of every (agent, action), spec §1.3."""
+        na = self.n_agents_world
+        return physics.action_force_table(self.accel, self.movable[:na], self.n_actions)
+
+    def speed_caps(self) -> np.ndarray:
+        """(Na,) float64 speed caps with +inf for an uncapped agent (``max_speed`` NaN), §1.5."""
+        return np.nan_to_num(self.max_speed, nan=np.inf)
+
 
 def _agents(n: int) -> tuple[str, ...]:
     return tuple(f"agent {i}" for i in range(n))

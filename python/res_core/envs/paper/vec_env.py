@@ -138,14 +138,12 @@ class PaperVecEnv:
         # static step tables
         na = self.n_world_agents
         self._agent_rows = np.arange(na)[None, :]  # (1, Na)
-        self._force_table = numpy_physics.action_force_table(
-            spec.accel, spec.movable[:na], spec.n_actions
-        )  # (Na, K, 2)
+        self._force_table = spec.force_table()  # (Na, K, 2)
         self._any_movable = bool(spec.movable[:na].any())
         assert not self._any_movable or bool(spec.movable[:na].all()), "all agents move or none"
         self._contact_dist = spec.contact_dist()  # (Na, nC)
         self._self_pair_one = np.eye(na, spec.n_colliders)  # (Na, nC)
-        self._max_speed = np.nan_to_num(spec.max_speed, nan=np.inf)  # (Na,), inf = no cap
+        self._max_speed = spec.speed_caps()  # (Na,), inf = no cap
         self._cap_divisor = np.where(np.isinf(self._max_speed), 1.0, self._max_speed)  # (Na,)
         self._speakers = np.flatnonzero(~spec.silent)  # agents whose comm = onehot(action)
         self._onehot = np.eye(spec.dim_c)  # (dc, dc)
