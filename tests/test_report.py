@@ -169,11 +169,24 @@ def test_normalized_return_across_tasks(sweep_dir):
     assert curves["res_qmix"].half[j] == pytest.approx(half)
 
 
+def test_report_names_the_commits_of_every_start_and_resume(sweep_dir):
+    history = {0: [{"commit": "1" * 40, "dirty": False}], 1: [{"commit": "1" * 40, "dirty": False}, {"commit": "2" * 40, "dirty": True}]}
+    for d in sweep_dir.glob("*-s[01]"):
+        cfg = json.loads((d / "config.json").read_text())
+        cfg["_meta"]["code_history"] = history[cfg["seed"]]
+        (d / "config.json").write_text(json.dumps(cfg))
+    assert res_report_main([str(sweep_dir)]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert f"commit(s) `{'1' * 12}`, `{'2' * 12} (dirty)`, `unrecorded` (every start" in text
+
+
 def test_res_report_writes_report_and_figures(sweep_dir, capsys):
     assert res_report_main([str(sweep_dir), "--log-scale"]) == 0
     text = (sweep_dir / "REPORT.md").read_text()
     assert "Missing runs (1)" in text and "world / res_qmix / seed 2" in text
     assert "Incomplete runs (1)" in text and "predator_prey / qmix / seed 2: t_env 3000 of 4000" in text
+    # the hand-made configs predate provenance: their code is unrecorded
+    assert "Code: the runs came from res_core commit(s) `unrecorded`" in text
     m, h = ci([4.0, 5.0, 5.0])
     assert f"| predator-prey | QMIX | 3 | 3000-4000 | {m:.2f} ± {h:.2f} |" in text
     assert f"| world | RES-QMIX | 2 | 4000 | {5.5:.2f} ± {ci([5.0, 6.0])[1]:.2f} |" in text

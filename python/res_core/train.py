@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 import res_core
-from res_core import rundir
+from res_core import provenance, rundir
 from res_core.learn.buffer import EpisodeBatch, EpisodeRecorder, ReplayBuffer
 from res_core.learn.config import TrainConfig, check_memory, upgrade_saved_config, validate
 from res_core.learn.learner import Learner, NonFiniteLossError, value_estimates
@@ -290,20 +290,24 @@ def run_test_round(cfg: TrainConfig, env, learner: Learner, test_round_index: in
 
 # ----------------------------------------------------------------------------- files
 def versions() -> dict[str, str]:
-    v = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-         "res_core": getattr(res_core, "__version__", "unknown")}
-    try:
-        from importlib.metadata import version
-        v["mpe2"] = version("mpe2")
-    except Exception:  # noqa: BLE001 - optional
-        pass
-    return v
+    """Python's, res_core's and the installed dependencies' versions."""
+    return {**provenance.dependency_versions(), "res_core": getattr(res_core, "__version__", "unknown")}
 
 
-def write_config(out: Path, cfg: TrainConfig) -> None:
-    """RUN_DIR/config.json: the resolved config and the versions it ran with."""
+def write_config(out: Path, cfg: TrainConfig, t_env: int = 0) -> None:
+    """RUN_DIR/config.json: the resolved config, the versions it ran with and where its code came
+    from (``code``: this start or resume at ``t_env``; ``code_history``: every start and resume)."""
+    code = {**provenance.code_provenance(), "t_env": int(t_env), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    history: list = []
+    if t_env > 0 and (out / CONFIG).exists():
+        try:
+            old = rundir.read_json_object(out / CONFIG, "run config").get("_meta", {})
+            history = [h for h in old.get("code_history", []) if isinstance(h, dict)] if isinstance(old, dict) else []
+        except RunDirError:
+            history = []
     rundir.write_config(out, dataclasses.asdict(cfg), {
-        "versions": versions(), "seed": cfg.seed, "platform": platform.platform(), "torch_threads": torch.get_num_threads()})
+        "versions": versions(), "seed": cfg.seed, "platform": platform.platform(), "torch_threads": torch.get_num_threads(),
+        "code": code, "code_history": [*history, code]})
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -456,7 +460,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
             metrics = MetricsWriter(out / METRICS, keep_rows=int(ck["metrics_lines"]))
         else:
             metrics = MetricsWriter(out / METRICS, keep_rows=None)
-        write_config(out, cfg)
+        write_config(out, cfg, c["t_env"])
     except BaseException:
         envs.close()
         raise

@@ -11,6 +11,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from res_core.provenance import describe_commits
 from res_core.report.aggregate import (Collection, Run, collect, final_table, final_values, groups,
                                        second_half_values)
 from res_core.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
@@ -280,6 +281,10 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
             v = metas[0].get("versions", {})
             L.append("Versions: " + ", ".join(f"{k} {val}" for k, val in v.items())
                      + f"; torch threads per run {metas[0].get('torch_threads')}; {metas[0].get('platform', '')}.")
+            L.append("")
+        if metas:
+            L.append("Code: the runs came from res_core commit(s) " + ", ".join(f"`{c}`" for c in describe_commits(metas))
+                     + " (every start and resume of every run; `unrecorded`: written before runs recorded their commit, or not run from a checkout).")
             L.append("")
 
     if col.runs:
