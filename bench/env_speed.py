@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Raw environment speed: res_core.envs.paper.PaperVecEnv at N = 1, 8, 64 against mpe2 1.1.1.
+"""Raw environment speed: res_core.app.envs.paper.PaperVecEnv at N = 1, 8, 64 against mpe2 1.1.1.
 
     python bench/env_speed.py            # all four tasks (~1-2 min)
     python bench/env_speed.py --quick    # fewer rounds
@@ -30,7 +30,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from res_core.envs.paper import PaperVecEnv  # noqa: E402
+from res_core.app.envs.paper import PaperVecEnv  # noqa: E402
 
 from _timing import fmt_ratio, fmt_time, machine_info, print_table, time_row, write_json  # noqa: E402
 

@@ -35,8 +35,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
-from res_core.learn.config import TrainConfig, resolve  # noqa: E402
-from res_core.learn.learner import Learner  # noqa: E402
+from res_core.app.config import TrainConfig, resolve  # noqa: E402
+from res_core.app.learner import Learner  # noqa: E402
 
 from _timing import _quantile, machine_info, print_table, set_threads, write_json  # noqa: E402
 
@@ -68,8 +68,8 @@ def load_old_learner_class(ref: str, tmp: str):
 
 def fixed_batch(learner: Learner):
     """B paper predator_prey episodes (epsilon 0.5, MADDPG prey), collected with the learner's agent."""
-    from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.train import run_paper_episodes
+    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+    from res_core.app.loop import run_paper_episodes
 
     env = PaperVecEnv(ENV, B)
     return run_paper_episodes(env, learner.agent, make_paper_opponent(ENV, "maddpg"),

@@ -6,7 +6,7 @@
     python bench/train_speed.py --issue-ref NONE   # without the issue-time baseline (no build)
 
 Setting: predator_prey, res_qmix, 1 thread (torch and res_core), batch_size 32, no test rounds
-during the measured interval. Variants (each a full res_core.train.train run, in its own process):
+during the measured interval. Variants (each a full res_core.app.loop.train run, in its own process):
 
   * mpe2 at filing      the code issue 10 was filed against (``--issue-ref``, f78be1e): its only
                         path, the mpe2 suite, one environment, scripted prey, one update per
@@ -55,8 +55,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
-from res_core.learn.config import TrainConfig, resolve  # noqa: E402
-from res_core.learn.learner import Learner  # noqa: E402
+from res_core.app.config import TrainConfig, resolve  # noqa: E402
+from res_core.app.learner import Learner  # noqa: E402
 
 from _timing import machine_info, print_table, set_threads, write_json  # noqa: E402
 
@@ -115,8 +115,8 @@ def run_variant(name: str, episodes: int, tmp: str, round_index: int, issue_pyth
 
 def profile_update(n_updates: int) -> dict:
     """cProfile of Learner.train at B = 32 on paper predator_prey episodes, by stage; torch.profiler top ops."""
-    from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.train import keep_freed_memory, run_paper_episodes
+    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+    from res_core.app.loop import keep_freed_memory, run_paper_episodes
 
     set_threads(1)
     keep_freed_memory()  # as res-train runs its updates
@@ -164,8 +164,8 @@ def profile_update(n_updates: int) -> dict:
 
 
 def time_test_round(rounds: int) -> dict:
-    from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.train import run_paper_test_round
+    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+    from res_core.app.loop import run_paper_test_round
 
     set_threads(1)
     out = {}

@@ -4,7 +4,7 @@
     python bench/update.py           # one update at MPE size + short end-to-end runs (a few minutes)
     python bench/update.py --quick   # fewer rounds, shorter runs (~1 min)
 
-Part 1, one full learner update (res_core.learn.Learner.train: DRQN forward of the current and
+Part 1, one full learner update (res_core.app.learner.Learner.train: DRQN forward of the current and
 the target network over the batch, mixing, target, loss, backward, RMSprop step) on a batch of
 B=32 predator_prey episodes (T=25, n=3 predators, K=5), for
   * qmix                  the double-Q max target,
@@ -14,7 +14,7 @@ B=32 predator_prey episodes (T=25, n=3 predators, K=5), for
                           call, hypernetworks included (2·n·K mixer calls per update),
 interleaved in one process, medians; plus the target computation alone for each.
 
-Part 2, end-to-end env steps per second of res-train (res_core.train.train) on predator_prey for a
+Part 2, end-to-end env steps per second of res-train (res_core.app.loop.train) on predator_prey for a
 short fixed budget with each of those targets (the authors' variant passes its Learner subclass
 as `learner_cls`).
 
@@ -36,11 +36,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import res_core  # noqa: E402
-import res_core.train as rtrain  # noqa: E402
-from res_core.envs import make_env  # noqa: E402
-from res_core.learn.buffer import EpisodeBatch  # noqa: E402
-from res_core.learn.config import TrainConfig, resolve  # noqa: E402
-from res_core.learn.learner import Learner  # noqa: E402
+import res_core.app.loop as rtrain  # noqa: E402
+from res_core.app.envs import make_env  # noqa: E402
+from res_core.app.buffer import EpisodeBatch  # noqa: E402
+from res_core.app.config import TrainConfig, resolve  # noqa: E402
+from res_core.app.learner import Learner  # noqa: E402
 
 from _timing import fmt_ratio, fmt_time, machine_info, print_table, set_threads, time_row, write_json  # noqa: E402
 
@@ -142,7 +142,7 @@ def update_rows(threads: int, rounds: int, budget: float) -> tuple[list, dict]:
 
 
 def e2e_rows(threads: int, t_max: int, rounds: int) -> list:
-    """env steps/s of res_core.train.train for each variant, a fresh run each, variants alternated."""
+    """env steps/s of res_core.app.loop.train for each variant, a fresh run each, variants alternated."""
     out = []
     times = {name: [] for name in VARIANTS}
     for r in range(rounds):

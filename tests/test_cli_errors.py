@@ -3,7 +3,7 @@ message naming the file or option, exit code 2, and nothing written or left behi
 
 Tiny budgets on predator_prey. Most cases call the entry points in-process (res_train_main /
 res_plot_main: an uncaught exception fails the test); the ones that are about processes (two
-writers, kill -9) or that must show no traceback at all run ``python -m res_core.cli`` as a
+writers, kill -9) or that must show no traceback at all run ``python -m res_core.app.cli`` as a
 subprocess. The full disk is simulated in-process (a torch.save that raises ENOSPC)."""
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from res_core.cli import build_config, res_plot_main, res_train_main
-from res_core.train import train
+from res_core.app.cli import build_config, res_plot_main, res_train_main
+from res_core.app.loop import train
 
 REPO_PYTHON = str(Path(__file__).resolve().parents[1] / "python")
 
@@ -39,7 +39,7 @@ def _env() -> dict[str, str]:
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "res_core.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "res_core.app.cli", *args], capture_output=True, text=True,
                           cwd=str(cwd), env=_env(), timeout=300)
 
 
@@ -166,7 +166,7 @@ def _wait_for_rows(path: Path, proc: subprocess.Popen, n: int = 1) -> None:
 def test_a_second_writer_is_refused_and_a_killed_writer_releases_the_lock(runs, tmp_path, capsys):
     run = copy_run(runs, tmp_path)
     n_before = (run / "metrics.jsonl").read_text().count("\n")
-    first = subprocess.Popen([sys.executable, "-m", "res_core.cli", "--resume", str(run), "--t-max", "1000000"],
+    first = subprocess.Popen([sys.executable, "-m", "res_core.app.cli", "--resume", str(run), "--t-max", "1000000"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=str(tmp_path), env=_env())
     try:
         _wait_for_rows(run / "metrics.jsonl", first, n_before + 1)  # the first writer is running
@@ -212,7 +212,7 @@ def test_a_bad_option_value_is_one_line(tmp_path, capsys):
 
 def test_full_disk_in_the_cli(tmp_path, monkeypatch, capsys):
     """ENOSPC on the 3rd checkpoint: exit 2, one line that says the last good checkpoint is kept."""
-    from res_core.cli import res_train_main
+    from res_core.app.cli import res_train_main
 
     real_save, calls = torch.save, {"n": 0}
 

@@ -1,6 +1,6 @@
-"""Tests of the environment layer (res_core.envs) against independent mpe2 references.
+"""Tests of the environment layer (res_core.app.envs) against independent mpe2 references.
 
-Only numpy, mpe2, pytest and res_core.envs are imported, so this file runs
+Only numpy, mpe2, pytest and res_core.app.envs are imported, so this file runs
 without the compiled res_core kernels.
 """
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from mpe2 import simple_adversary_v3, simple_crypto_v3, simple_tag_v3, simple_world_comm_v3
 
-from res_core.envs import ENV_NAMES, OPPONENT_NAMES, EnvInfo, TeamEnv, make_env
-from res_core.envs.opponents import (
+from res_core.app.envs import ENV_NAMES, OPPONENT_NAMES, EnvInfo, TeamEnv, make_env
+from res_core.app.envs.opponents import (
     MOVE_DIRECTIONS,
     ForagingEvaders,
     FleeingPrey,

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-from res_core.learn import Learner, TrainConfig, resolve
-from res_core.learn.flat_rmsprop import FlatRMSprop
-from res_core.train import run_paper_episodes
+from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+from res_core.app import Learner, TrainConfig, resolve
+from res_core.app.flat_rmsprop import FlatRMSprop
+from res_core.app.loop import run_paper_episodes
 
 LR, ALPHA, EPS, CLIP = 5e-4, 0.99, 1e-5, 10.0
 

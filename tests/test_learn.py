@@ -9,12 +9,12 @@ import pytest
 import torch
 
 import res_core
-from res_core.learn import (
+from res_core.app import (
     PRESETS, ConfigError, EpisodeRecorder, Learner, ReplayBuffer, TrainConfig, resolve, value_estimates,
 )
-from res_core.learn.buffer import EpisodeBatch
-from res_core.learn.config import from_dict
-from res_core.cli import build_config
+from res_core.app.buffer import EpisodeBatch
+from res_core.app.config import from_dict
+from res_core.app.cli import build_config
 
 
 # ----------------------------------------------------------------------------- buffer

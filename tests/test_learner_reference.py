@@ -21,9 +21,9 @@ import torch
 
 from torch.func import functional_call
 
-from res_core.learn.buffer import EpisodeBatch
-from res_core.learn.config import PRESETS, TrainConfig, resolve
-from res_core.learn.learner import Learner
+from res_core.app.buffer import EpisodeBatch
+from res_core.app.config import PRESETS, TrainConfig, resolve
+from res_core.app.learner import Learner
 
 N_AGENTS, N_ACTIONS, OBS_DIM, STATE_DIM, T = 3, 4, 5, 7, 6
 GAMMA, LAMBDA = 0.9, 0.3

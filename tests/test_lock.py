@@ -64,7 +64,7 @@ def test_abi3_floor_matches_requires_python():
 
 @pytest.mark.parametrize("found", ["1.2.0", "1.0.0", "2.0", None, "weird"])
 def test_unsupported_mpe2_is_refused_with_the_supported_range(found):
-    from res_core.envs.mpe import UnsupportedMPE2Error, _check_mpe2_version
+    from res_core.app.envs.mpe import UnsupportedMPE2Error, _check_mpe2_version
 
     with pytest.raises(UnsupportedMPE2Error, match=r"mpe2 >=1\.1,<1\.2"):
         _check_mpe2_version(found)
@@ -72,7 +72,7 @@ def test_unsupported_mpe2_is_refused_with_the_supported_range(found):
 
 @pytest.mark.parametrize("found", ["1.1.0", "1.1.1", "1.1.7"])
 def test_supported_mpe2_is_accepted(found):
-    from res_core.envs.mpe import _check_mpe2_version
+    from res_core.app.envs.mpe import _check_mpe2_version
 
     _check_mpe2_version(found)  # no exception
 
@@ -94,12 +94,12 @@ def test_the_paper_suite_imports_without_mpe2():
         "real_version = md.version\n"
         "md.version = lambda n: (_ for _ in ()).throw(md.PackageNotFoundError(n)) if n == 'mpe2' else real_version(n)\n"
         "import numpy as np\n"
-        "from res_core.envs.paper import PaperVecEnv\n"
+        "from res_core.app.envs.paper import PaperVecEnv\n"
         "env = PaperVecEnv('predator_prey', 2); env.reset(np.arange(2)); print(env.get_obs().shape)\n"
-        "from res_core.learn import TrainConfig, resolve\n"
+        "from res_core.app import TrainConfig, resolve\n"
         "print(resolve(TrainConfig(out='x')).env_suite)\n"
         "try:\n"
-        "    from res_core.envs import make_env\n"
+        "    from res_core.app.envs import make_env\n"
         "except ImportError as e:\n"
         "    print(type(e).__name__, 'mpe2 >=1.1,<1.2' in str(e))\n"
     )

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from res_core.envs.paper import get_task, load_opponents, random_team_episodes, replay
+from res_core.app.envs.paper import get_task, load_opponents, random_team_episodes, replay
 
 TASKS = ["predator_prey", "physical_deception", "world", "covert_communication"]
 

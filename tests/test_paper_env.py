@@ -1,4 +1,4 @@
-"""res_core.envs.paper against the reference episodes recorded from the authors' code
+"""res_core.app.envs.paper against the reference episodes recorded from the authors' code
 (tests/data/paper_mpe, see its README.md) and against hand-computed cases of the spec."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from res_core.envs.paper import (
+from res_core.app.envs.paper import (
     ACTION_ORDERS,
     SCENARIO_OF,
     TASK_NAMES,
@@ -19,8 +19,8 @@ from res_core.envs.paper import (
     replay,
     world_actions,
 )
-from res_core.envs.paper import physics
-from res_core.envs.spec import EnvInfo
+from res_core.app.envs.paper import physics
+from res_core.app.envs.spec import EnvInfo
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "paper_mpe")
 TASK_OF = {scenario: task for task, scenario in SCENARIO_OF.items()}

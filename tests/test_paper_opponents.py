@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.envs.paper import PaperVecEnv, get_task, load_opponents, make_paper_opponent
-from res_core.envs.paper.opponent_policies import OPPONENT_DATA_DIR, PAPER_TASKS, RandomOpponents, ScriptedOpponents
+from res_core.app.envs.paper import PaperVecEnv, get_task, load_opponents, make_paper_opponent
+from res_core.app.envs.paper.opponent_policies import OPPONENT_DATA_DIR, PAPER_TASKS, RandomOpponents, ScriptedOpponents
 
 DATA = Path(__file__).resolve().parent / "data" / "paper_mpe"
 SETS = [(task, f"{PAPER_TASKS[task]}_opponent.npz") for task in PAPER_TASKS] + [
@@ -40,7 +40,7 @@ def test_opponents_in_the_env_reproduce_the_recorded_episodes(task, fname):
     """Step PaperVecEnv with the recorded learner actions, the opponents acting on the env's own obs
     and world_actions placing them in the set's action order: the opponent inputs, actions and the
     team rewards are the recorded ones."""
-    from res_core.envs.paper import world_actions
+    from res_core.app.envs.paper import world_actions
     z = np.load(DATA / fname)
     order = "authors" if str(z["mode"]) == "opp_authors" else "by_role"
     E, T = z["learner_actions"].shape[:2]

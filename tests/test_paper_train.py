@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-from res_core.learn import Learner, TrainConfig, resolve
-from res_core.learn.config import ConfigError, from_dict, true_value_horizon_for, upgrade_saved_config
-from res_core.train import TIMING_KEYS, run_paper_episodes, run_paper_test_round, train
+from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+from res_core.app import Learner, TrainConfig, resolve
+from res_core.app.config import ConfigError, from_dict, true_value_horizon_for, upgrade_saved_config
+from res_core.app.loop import TIMING_KEYS, run_paper_episodes, run_paper_test_round, train
 
 TASKS = ("predator_prey", "physical_deception", "world", "covert_communication")
 
@@ -209,7 +209,7 @@ def test_update_ratio(runner, tmp_path):
 # ----------------------------------------------------------------------------- smoke, resume
 @pytest.mark.parametrize("task", TASKS)
 def test_res_train_smoke_on_every_paper_task(task, tmp_path):
-    from res_core.cli import res_train_main
+    from res_core.app.cli import res_train_main
     out = tmp_path / task
     assert res_train_main(["--env", task, "--t-max", "100", "--batch-size", "2", "--batch-size-run", "2",
                            "--test-interval", "100", "--log-interval", "100", "--test-nepisode", "2",

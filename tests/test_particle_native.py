@@ -1,5 +1,5 @@
 """The native physics step (`_core.particle_step`, rust/kernels/src/particle.rs) against its numpy
-transcription `res_core.envs.paper.physics` (itself checked against the authors' recorded
+transcription `res_core.app.envs.paper.physics` (itself checked against the authors' recorded
 episodes in test_paper_env.py): bit for bit, on crowded worlds where every contact and speed cap
 is exercised, and through whole environments; plus its input checks."""
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from res_core import _core
-from res_core.envs.paper import TASK_NAMES, PaperVecEnv, get_task
-from res_core.envs.paper import physics
+from res_core.app.envs.paper import TASK_NAMES, PaperVecEnv, get_task
+from res_core.app.envs.paper import physics
 
 MOVING_TASKS = [t for t in TASK_NAMES if get_task(t).movable[: get_task(t).n_agents_world].all()]
 

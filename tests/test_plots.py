@@ -10,8 +10,8 @@ import pytest
 
 import matplotlib  # noqa: F401  (required: part of the train extra)
 
-from res_core import plots
-from res_core.cli import res_plot_main
+from res_core.app import plots
+from res_core.app.cli import res_plot_main
 
 CUT = "true return (cut at the 25-step limit)"
 CONTINUED = "true value (episode continued past the limit)"

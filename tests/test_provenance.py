@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from res_core import provenance
+from res_core.app import provenance
 
 pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 
@@ -72,9 +72,9 @@ def test_describe_commits_in_order_of_first_appearance():
 def test_config_json_records_every_start_and_resume(tmp_path):
     from test_train import fake_make_env, tiny_cfg
 
-    from res_core.learn import resolve
-    from res_core.learn.config import from_dict
-    from res_core.train import train
+    from res_core.app import resolve
+    from res_core.app.config import from_dict
+    from res_core.app.loop import train
 
     cfg = tiny_cfg(tmp_path, t_max=100)
     train(cfg, make_env=fake_make_env, plots=False)

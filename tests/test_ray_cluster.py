@@ -32,8 +32,8 @@ from pathlib import Path
 import pytest
 
 import res_core
-from res_core import sweep
-from res_core.train import TIMING_KEYS
+from res_core.app import sweep
+from res_core.app.loop import TIMING_KEYS
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kills a node by its /proc session")
 
@@ -197,7 +197,7 @@ def test_sweep_survives_losing_a_node(two_node_cluster, tmp_path):
     out = tmp_path / "sweep"
     dirs = {(a, s): out / sweep.run_name(ENV, a, s) for a in ALGOS for s in SEEDS}
     sweep_log = tmp_path / "res-sweep.log"
-    cmd = [sys.executable, "-m", "res_core.sweep", "--address", cl.address, "--envs", ENV, "--algos", ",".join(ALGOS),
+    cmd = [sys.executable, "-m", "res_core.app.sweep", "--address", cl.address, "--envs", ENV, "--algos", ",".join(ALGOS),
            "--seeds", ",".join(map(str, SEEDS)), "--t-max", str(T_MAX), "--out", str(out), "--refresh", "10",
            "--max-retries", "2", *TRAIN_OPTS]
     with open(sweep_log, "wb") as f:
@@ -227,7 +227,7 @@ def test_sweep_survives_losing_a_node(two_node_cluster, tmp_path):
         # The reference: the same run uninterrupted (on the CPU the dead node leaves free).
         ref_dir = tmp_path / "reference"
         reference = subprocess.Popen(
-            [sys.executable, "-m", "res_core.cli", "--env", ENV, "--algo", victim[0], "--seed", str(victim[1]),
+            [sys.executable, "-m", "res_core.app.cli", "--env", ENV, "--algo", victim[0], "--seed", str(victim[1]),
              "--t-max", str(T_MAX), "--out", str(ref_dir), *TRAIN_OPTS],
             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, env=cl.env)
         rc = driver.wait(timeout=240)

@@ -1,7 +1,7 @@
 """res-report on hand-made run directories whose means and confidence intervals are known in closed form.
 
 The metrics are linear in t_env and in the seed, so every expected number below is computed here by
-hand (Student-t quantiles are the tabulated constants, not res_core.report's own t_quantile).
+hand (Student-t quantiles are the tabulated constants, not res_core.app.report's own t_quantile).
 """
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import pytest
 
 import matplotlib  # noqa: F401  (required: part of the train extra)
 
-from res_core import report  # noqa: E402
-from res_core.report import collect, curve, final_table, normalized_return_curves, res_report_main, t_quantile  # noqa: E402
+from res_core.app import report  # noqa: E402
+from res_core.app.report import collect, curve, final_table, normalized_return_curves, res_report_main, t_quantile  # noqa: E402
 
 T975 = {1: 12.706204736174698, 2: 4.302652729749464, 3: 3.182446305284263, 4: 2.7764451051977987}
 T_MAX = 4000
@@ -293,7 +293,7 @@ def test_report_text_follows_the_confidence_level(sweep_dir):
 
 
 def test_figure_titles_follow_the_confidence_level(sweep_dir, monkeypatch, tmp_path):
-    from res_core.report import figures
+    from res_core.app.report import figures
 
     titles: list[str] = []
     real_save = figures._save
@@ -471,7 +471,7 @@ def _captured_axes(monkeypatch, module):
 
 
 def test_value_figures_draw_both_baselines(value_dir, monkeypatch, tmp_path):
-    from res_core.report import figures
+    from res_core.app.report import figures
 
     axes = _captured_axes(monkeypatch, figures)
     col = collect([value_dir])

@@ -1,4 +1,4 @@
-"""The run directory (res_core.rundir): metrics reader and writer with torn lines, atomic checkpoint
+"""The run directory (res_core.app.rundir): metrics reader and writer with torn lines, atomic checkpoint
 on a full disk, resume checks, foreign --out directories, extension = fresh run, the memory check
 and the sweep's cross-invocation rule. In-process, with the tiny fake task of test_train."""
 from __future__ import annotations
@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from res_core import rundir, sweep
-from res_core.cli import build_config, res_train_main
-from res_core.learn import Learner, TrainConfig, resolve
-from res_core.learn.buffer import ReplayBuffer, replay_buffer_bytes
-from res_core.learn.config import ConfigError, check_memory, network_parameter_count
-from res_core.rundir import RunDirError, RunDirWarning
-from res_core.train import train
+from res_core.app import rundir, sweep
+from res_core.app.cli import build_config, res_train_main
+from res_core.app import Learner, TrainConfig, resolve
+from res_core.app.buffer import ReplayBuffer, replay_buffer_bytes
+from res_core.app.config import ConfigError, check_memory, network_parameter_count
+from res_core.app.rundir import RunDirError, RunDirWarning
+from res_core.app.loop import train
 from test_train import fake_make_env, strip_timing, tiny_cfg
 
 
@@ -297,7 +297,7 @@ def test_sweep_spec_runs_are_checked(tmp_path):
 
 
 def test_preset_labels_cover_every_preset():
-    from res_core.learn import PRESETS
+    from res_core.app import PRESETS
     assert set(rundir.PRESET_LABELS) == set(PRESETS)
     assert rundir.preset_label("res_qmix") == "RES-QMIX" and rundir.task_label("predator_prey") == "predator-prey"
 
@@ -345,7 +345,7 @@ def test_sweep_records_a_changed_t_max_in_sweep_json(tmp_path, capsys):
 
 def test_normalized_bias_treats_a_float_residue_baseline_as_zero():
     """bias / |baseline|, except where the baseline is what cancelling rewards leave in float32."""
-    from res_core.rundir import ZERO_BASELINE, normalized_bias
+    from res_core.app.rundir import ZERO_BASELINE, normalized_bias
 
     assert normalized_bias(2.0, -4.0) == 0.5
     assert normalized_bias(-1.0, 2e-4) == -5000.0  # small but real: kept

@@ -21,8 +21,8 @@ try:
 except ImportError as e:  # fail loudly, never skip: CI must have the sweep extra
     raise ImportError("tests/test_sweep.py needs Ray: pip install res_core[sweep]") from e
 
-from res_core import sweep
-from res_core.sweep import parse_seeds, res_sweep_main
+from res_core.app import sweep
+from res_core.app.sweep import parse_seeds, res_sweep_main
 
 ENVS = "predator_prey"
 ALGOS = ["qmix", "res_qmix"]

@@ -16,9 +16,9 @@ import pytest
 import torch
 
 import res_core
-from res_core.learn import PRESETS, Learner, TrainConfig, resolve
-from res_core.rundir import RunDirError
-from res_core.train import (
+from res_core.app import PRESETS, Learner, TrainConfig, resolve
+from res_core.app.rundir import RunDirError
+from res_core.app.loop import (
     TIMING_KEYS, StopTraining, derive_seed, epsilon_at, run_episode, run_test_round, train,
 )
 
@@ -136,7 +136,7 @@ def test_outputs_config_checkpoint_plots(tmp_path):
 
 
 def test_res_plot_overlays_runs(tmp_path):
-    from res_core.cli import res_plot_main
+    from res_core.app.cli import res_plot_main
     a = tiny_cfg(tmp_path, "a", t_max=100)
     b = tiny_cfg(tmp_path, "b", t_max=100, algo="qmix")
     train(a, make_env=fake_make_env, plots=False)
@@ -218,7 +218,7 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     pythonpath = os.pathsep.join([str(REPO / "python"), *filter(None, [os.environ.get("PYTHONPATH")])])
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": pythonpath}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "res_core.cli", "--env", "predator_prey", "--algo", "res_qmix", "--t-max", "1000000",
+        [sys.executable, "-m", "res_core.app.cli", "--env", "predator_prey", "--algo", "res_qmix", "--t-max", "1000000",
          "--batch-size", "2", "--log-interval", "25", "--test-interval", "100000", "--test-nepisode", "1", "--save-interval", "100000",
          "--no-progress", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(tmp_path))
@@ -239,7 +239,7 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
 
 
 def test_cli_errors_before_anything_starts(tmp_path, capsys):
-    from res_core.cli import res_train_main
+    from res_core.app.cli import res_train_main
     assert res_train_main(["--env", "nope", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "unknown env 'nope'" in err and "predator_prey" in err
@@ -309,7 +309,7 @@ FAULTS_AFTER_REUSE = """
 import resource, sys
 import numpy as np
 if sys.argv[1] == "keep":
-    from res_core.train import keep_freed_memory
+    from res_core.app.loop import keep_freed_memory
     keep_freed_memory()
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt

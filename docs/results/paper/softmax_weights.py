@@ -20,12 +20,12 @@ import numpy as np
 import torch
 
 import res_core
-from res_core import rundir
-from res_core.envs.paper import PaperVecEnv, make_paper_opponent
-from res_core.learn.config import from_dict, upgrade_saved_config
-from res_core.learn.learner import Learner
-from res_core.report.labels import label
-from res_core.train import paper_to_world, run_paper_episodes
+from res_core.app import rundir
+from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent
+from res_core.app.config import from_dict, upgrade_saved_config
+from res_core.app.learner import Learner
+from res_core.app.report.labels import label
+from res_core.app.loop import paper_to_world, run_paper_episodes
 
 T = 25  # the paper suite's episode limit
 

@@ -19,8 +19,8 @@ import math
 
 import numpy as np
 
-from res_core import report
-from res_core.report.labels import label
+from res_core.app import report
+from res_core.app.report.labels import label
 
 T = 25  # the paper suite's episode limit
 

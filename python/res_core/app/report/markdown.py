@@ -11,13 +11,13 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from res_core.provenance import describe_commits
-from res_core.report.aggregate import (Collection, Run, collect, final_table, final_values, groups,
+from res_core.app.provenance import describe_commits
+from res_core.app.report.aggregate import (Collection, Run, collect, final_table, final_values, groups,
                                        second_half_values)
-from res_core.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
+from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
-from res_core.report.labels import ABLATION, label, method_key, task_label
-from res_core.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
+from res_core.app.report.labels import ABLATION, label, method_key, task_label
+from res_core.app.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
 
 REPORT = "REPORT.md"
 FIG_DIR = "figures"

@@ -2,7 +2,7 @@
 baselines (the paper's figure 9: the return cut at the 25-step limit, and the true value of the
 episode continued past it), normalized bias against both, mean normalized return across tasks
 (figure 7) and the RES / RE / S / QMIX ablation (figure 10). Bands are the ``confidence`` Student-t intervals of
-:mod:`res_core.report.stats`, and every title that names the level says it (``level_text``).
+:mod:`res_core.app.report.stats`, and every title that names the level says it (``level_text``).
 """
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from res_core.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
-from res_core.report.labels import ABLATION, label, method_key, task_label
-from res_core.report.stats import level_text
-from res_core.rundir import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
+from res_core.app.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
+from res_core.app.report.labels import ABLATION, label, method_key, task_label
+from res_core.app.report.stats import level_text
+from res_core.app.rundir import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
 
 
 def _plt():

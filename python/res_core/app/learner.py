@@ -22,11 +22,11 @@ from typing import Any
 import torch
 
 import res_core
-from res_core.learn.buffer import EpisodeBatch
-from res_core.learn.config import TrainConfig
-from res_core.learn.flat_rmsprop import FlatRMSprop
+from res_core.app.buffer import EpisodeBatch
+from res_core.app.config import TrainConfig
+from res_core.app.flat_rmsprop import FlatRMSprop
 from res_core.nn import QMixer, RNNAgent, VDNMixer
-from res_core.rundir import normalized_bias
+from res_core.app.rundir import normalized_bias
 
 
 class NonFiniteLossError(RuntimeError):
@@ -240,7 +240,7 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
     true_return the mean over the same steps of the discounted return actually collected from t,
     R_t = sum_{k >= t} gamma^(k-t) r_k (res_core.discounted_returns), cut at the episode's end;
     bias = q_estimate - true_return; normalized_bias = bias / |true_return| (None when true_return is 0:
-    res_core.rundir.normalized_bias).
+    res_core.app.rundir.normalized_bias).
 
     continued_reward, continued_mask (E, T + H): the same episodes' team rewards continued H steps
     past the time limit with the same greedy policy (issue 12). Q_tot bootstraps through the limit,

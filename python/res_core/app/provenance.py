@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import platform
 import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Optional
@@ -34,7 +35,7 @@ def git_commit(package_dir: Optional[Path] = None) -> Optional[dict[str, Any]]:
     (not a checkout, git missing). ``dirty``: tracked files differ from the commit (untracked files
     do not count)."""
     if package_dir is None:
-        package_dir = Path(__file__).resolve().parent
+        package_dir = Path(__file__).resolve().parents[1]  # res_core/, above app/
     top_text = _git(package_dir, "rev-parse", "--show-toplevel")
     if not top_text:
         return None
@@ -49,11 +50,13 @@ def git_commit(package_dir: Optional[Path] = None) -> Optional[dict[str, Any]]:
 
 
 def dependency_versions() -> dict[str, str]:
-    """Python's and the installed RECORDED_DISTRIBUTIONS' versions."""
+    """Python's and the installed RECORDED_DISTRIBUTIONS' versions (an imported module's own
+    ``__version__`` where it has one: torch's carries its build, e.g. ``+cu132``)."""
     versions = {"python": platform.python_version()}
     for name in RECORDED_DISTRIBUTIONS:
+        module_version = getattr(sys.modules.get(name), "__version__", None)
         try:
-            versions[name] = metadata.version(name)
+            versions[name] = str(module_version) if module_version else metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
     return versions

@@ -1,7 +1,7 @@
 """Static interface sizes shared by every environment suite (mpe2 adapters and the paper tasks).
 
 This module has no third-party imports beyond the standard library, so the paper suite
-(:mod:`res_core.envs.paper`) can use :class:`EnvInfo` without importing mpe2.
+(:mod:`res_core.app.envs.paper`) can use :class:`EnvInfo` without importing mpe2.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from res_core.envs.paper.tasks import get_task
-from res_core.envs.paper.vec_env import check_actions
+from res_core.app.envs.paper.tasks import get_task
+from res_core.app.envs.paper.vec_env import check_actions
 
 __all__ = ["ACTION_ORDERS", "world_actions"]
 

@@ -6,7 +6,7 @@ run is linearly interpolated on it inside its own range and is missing (NaN) out
 extrapolated), so runs of unequal length are averaged over the seeds present at each step. Test-round
 metrics (test return, value estimates) are taken at the step of their test round (``test_t_env``).
 
-Every file is read by :func:`read_dir_files` (metrics through ``res_core.rundir.read_metrics``).
+Every file is read by :func:`read_dir_files` (metrics through ``res_core.app.rundir.read_metrics``).
 """
 from __future__ import annotations
 
@@ -18,14 +18,14 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from res_core.learn.config import upgrade_saved_config
-from res_core.report.labels import method_key
-from res_core.report.stats import mean_ci, t_quantile, two_sided_quantile
-from res_core.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
-from res_core.rundir import CONFIG, normalized_bias, read_metrics
-from res_core.rundir import SWEEP_SPEC as MANIFEST
+from res_core.app.config import upgrade_saved_config
+from res_core.app.report.labels import method_key
+from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
+from res_core.app.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
+from res_core.app.rundir import CONFIG, normalized_bias, read_metrics
+from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 
-#: Test-round metrics, taken at their ``test_t_env`` (res_core.rundir owns the list).
+#: Test-round metrics, taken at their ``test_t_env`` (res_core.app.rundir owns the list).
 TEST_KEYS = TEST_ROUND_KEYS
 #: The columns of :func:`final_table` (each a (mean, half-width, n) over seeds): the estimate against
 #: the return cut at the limit (every test round) and against the continued true value (sparse).
@@ -106,7 +106,7 @@ class DirFiles:
 
 def read_dir_files(directory: str | Path) -> DirFiles:
     """The one place res-report reads run-directory files: config.json, metrics.jsonl (through
-    ``res_core.sweep.read_metrics``) and sweep.json of ``directory``. Missing or malformed files read
+    ``res_core.app.sweep.read_metrics``) and sweep.json of ``directory``. Missing or malformed files read
     as None / no rows; nothing raises."""
     directory = Path(directory)
 

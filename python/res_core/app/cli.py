@@ -7,7 +7,7 @@
     res-plot runs/pp-res-s0 runs/pp-qmix-s0 --out plots/pp --log-scale
 
 Every TrainConfig field is an option (``--field-name``); ``res-train --help`` lists them with their
-documentation. Also runnable as ``python -m res_core.cli``.
+documentation. Also runnable as ``python -m res_core.app.cli``.
 """
 from __future__ import annotations
 
@@ -19,12 +19,12 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterator, NoReturn, Optional, Sequence
 
-from res_core import rundir
-from res_core.learn.config import (
+from res_core.app import rundir
+from res_core.app.config import (
     FIELDS, ConfigError, describe_presets, env_names, field_docs, field_type, from_dict, load_json,
     opponent_names, resolve, upgrade_saved_config, validate,
 )
-from res_core.rundir import RESUME_OVERRIDABLE, RunDirError
+from res_core.app.rundir import RESUME_OVERRIDABLE, RunDirError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -172,7 +172,7 @@ def _res_train(argv: Optional[Sequence[str]]) -> int:
         _print_list()
         return 0
 
-    from res_core.train import StopTraining, train
+    from res_core.app.loop import StopTraining, train
 
     print(f"res-train: {cfg.algo} on {cfg.env} (mixer={cfg.mixer}, target={cfg.target}, regularizer={cfg.regularizer}, "
           f"double_q={cfg.double_q}, beta={cfg.res_beta}, lambda={cfg.res_lambda}), seed {cfg.seed}, "
@@ -214,7 +214,7 @@ def _res_plot(argv: Optional[Sequence[str]]) -> int:
         print(f"res-plot: {len(args.labels)} labels for {len(args.runs)} runs", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else (Path(args.runs[0]) / "plots" if len(args.runs) == 1 else Path("plots"))
-    from res_core.plots import plot_runs
+    from res_core.app.plots import plot_runs
     try:
         paths = plot_runs(args.runs, out, log_scale=args.log_scale, labels=args.labels)
     except RunDirError as e:
@@ -224,7 +224,7 @@ def _res_plot(argv: Optional[Sequence[str]]) -> int:
     return 0
 
 
-def main() -> None:  # python -m res_core.cli [plot] ...
+def main() -> None:  # python -m res_core.app.cli [plot] ...
     argv = sys.argv[1:]
     if argv and argv[0] == "plot":
         sys.exit(res_plot_main(argv[1:]))

@@ -23,8 +23,8 @@ from typing import Optional, Union
 import numpy as np
 import torch
 
-from res_core.envs.paper.tasks import SCENARIO_OF, get_task
-from res_core.envs.opponents import ARENA_SOFT_EDGE, EVADER_DANGER_RADIUS, EVADER_SCRIPTED_PROB, PREY_FLEE_PROB
+from res_core.app.envs.paper.tasks import SCENARIO_OF, get_task
+from res_core.app.envs.opponents import ARENA_SOFT_EDGE, EVADER_DANGER_RADIUS, EVADER_SCRIPTED_PROB, PREY_FLEE_PROB
 
 __all__ = [
     "OPPONENT_DATA_DIR", "PAPER_OPPONENT_NAMES", "PAPER_TASKS",
@@ -185,7 +185,7 @@ def _move_toward(direction: np.ndarray) -> np.ndarray:
 
 
 def _edge_push(pos: np.ndarray) -> np.ndarray:
-    """(..., 2) push back towards the arena beyond ARENA_SOFT_EDGE (as res_core.envs.opponents)."""
+    """(..., 2) push back towards the arena beyond ARENA_SOFT_EDGE (as res_core.app.envs.opponents)."""
     return -np.sign(pos) * np.clip(np.abs(pos) - ARENA_SOFT_EDGE, 0.0, None) * 10.0
 
 
@@ -198,7 +198,7 @@ def _flee(pos: np.ndarray, threats_rel: np.ndarray) -> np.ndarray:
 
 
 class ScriptedOpponents:
-    """The scripted opponents of ``res_core.envs.opponents``, on the paper observation layouts (spec 3)
+    """The scripted opponents of ``res_core.app.envs.opponents``, on the paper observation layouts (spec 3)
     and the fork encoding, vectorised over N:
 
     * predator_prey prey (14): with prob PREY_FLEE_PROB flee the nearest predator ([8:14]) with the

@@ -13,19 +13,19 @@ covert_communication   simple_crypto     Bob 1, Alice 2          Eve 0
 =====================  ================  =====================  ===================
 
 >>> import numpy as np
->>> from res_core.envs.paper import PaperVecEnv
+>>> from res_core.app.envs.paper import PaperVecEnv
 >>> env = PaperVecEnv("predator_prey", 8)
 >>> env.reset(np.arange(8))
 >>> env.get_obs().shape, env.get_state().shape
 ((8, 3, 16), (8, 62))
 """
 
-from res_core.envs.paper.actions import ACTION_ORDERS, world_actions
-from res_core.envs.paper.baselines import RandomTeamEpisodes, random_team_episodes
-from res_core.envs.paper.replay import replay
-from res_core.envs.paper.tasks import SCENARIO_OF, TASK_NAMES, PaperTask, get_task
-from res_core.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
-from res_core.envs.paper.opponent_policies import PAPER_OPPONENT_NAMES, load_opponents, make_paper_opponent
+from res_core.app.envs.paper.actions import ACTION_ORDERS, world_actions
+from res_core.app.envs.paper.baselines import RandomTeamEpisodes, random_team_episodes
+from res_core.app.envs.paper.replay import replay
+from res_core.app.envs.paper.tasks import SCENARIO_OF, TASK_NAMES, PaperTask, get_task
+from res_core.app.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
+from res_core.app.envs.paper.opponent_policies import PAPER_OPPONENT_NAMES, load_opponents, make_paper_opponent
 
 __all__ = [
     "ACTION_ORDERS",

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from res_core.envs.paper import physics
+from res_core.app.envs.paper import physics
 
 __all__ = [
     "TASK_NAMES",

@@ -17,11 +17,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Optional
 
-from res_core import rundir
+from res_core.app import rundir
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
-    """The rows of RUN_DIR/metrics.jsonl (res_core.rundir.read_metrics; RunDirError if missing)."""
+    """The rows of RUN_DIR/metrics.jsonl (res_core.app.rundir.read_metrics; RunDirError if missing)."""
     return rundir.read_metrics(run_dir, missing_ok=False)
 
 

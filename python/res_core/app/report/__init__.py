@@ -50,12 +50,12 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from res_core.report.aggregate import (Collection, Curve, DirFiles, Run, align, collect, curve, final_table,
+from res_core.app.report.aggregate import (Collection, Curve, DirFiles, Run, align, collect, curve, final_table,
                                        final_values, groups, load_run, normalized_return_curves, read_dir_files,
                                        second_half_values, smooth_series)
-from res_core.report.labels import label, task_label
-from res_core.report.markdown import FIG_DIR, REPORT, write_report
-from res_core.report.stats import level_text, mean_ci, quantile_text, t_cdf, t_quantile, welch_diff_ci
+from res_core.app.report.labels import label, task_label
+from res_core.app.report.markdown import FIG_DIR, REPORT, write_report
+from res_core.app.report.stats import level_text, mean_ci, quantile_text, t_cdf, t_quantile, welch_diff_ci
 
 __all__ = ["Collection", "Curve", "DirFiles", "Run", "align", "collect", "curve", "final_table", "final_values",
            "groups", "label", "level_text", "load_run", "mean_ci", "normalized_return_curves", "quantile_text",

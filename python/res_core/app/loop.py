@@ -1,7 +1,7 @@
 """Train the RES family (and its baselines) on a multi-agent particle task: one readable loop.
 
-    from res_core.learn import TrainConfig, resolve
-    from res_core.train import train
+    from res_core.app import TrainConfig, resolve
+    from res_core.app.loop import train
     train(resolve(TrainConfig(env="predator_prey", algo="res_qmix", t_max=20_000, out="runs/pp")))
 
 The loop, per rollout:
@@ -22,7 +22,7 @@ The loop, per rollout:
 On t_max, Ctrl-C or SIGTERM: a final checkpoint, a final metrics line (marked "final", dropped on
 resume), the plots. A non-finite loss stops the run and keeps the last good checkpoint.
 
-The run directory (its files, the writer's lock, the resume checks) is owned by res_core.rundir:
+The run directory (its files, the writer's lock, the resume checks) is owned by res_core.app.rundir:
 one process at a time writes it, a fresh run refuses a directory that is not a run of ours, and a
 resume refuses a checkpoint whose config differs from the run's.
 
@@ -47,11 +47,11 @@ import numpy as np
 import torch
 
 import res_core
-from res_core import provenance, rundir
-from res_core.learn.buffer import EpisodeBatch, EpisodeRecorder, ReplayBuffer
-from res_core.learn.config import TrainConfig, check_memory, upgrade_saved_config, validate
-from res_core.learn.learner import Learner, NonFiniteLossError, value_estimates
-from res_core.rundir import (  # noqa: F401 - re-exported under their old names
+from res_core.app import provenance, rundir
+from res_core.app.buffer import EpisodeBatch, EpisodeRecorder, ReplayBuffer
+from res_core.app.config import TrainConfig, check_memory, upgrade_saved_config, validate
+from res_core.app.learner import Learner, NonFiniteLossError, value_estimates
+from res_core.app.rundir import (  # noqa: F401 - re-exported under their old names
     CHECKPOINT, CHECKPOINT_FORMAT, CONFIG, DONE, METRICS, TIMING_KEYS, MetricsWriter, RunDirError,
 )
 
@@ -179,7 +179,7 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
     over the available actions), sticks with default_rng([sticky_seeds[e], 0]) and its opponent draws
     from opponent.reset(opponent_seeds). ``explore_seeds`` None: greedy.
     """
-    from res_core.envs.paper.opponent_policies import draw_per_episode
+    from res_core.app.envs.paper.opponent_policies import draw_per_episode
 
     seeds = np.asarray(env_seeds, np.int64)  # (N,)
     N, T, info = len(seeds), int(n_steps), env.info
@@ -246,7 +246,7 @@ def run_paper_episodes(env, agent, opponent, to_world: Callable[[np.ndarray, np.
 
 def paper_to_world(cfg: TrainConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """(learner_actions (N, nL), opponent_actions (N, nO)) -> world actions (N, Na), in cfg.action_order."""
-    from res_core.envs.paper import world_actions
+    from res_core.app.envs.paper import world_actions
     return lambda learner, opp: world_actions(cfg.env, learner, opp, action_order=cfg.action_order)
 
 
@@ -312,12 +312,12 @@ def write_config(out: Path, cfg: TrainConfig, t_env: int = 0) -> None:
 
 # ----------------------------------------------------------------------------- the loop
 def _default_make_env(cfg: TrainConfig, seed: int):
-    from res_core.envs import make_env
+    from res_core.app.envs import make_env
     return make_env(cfg.env, opponent=cfg.opponent, sticky_prob=cfg.sticky_prob, seed=seed)
 
 
 def _default_make_vec_env(cfg: TrainConfig, n_envs: int, episode_limit: Optional[int]):
-    from res_core.envs.paper import PaperVecEnv
+    from res_core.app.envs.paper import PaperVecEnv
     return PaperVecEnv(cfg.env, n_envs, episode_limit=episode_limit)
 
 
@@ -367,9 +367,9 @@ def train(cfg: TrainConfig, *, resume: bool = False,
           make_vec_env: Optional[Callable[[TrainConfig, int, Optional[int]], Any]] = None,
           stop_after_episodes: Optional[int] = None, plots: bool = True,
           learner_cls: type[Learner] = Learner) -> TrainResult:
-    """Train with a resolved config (``res_core.learn.resolve``); ``resume`` continues cfg.out.
+    """Train with a resolved config (``res_core.app.resolve``); ``resume`` continues cfg.out.
 
-    ``make_env(cfg, seed)`` builds an mpe2-suite environment (default: res_core.envs.make_env);
+    ``make_env(cfg, seed)`` builds an mpe2-suite environment (default: res_core.app.envs.make_env);
     ``make_vec_env(cfg, n_envs, episode_limit)`` a paper-suite PaperVecEnv of n_envs environments
     (episode_limit None: no limit, for the test episodes continued past it).
     ``learner_cls`` is the learner to build: a ``Learner`` subclass with its constructor, e.g. an
@@ -399,7 +399,7 @@ def train(cfg: TrainConfig, *, resume: bool = False,
 
     # --- environments, learner, buffer ---
     if paper:
-        from res_core.envs.paper.opponent_policies import make_paper_opponent
+        from res_core.app.envs.paper.opponent_policies import make_paper_opponent
         envs = RunEnvs(
             paper=True,
             env=make_vec_env(cfg, cfg.batch_size_run, EPISODE_LIMIT),
@@ -645,7 +645,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, out: Path, ckpt_path: Path, en
     plot_paths: list[Path] = []
     if plots:
         try:
-            from res_core.plots import plot_runs
+            from res_core.app.plots import plot_runs
             plot_paths = plot_runs([out], out / rundir.PLOTS)
         except ImportError as e:  # matplotlib missing: training results are still complete
             print(f"res-train: no plots ({e}); install matplotlib and run res-plot {out}", file=sys.stderr)

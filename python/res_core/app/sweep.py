@@ -14,14 +14,14 @@ on one node, ``ray start --address=HEAD:6379`` on the others, then ``--address H
 ``--address auto`` on the head). On a cluster ``--out`` must be on a filesystem every node sees.
 
 Re-running the same command is how a sweep is continued: a run is *finished* when it reached
-t_max (``res_core.rundir.is_finished``) and is skipped; a run with a checkpoint that is not finished
+t_max (``res_core.app.rundir.is_finished``) and is skipped; a run with a checkpoint that is not finished
 is continued with ``res-train --resume RUN_DIR --t-max N``; a run directory without a checkpoint
 (killed before its first checkpoint) is started afresh. Raising ``--t-max`` and re-running extends
 every run (exactly: an extended run equals a fresh run to the new budget); the change is printed and
 recorded in ``sweep.json``. A re-run whose pass-through options would give an existing run other
 settings than its ``config.json`` is refused (exit code 2), naming the runs and settings: a sweep
 never mixes settings across invocations. Only the resume-overridable options
-(``res_core.rundir.RESUME_OVERRIDABLE``) may change.
+(``res_core.app.rundir.RESUME_OVERRIDABLE``) may change.
 
 While it runs, a summary of the runs done / running / queued / failed with their latest returns is
 printed every ``--refresh`` seconds and written to ``OUT/sweep_status.json``. A failed run is
@@ -49,8 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from res_core import rundir
-from res_core.rundir import (  # noqa: F401 - the run directory's names and readers, re-exported
+from res_core.app import rundir
+from res_core.app.rundir import (  # noqa: F401 - the run directory's names and readers, re-exported
     ATTEMPT, CHECKPOINT, CONFIG, METRICS, TRAIN_LOG, RunDirError, is_finished, last_metrics, read_metrics, run_state,
 )
 
@@ -111,7 +111,7 @@ def train_args(spec: RunSpec, t_max: int, extra: Sequence[str], state: str) -> l
     """The res-train arguments for one run (without the program)."""
     if state == "resume":
         # The rest comes from config.json (check_existing_runs made sure it equals what extra gives).
-        from res_core.cli import parse_overrides, to_argv
+        from res_core.app.cli import parse_overrides, to_argv
 
         keep = {k: v for k, v in parse_overrides(extra).items() if k in rundir.RESUME_OVERRIDABLE and k != "t_max"}
         return ["--resume", str(spec.dir), "--t-max", str(t_max), *to_argv(keep)]
@@ -132,8 +132,8 @@ def check_existing_runs(specs: Sequence[RunSpec], t_max: int, extra: Sequence[st
     (the message names the settings), or whose config.json is unreadable; and {run name: [old t_max,
     new t_max]} for the runs this invocation extends (or whose t_max it lowers).
     """
-    from res_core.cli import build_config
-    from res_core.learn.config import ConfigError
+    from res_core.app.cli import build_config
+    from res_core.app.config import ConfigError
 
     problems: list[str] = []
     t_changes: dict[str, list[int]] = {}
@@ -218,7 +218,7 @@ def execute_run(args: list[str], run_dir: str, t_max: int, train_cmd: Optional[l
     """
     rd = Path(run_dir)
     rd.mkdir(parents=True, exist_ok=True)
-    cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "res_core.cli"]
+    cmd = list(train_cmd) if train_cmd else [sys.executable, "-m", "res_core.app.cli"]
     cmd += args
     attempt = {**(attempt_meta or {}), "host": socket.gethostname(), "started": time.time(), "started_iso": _now(),
                "cmd": cmd}
@@ -385,7 +385,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="niceness of the res-train processes (default: that of res-sweep; Ray's workers run at 15)")
     p.add_argument("--dry-run", action="store_true", help="print what each run would do, start nothing")
     p.add_argument("--train-cmd", default=None,
-                   help="command that runs res-train (default: '<python> -m res_core.cli' of the Ray worker)")
+                   help="command that runs res-train (default: '<python> -m res_core.app.cli' of the Ray worker)")
     return p
 
 
@@ -399,7 +399,7 @@ def _check_passthrough(extra: list[str]) -> Optional[str]:
 
 def _validate_names(envs: list[str], algos: list[str]) -> Optional[str]:
     try:
-        from res_core.learn.config import PRESETS, env_names
+        from res_core.app.config import PRESETS, env_names
     except Exception:  # noqa: BLE001 - the trainer is not importable here: let res-train judge
         return None
     errs = []

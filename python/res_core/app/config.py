@@ -21,14 +21,14 @@ import textwrap
 from dataclasses import dataclass
 from typing import Any, Optional
 
-from res_core import rundir
+from res_core.app import rundir
 
 MIXERS = ("qmix", "vdn")
 TARGETS = ("max", "subspace", "full", "agentwise")
 REGULARIZERS = ("none", "re", "re_plus")
 BACKENDS = ("auto", "rust", "torch")
 
-# The contract of res_core.envs; the real names are taken from the module when it is importable.
+# The contract of res_core.app.envs; the real names are taken from the module when it is importable.
 _FALLBACK_ENV_NAMES = ("predator_prey", "physical_deception", "world", "covert_communication")
 _FALLBACK_OPPONENT_NAMES = ("scripted", "random")
 ENV_SUITES = ("paper", "mpe2")
@@ -36,7 +36,7 @@ ACTION_ORDERS = ("by_role", "authors")
 #: true_value_recurrent: how the DRQN's recurrent state runs in the continuation past the limit.
 TRUE_VALUE_RECURRENT = ("restart", "carry")
 RUNNERS = ("episode", "parallel")
-#: The paper suite's opponents (res_core.envs.paper.opponent_policies.PAPER_OPPONENT_NAMES).
+#: The paper suite's opponents (res_core.app.envs.paper.opponent_policies.PAPER_OPPONENT_NAMES).
 PAPER_OPPONENT_NAMES = ("maddpg", "scripted", "random")
 #: Default opponent and batch_size_run of each suite.
 SUITE_DEFAULT_OPPONENT = {"paper": "maddpg", "mpe2": "scripted"}
@@ -47,7 +47,7 @@ TRUE_VALUE_TAIL = 0.01
 
 def env_names() -> tuple[str, ...]:
     try:
-        from res_core.envs import ENV_NAMES
+        from res_core.app.envs import ENV_NAMES
     except ImportError:  # environment layer not installed / importable
         return _FALLBACK_ENV_NAMES
     return tuple(ENV_NAMES)
@@ -57,7 +57,7 @@ def opponent_names(env_suite: str = "mpe2") -> tuple[str, ...]:
     if env_suite == "paper":
         return PAPER_OPPONENT_NAMES
     try:
-        from res_core.envs import OPPONENT_NAMES
+        from res_core.app.envs import OPPONENT_NAMES
     except ImportError:
         return _FALLBACK_OPPONENT_NAMES
     return tuple(OPPONENT_NAMES)
@@ -120,7 +120,7 @@ class TrainConfig:
     algo: str = "res_qmix"
     """Preset (res-train --list): mixer + target operator + regularizer."""
     env_suite: str = "paper"
-    """Task implementation: paper (the authors' MPE fork as they trained it, batched: res_core.envs.paper) or mpe2 (PettingZoo's mpe2, one environment at a time)."""
+    """Task implementation: paper (the authors' MPE fork as they trained it, batched: res_core.app.envs.paper) or mpe2 (PettingZoo's mpe2, one environment at a time)."""
     opponent: Optional[str] = None
     """Policy of the opponents that do not learn. paper suite: maddpg (the authors' pretrained networks, default), scripted or random; mpe2 suite: scripted (default) or random."""
     action_order: str = "by_role"
@@ -484,7 +484,7 @@ def check_memory(cfg: TrainConfig, n_agents: int, n_actions: int, obs_dim: int, 
     target agent and mixer, gradients and RMSprop state: 4 copies of their float32 parameters,
     ``network_parameter_count``) must fit in ``memory_bytes`` (default: this machine's memory).
     """
-    from res_core.learn.buffer import replay_buffer_bytes
+    from res_core.app.buffer import replay_buffer_bytes
 
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
     if memory is None:

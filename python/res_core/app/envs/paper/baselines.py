@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from res_core.envs.paper.actions import world_actions
-from res_core.envs.paper.opponent_policies import draw_per_episode, make_paper_opponent
-from res_core.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
+from res_core.app.envs.paper.actions import world_actions
+from res_core.app.envs.paper.opponent_policies import draw_per_episode, make_paper_opponent
+from res_core.app.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
 
 __all__ = ["RandomTeamEpisodes", "random_team_episodes"]
 
@@ -26,7 +26,7 @@ class RandomTeamEpisodes:
     Attributes:
         returns: (E,) float64, the undiscounted team return (sum of the T team rewards).
         world_actions: (E, T, Na) int64, what every world agent executed (world order, fork encoding),
-            e.g. for :func:`res_core.envs.paper.replay`.
+            e.g. for :func:`res_core.app.envs.paper.replay`.
     """
 
     returns: np.ndarray
@@ -50,7 +50,7 @@ def random_team_episodes(task: str, seeds: np.ndarray, *, opponent: str = "maddp
         task: a paper task name (predator_prey, physical_deception, world, covert_communication).
         seeds: (E,) int, one per episode.
         opponent: maddpg (the paper's), scripted or random.
-        action_order: by_role or authors (see :func:`res_core.envs.paper.world_actions`).
+        action_order: by_role or authors (see :func:`res_core.app.envs.paper.world_actions`).
         n_steps: steps per episode (the paper's 25).
     """
     seeds = np.asarray(seeds)

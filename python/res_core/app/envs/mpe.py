@@ -3,7 +3,7 @@
 A :class:`TeamEnv` wraps one mpe2 ``parallel_env`` (discrete actions,
 ``max_cycles=25``). The *controlled team* is driven through ``step(actions)``;
 the remaining agents (*opponents*) are driven by a fixed policy from
-:mod:`res_core.envs.opponents`.
+:mod:`res_core.app.envs.opponents`.
 
 =====================  =====================  ==========================  ==================
 name                   mpe2 task              controlled team             opponents
@@ -82,8 +82,8 @@ def _installed_mpe2_version() -> str | None:
 _check_mpe2_version(_installed_mpe2_version())
 from mpe2 import simple_adversary_v3, simple_crypto_v3, simple_tag_v3, simple_world_comm_v3  # noqa: E402
 
-from res_core.envs.opponents import OPPONENT_NAMES, OpponentPolicy, make_opponent
-from res_core.envs.spec import EnvInfo
+from res_core.app.envs.opponents import OPPONENT_NAMES, OpponentPolicy, make_opponent
+from res_core.app.envs.spec import EnvInfo
 
 __all__ = [
     "ENV_NAMES",

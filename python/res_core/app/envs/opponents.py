@@ -7,7 +7,7 @@ not distributed; this module replaces them with small hand-written policies
 Every policy is decentralised: it acts on the *raw mpe2 observation* of each
 opponent agent only (never on hidden simulator state), and all of its
 randomness comes from the ``numpy.random.Generator`` handed to
-:meth:`OpponentPolicy.reset`, which :class:`res_core.envs.TeamEnv` derives from
+:meth:`OpponentPolicy.reset`, which :class:`res_core.app.envs.TeamEnv` derives from
 the episode seed.
 
 Movement actions follow mpe2's discrete convention::
@@ -320,7 +320,7 @@ def make_opponent(
     """Build the opponent policy ``opponent`` for task ``env_name``.
 
     Args:
-        env_name: one of ``res_core.envs.ENV_NAMES``.
+        env_name: one of ``res_core.app.envs.ENV_NAMES``.
         opponent: one of ``OPPONENT_NAMES``.
         agent_names: the opponent agents' mpe2 names.
         n_actions: mpe2 action-space size of each opponent agent.

@@ -1,6 +1,0 @@
-"""``python -m res_core.report``: the same as ``res-report``."""
-import sys
-
-from res_core.report import res_report_main
-
-sys.exit(res_report_main())
