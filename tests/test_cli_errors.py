@@ -23,8 +23,6 @@ import torch
 from res_core.app.cli import build_config, res_plot_main, res_train_main
 from res_core.app.loop import train
 
-REPO_PYTHON = str(Path(__file__).resolve().parents[1] / "python")
-
 # The mpe2 suite steps one 25-step episode at a time, which the step counts below rely on; the
 # run-directory rules are the same for both suites.
 TINY = ["--env-suite", "mpe2", "--algo", "res_qmix", "--t-max", "50", "--batch-size", "1", "--buffer-size", "4", "--test-nepisode", "1",
@@ -33,9 +31,8 @@ TINY = ["--env-suite", "mpe2", "--algo", "res_qmix", "--t-max", "50", "--batch-s
 
 
 def _env() -> dict[str, str]:
-    """The subprocess imports this checkout's res_core, whatever the working directory."""
-    path = os.environ.get("PYTHONPATH")
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": REPO_PYTHON + (os.pathsep + path if path else "")}
+    """The interpreter's own environment: the subprocess finds res_core the way a user's shell does."""
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+from res_core.app.collect import collect
+from res_core.app.controller import Controller
+from res_core.app.envs.paper.team_env import PaperTeamEnv
 from res_core.app import Learner, TrainConfig, resolve
 from res_core.app.flat_rmsprop import FlatRMSprop
-from res_core.app.loop import run_paper_episodes
 
 LR, ALPHA, EPS, CLIP = 5e-4, 0.99, 1e-5, 10.0
 
@@ -126,12 +127,10 @@ def test_bad_use_is_a_clear_error():
 
 
 def paper_batches(learner: Learner, n: int) -> list:
-    env = PaperVecEnv("predator_prey", 4)
-    opp = make_paper_opponent("predator_prey", "maddpg")
-    to_world = lambda a, o: world_actions("predator_prey", a, o, action_order="by_role")  # noqa: E731
-    return [run_paper_episodes(env, learner.agent, opp, to_world, env_seeds=np.arange(4) + 4 * i,
-                               opponent_seeds=np.arange(4), explore_seeds=np.arange(4) + 4 * i,
-                               n_steps=25, epsilon=0.8).batch for i in range(n)]
+    env = PaperTeamEnv("predator_prey", 4)
+    controller = Controller(learner.agent, 4)
+    return [collect(env, controller, np.arange(4) + 4 * i, explore_seeds=np.arange(4) + 4 * i, epsilon=0.8).batch
+            for i in range(n)]
 
 
 def test_learner_trains_bit_identically_to_the_torch_optimiser(tmp_path):

@@ -64,7 +64,7 @@ def test_abi3_floor_matches_requires_python():
 
 @pytest.mark.parametrize("found", ["1.2.0", "1.0.0", "2.0", None, "weird"])
 def test_unsupported_mpe2_is_refused_with_the_supported_range(found):
-    from res_core.app.envs.mpe import UnsupportedMPE2Error, _check_mpe2_version
+    from res_core.app.envs.mpe2 import UnsupportedMPE2Error, _check_mpe2_version
 
     with pytest.raises(UnsupportedMPE2Error, match=r"mpe2 >=1\.1,<1\.2"):
         _check_mpe2_version(found)
@@ -72,7 +72,7 @@ def test_unsupported_mpe2_is_refused_with_the_supported_range(found):
 
 @pytest.mark.parametrize("found", ["1.1.0", "1.1.1", "1.1.7"])
 def test_supported_mpe2_is_accepted(found):
-    from res_core.app.envs.mpe import _check_mpe2_version
+    from res_core.app.envs.mpe2 import _check_mpe2_version
 
     _check_mpe2_version(found)  # no exception
 
@@ -99,11 +99,10 @@ def test_the_paper_suite_imports_without_mpe2():
         "from res_core.app import TrainConfig, resolve\n"
         "print(resolve(TrainConfig(out='x')).env_suite)\n"
         "try:\n"
-        "    from res_core.app.envs import make_env\n"
+        "    from res_core.app.envs.mpe2 import Mpe2TeamEnv\n"
         "except ImportError as e:\n"
         "    print(type(e).__name__, 'mpe2 >=1.1,<1.2' in str(e))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "python")})
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:3] == ["(2, 3, 16)", "paper", "UnsupportedMPE2Error True"], out.stdout

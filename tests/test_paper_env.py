@@ -20,7 +20,7 @@ from res_core.app.envs.paper import (
     world_actions,
 )
 from res_core.app.envs.paper import physics
-from res_core.app.envs.spec import EnvInfo
+from res_core.app.envs.base import EnvInfo
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "paper_mpe")
 TASK_OF = {scenario: task for task, scenario in SCENARIO_OF.items()}

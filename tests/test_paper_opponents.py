@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from res_core.app.envs.paper import PaperVecEnv, get_task, load_opponents, make_paper_opponent
-from res_core.app.envs.paper.opponent_policies import OPPONENT_DATA_DIR, PAPER_TASKS, RandomOpponents, ScriptedOpponents
+from res_core.app.envs.paper.opponent_policies import OPPONENT_DATA_DIR, PAPER_TASKS
 
 DATA = Path(__file__).resolve().parent / "data" / "paper_mpe"
 SETS = [(task, f"{PAPER_TASKS[task]}_opponent.npz") for task in PAPER_TASKS] + [
@@ -95,16 +95,16 @@ def test_maddpg_bad_input():
 def test_random_opponents_per_episode_streams():
     """Uniform over [0, K); an episode's actions depend on its own stream seed only (not on the other
     episodes in the batch, nor on how many steps were drawn)."""
-    opp = RandomOpponents("world")
+    opp = make_paper_opponent("world", "random")
     obs = np.zeros((3, 2, 32), np.float32)
     opp.reset(np.array([7, 8, 9]), n_steps=25)
     batch = np.stack([opp.act(obs, t) for t in range(25)], axis=1)  # (3, 25, 2)
-    alone = RandomOpponents("world")
+    alone = make_paper_opponent("world", "random")
     alone.reset(np.array([8]), n_steps=40)
     single = np.stack([alone.act(obs[:1], t) for t in range(25)], axis=1)  # (1, 25, 2)
     np.testing.assert_array_equal(batch[1:2], single)
     assert not np.array_equal(batch[0], batch[1])
-    big = RandomOpponents("covert_communication")
+    big = make_paper_opponent("covert_communication", "random")
     big.reset(np.arange(4000), n_steps=1)
     counts = np.bincount(big.act(np.zeros((4000, 1, 4), np.float32), 0).ravel(), minlength=4)
     assert counts.sum() == 4000 and (np.abs(counts - 1000) < 4 * np.sqrt(1000 * 0.75)).all()  # 4 sigma
@@ -116,21 +116,21 @@ def test_scripted_opponents_on_hand_built_observations():
     """Fork encoding 1 +x, 2 -x, 3 +y, 4 -y (the reverse of mpe2's)."""
     # physical deception adversary: landmark 1 at (-0.3, 0) is next to good agent 1 -> go -x (2);
     # landmark 0 at (0, 0.02) is within the stop radius and nearest to a good agent -> no-op (0).
-    adv = ScriptedOpponents("physical_deception")
+    adv = make_paper_opponent("physical_deception", "scripted")
     obs = np.array([[[0.5, 0.0, -0.3, 0.0, -0.35, 0.0, 0.9, 0.9]],
                     [[0.0, 0.02, 0.7, 0.7, 0.05, 0.05, -0.9, 0.4]],
                     [[0.0, 0.6, 0.5, 0.5, 0.1, 0.8, -0.5, -0.5]]], np.float32)  # (3, 1, 8)
     adv.reset(np.arange(3), n_steps=1)
     np.testing.assert_array_equal(adv.act(obs, 0)[:, 0], [2, 0, 3])
     # crypto Eve: Alice's symbol j -> bit j mod 2; silence -> a random bit
-    eve = ScriptedOpponents("covert_communication")
+    eve = make_paper_opponent("covert_communication", "scripted")
     comm = np.vstack([np.eye(4), np.zeros((200, 4))]).astype(np.float32)[:, None, :]  # (204, 1, 4)
     eve.reset(np.arange(204), n_steps=1)
     acts = eve.act(comm, 0)[:, 0]
     np.testing.assert_array_equal(acts[:4], [0, 1, 0, 1])
     assert set(acts[4:]) == {0, 1}
     # tag prey at the centre, nearest predator at +x (0.1, 0.02) -> flee -x (action 2) when it flees
-    prey = ScriptedOpponents("predator_prey")
+    prey = make_paper_opponent("predator_prey", "scripted")
     o = np.zeros((2000, 1, 14), np.float32)
     o[:, 0, 8:14] = [0.1, 0.02, 0.0, 0.9, -0.5, -0.8]
     prey.reset(np.arange(2000), n_steps=1)
@@ -138,7 +138,7 @@ def test_scripted_opponents_on_hand_built_observations():
     flee_share = np.mean(a == 2)  # fled (prob 0.5) or picked 2 at random (prob 0.5 / 5)
     assert abs(flee_share - 0.6) < 4 * np.sqrt(0.24 / 2000)
     # world prey: a predator at (0, -0.2) is within 0.5 -> flee +y (3); none near -> nearest food (-0.3, 0) -> 2
-    evader = ScriptedOpponents("world")
+    evader = make_paper_opponent("world", "scripted")
     w = np.zeros((2000, 2, 32), np.float32)
     w[:, :, 6:10] = [-0.3, 0.0, 0.6, 0.6]
     w[:, 0, 14:22] = [0.0, -0.2, 0.9, 0.9, -0.9, 0.9, 0.9, -0.9]

@@ -11,10 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
 from res_core.app import Learner, TrainConfig, resolve
+from res_core.app.collect import collect
 from res_core.app.config import ConfigError, from_dict, true_value_horizon_for, upgrade_saved_config
-from res_core.app.loop import TIMING_KEYS, run_paper_episodes, run_paper_test_round, train
+from res_core.app.controller import Controller
+from res_core.app.envs.base import EnvInfo, EpisodeSeeds, Observation, StepResult, as_episode_seeds
+from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
+from res_core.app.envs.paper.team_env import PaperTeamEnv
+from res_core.app.evaluate import evaluate
+from res_core.app.loop import TIMING_KEYS, train
 
 TASKS = ("predator_prey", "physical_deception", "world", "covert_communication")
 
@@ -52,11 +57,10 @@ def test_n_lockstep_episodes_equal_n_runs_of_one(task, opponent, epsilon, sticky
     to_world = lambda a, o: world_actions(task, a, o, action_order="by_role")  # noqa: E731
     seeds = np.array([11, 12, 13, 14])
 
-    def run(idx):
-        return run_paper_episodes(
-            PaperVecEnv(task, len(idx)), learner.agent, make_paper_opponent(task, opponent), to_world,
-            env_seeds=seeds[idx], opponent_seeds=seeds[idx] + 100, explore_seeds=seeds[idx] + 200,
-            sticky_prob=sticky, sticky_seeds=seeds[idx] + 300, n_steps=25, epsilon=epsilon)
+    def run(idx, explore=True):
+        env = PaperTeamEnv(task, len(idx), opponent=opponent, sticky_prob=sticky)
+        return collect(env, Controller(learner.agent, len(idx)), EpisodeSeeds(seeds[idx], seeds[idx] + 100, seeds[idx] + 300),
+                       explore_seeds=seeds[idx] + 200 if explore else None, epsilon=epsilon)
 
     together = run(np.arange(4))
     alone = [run(np.array([e])) for e in range(4)]
@@ -68,9 +72,7 @@ def test_n_lockstep_episodes_equal_n_runs_of_one(task, opponent, epsilon, sticky
     assert together.batch.obs.shape == (4, 26, info.n_agents, info.obs_dim)
     assert together.batch.filled.sum() == 4 * 25 and together.batch.terminated.sum() == 0
     if epsilon > 0:  # exploration is visible: the joint actions differ from the greedy run's
-        greedy = run_paper_episodes(
-            PaperVecEnv(task, 4), learner.agent, make_paper_opponent(task, opponent), to_world,
-            env_seeds=seeds, opponent_seeds=seeds + 100, n_steps=25)
+        greedy = run(np.arange(4), explore=False)
         assert not np.array_equal(greedy.batch.actions.numpy(), together.batch.actions.numpy())
 
 
@@ -85,9 +87,12 @@ def test_continuation_restarts_the_recurrent_state(restart_every, tmp_path):
     agent = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim).agent
     to_world = lambda a, o: world_actions(task, a, o, action_order="by_role")  # noqa: E731
     seeds = np.array([3, 4])
-    got = run_paper_episodes(PaperVecEnv(task, 2, episode_limit=None), agent, make_paper_opponent(task, "maddpg"),
-                             to_world, env_seeds=seeds, opponent_seeds=seeds, n_steps=T, n_extra_steps=H,
-                             restart_every=restart_every)
+
+    def run(restart):
+        return collect(PaperTeamEnv(task, 2, horizon=T + H), Controller(agent, 2), EpisodeSeeds(seeds, seeds, seeds),
+                       extra_steps=H, restart_every=restart)
+
+    got = run(restart_every)
     for e in range(len(seeds)):
         env, opponent = PaperVecEnv(task, 1, episode_limit=None), make_paper_opponent(task, "maddpg")
         env.reset(seeds[e:e + 1])
@@ -105,8 +110,7 @@ def test_continuation_restarts_the_recurrent_state(restart_every, tmp_path):
             last = act
         np.testing.assert_allclose(got.continued_reward[e], rewards, rtol=0, atol=1e-12)
     if restart_every is not None:  # the restart is visible: the rewards past T differ from a carried run's
-        carried = run_paper_episodes(PaperVecEnv(task, 2, episode_limit=None), agent, make_paper_opponent(task, "maddpg"),
-                                     to_world, env_seeds=seeds, opponent_seeds=seeds, n_steps=T, n_extra_steps=H)
+        carried = run(None)
         np.testing.assert_array_equal(carried.continued_reward[:, :T], got.continued_reward[:, :T])
         assert not np.array_equal(carried.continued_reward[:, T:], got.continued_reward[:, T:])
 
@@ -120,50 +124,30 @@ def test_saved_configs_before_true_value_recurrent_carried_the_state():
 
 
 # ----------------------------------------------------------------------------- true_value by hand
-class ConstantRewardVecEnv:
-    """N copies of a task with reward 1 at every step, one learner (K = 2) and one opponent, no limit."""
+class ConstantRewardTeamEnv:
+    """N copies of a task with reward 1 at every step, one agent (K = 2), running past its limit T."""
 
-    @dataclasses.dataclass(frozen=True)
-    class Info:
-        n_agents: int = 1
-        n_actions: int = 2
-        obs_dim: int = 3
-        state_dim: int = 4
-        episode_limit: None = None
+    can_continue = True
 
-    def __init__(self, n_envs: int):
-        self.info, self.n = self.Info(), n_envs
-        self.opponent_world_idx = np.array([1])
-
-    def reset(self, seeds):
-        self.rng = np.random.default_rng(int(np.sum(seeds)))
+    def __init__(self, n_envs: int, limit: int):
+        self.info, self.n_envs = EnvInfo(1, 2, 3, 4, limit), n_envs
         self.steps = 0
 
-    def world_obs(self):
-        return [np.zeros((self.n, 3)), np.zeros((self.n, 2))]
+    def reset(self, seeds):
+        self.rng = np.random.default_rng(int(np.sum(as_episode_seeds(seeds, self.n_envs).env)))
+        self.steps = 0
 
-    def get_obs(self):
-        return self.rng.standard_normal((self.n, 1, 3)).astype(np.float32)
+    def observe(self):
+        return Observation(self.rng.standard_normal((self.n_envs, 1, 3)).astype(np.float32),
+                           np.zeros((self.n_envs, 4), np.float32), np.ones((self.n_envs, 1, 2), bool))
 
-    def get_state(self):
-        return np.zeros((self.n, 4), np.float32)
-
-    def get_avail_actions(self):
-        return np.ones((self.n, 1, 2), bool)
-
-    def step_world(self, actions):
-        assert actions.shape == (self.n, 2)
+    def step(self, actions):
+        assert actions.shape == (self.n_envs, 1)
         self.steps += 1
-        return np.ones(self.n), np.zeros(self.n, bool), np.zeros(self.n, bool)
+        return StepResult(np.ones(self.n_envs), np.zeros(self.n_envs, bool), np.full(self.n_envs, self.steps == self.info.episode_limit))
 
-
-class SilentOpponent:
-    def reset(self, stream_seeds, n_steps):
+    def close(self):
         pass
-
-    def act(self, obs, t):
-        assert obs.shape == (len(obs), 1, 2) and obs.dtype == np.float32
-        return np.zeros((len(obs), 1), np.int64)
 
 
 def test_true_value_on_a_constant_reward_task(tmp_path):
@@ -173,8 +157,8 @@ def test_true_value_on_a_constant_reward_task(tmp_path):
     cfg = tiny_paper_cfg(tmp_path, gamma=g, test_nepisode=3, true_value_horizon=H)
     torch.manual_seed(0)
     learner = Learner(cfg, 1, 2, 3, 4)
-    env = ConstantRewardVecEnv(3)
-    got = run_paper_test_round(cfg, env, learner, SilentOpponent(), lambda a, o: np.concatenate([a, o], 1), 0, T, H)
+    env = ConstantRewardTeamEnv(3, T)
+    got = evaluate(env, learner, np.arange(3), continue_steps=H)
     assert env.steps == T + H
     cut = np.mean([(1 - g ** (T - t)) / (1 - g) for t in range(T)])
     continued = np.mean([(1 - g ** (T + H - t)) / (1 - g) for t in range(T)])
@@ -243,14 +227,19 @@ def test_resume_equals_uninterrupted_on_the_paper_suite(tmp_path):
 def test_suite_settings_are_checked():
     with pytest.raises(ConfigError) as e:
         resolve(TrainConfig(out="x", env_suite="mpe2", opponent="maddpg"))
-    assert "unknown opponent 'maddpg' for env_suite 'mpe2'" in str(e.value)
+    assert "unknown opponent 'maddpg' for predator_prey on env_suite 'mpe2'" in str(e.value)
     with pytest.raises(ConfigError) as e:
-        resolve(TrainConfig(out="x", env_suite="mpe2", action_order="authors", batch_size_run=4))
-    assert "action_order 'authors' exists only on the paper suite" in str(e.value) and "batch_size_run must be 1" in str(e.value)
+        resolve(TrainConfig(out="x", env_suite="mpe2", action_order="authors"))
+    assert "action_order 'authors' exists only on the paper suite" in str(e.value)
+    with pytest.raises(ConfigError, match="true_value_horizon needs the paper suite"):
+        resolve(TrainConfig(out="x", env_suite="mpe2", true_value_horizon=5))
+    assert resolve(TrainConfig(out="x", env_suite="mpe2", batch_size_run=4)).batch_size_run == 4  # N copies
     with pytest.raises(ConfigError, match="unknown runner 'sequential'.*episode, parallel"):
         resolve(TrainConfig(out="x", runner="sequential"))
-    with pytest.raises(ConfigError, match="unknown env_suite 'pettingzoo'"):
-        resolve(TrainConfig(out="x", env_suite="pettingzoo"))
+    with pytest.raises(ConfigError, match="unknown env_suite 'gym'.*paper, mpe2, pettingzoo"):
+        resolve(TrainConfig(out="x", env_suite="gym"))
+    with pytest.raises(ConfigError, match="team_reward applies to the pettingzoo suite only"):
+        resolve(TrainConfig(out="x", team_reward="mean"))
     old = {"env": "world", "opponent": "scripted", "out": "x"}  # a config.json from before the paper suite
     cfg = resolve(from_dict(upgrade_saved_config(old)))
     assert (cfg.env_suite, cfg.batch_size_run, cfg.true_value_horizon, cfg.opponent) == ("mpe2", 1, 0, "scripted")

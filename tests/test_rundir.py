@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from res_core.app import rundir, sweep
+from res_core.app import metrics, rundir, sweep
 from res_core.app.cli import build_config, res_train_main
 from res_core.app import Learner, TrainConfig, resolve
 from res_core.app.buffer import ReplayBuffer, replay_buffer_bytes
@@ -231,14 +231,15 @@ def test_extending_a_finished_run_equals_a_fresh_run_to_the_new_budget(tmp_path,
     paper suite (8 episodes in lockstep per rollout)."""
     base = dict(env_suite=suite, batch_size=4, buffer_size=64, test_interval=500, log_interval=500, test_nepisode=2,
                 save_interval=100, progress=False, rnn_hidden_dim=16, mixing_embed_dim=8, hypernet_embed=16)
+    make_env = fake_make_env if suite == "mpe2" else None  # the paper suite's own envs
     straight = resolve(TrainConfig(t_max=6000, out=str(tmp_path / "straight"), **base))
-    train(straight, make_env=fake_make_env, plots=False)
+    train(straight, make_env=make_env, plots=False)
     first = resolve(TrainConfig(t_max=3000, out=str(tmp_path / "extended"), **base))
-    assert train(first, make_env=fake_make_env, plots=False).reason == "t_max"
+    assert train(first, make_env=make_env, plots=False).reason == "t_max"
     assert json.loads((tmp_path / "extended" / "done.json").read_text())["t_env"] == 3000
     extended, resume = build_config(["--resume", str(tmp_path / "extended"), "--t-max", "6000"])
     assert resume and extended.t_max == 6000
-    train(extended, resume=True, make_env=fake_make_env, plots=False)
+    train(extended, resume=True, make_env=make_env, plots=False)
     want, got = strip_timing(rows(straight.out)), strip_timing(rows(extended.out))
     step = 500 if suite == "mpe2" else 600  # a log line after the first rollout reaching each interval (200 steps each)
     assert [r["t_env"] for r in got] == list(range(step, 6001, step))
@@ -298,8 +299,8 @@ def test_sweep_spec_runs_are_checked(tmp_path):
 
 def test_preset_labels_cover_every_preset():
     from res_core.app import PRESETS
-    assert set(rundir.PRESET_LABELS) == set(PRESETS)
-    assert rundir.preset_label("res_qmix") == "RES-QMIX" and rundir.task_label("predator_prey") == "predator-prey"
+    assert set(metrics.PRESET_LABELS) == set(PRESETS)
+    assert metrics.preset_label("res_qmix") == "RES-QMIX" and metrics.task_label("predator_prey") == "predator-prey"
 
 
 # ----------------------------------------------------------------------------- res-sweep across invocations
@@ -312,7 +313,7 @@ def _sweep_with_one_finished_run(tmp_path, t_max=100):
     out = tmp_path / "sweep"
     spec = sweep.RunSpec("predator_prey", "qmix", 0, out / "predator_prey-qmix-s0")
     cfg, _ = build_config(sweep.fresh_args(spec, t_max, SWEEP_OPTS))
-    train(cfg, make_env=fake_make_env, plots=False)
+    train(cfg, plots=False)  # the paper suite's own env
     return out, spec
 
 
@@ -345,7 +346,7 @@ def test_sweep_records_a_changed_t_max_in_sweep_json(tmp_path, capsys):
 
 def test_normalized_bias_treats_a_float_residue_baseline_as_zero():
     """bias / |baseline|, except where the baseline is what cancelling rewards leave in float32."""
-    from res_core.app.rundir import ZERO_BASELINE, normalized_bias
+    from res_core.app.metrics import ZERO_BASELINE, normalized_bias
 
     assert normalized_bias(2.0, -4.0) == 0.5
     assert normalized_bias(-1.0, 2e-4) == -5000.0  # small but real: kept

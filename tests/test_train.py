@@ -18,63 +18,15 @@ import torch
 import res_core
 from res_core.app import PRESETS, Learner, TrainConfig, resolve
 from res_core.app.rundir import RunDirError
-from res_core.app.loop import (
-    TIMING_KEYS, StopTraining, derive_seed, epsilon_at, run_episode, run_test_round, train,
-)
+from res_core.app.collect import collect
+from res_core.app.controller import Controller
+from res_core.app.evaluate import evaluate
+from res_core.app.loop import TIMING_KEYS, StopTraining, epsilon_at, train
+from res_core.app.seeding import derive_seed, eval_episode_seeds, train_episode_seeds
+
+from _fake_env import FakeTeamEnv, fake_make_env
 
 ENVS = ("predator_prey", "physical_deception", "world", "covert_communication")
-REPO = Path(__file__).resolve().parents[1]
-
-
-@dataclasses.dataclass(frozen=True)
-class FakeInfo:
-    n_agents: int
-    n_actions: int
-    obs_dim: int
-    state_dim: int
-    episode_limit: int
-
-
-class FakeEnv:
-    """A tiny deterministic team task: reward 1 when every agent picks action 0 (action 2 of
-    agent 0 is never available); observations are fresh noise from the reset seed at every step
-    (no time feature: with bootstrapping at the time limit, one makes QMIX extrapolate and diverge)."""
-
-    def __init__(self, seed: int = 0, limit: int = 5, rewards=None):
-        self.info = FakeInfo(n_agents=2, n_actions=3, obs_dim=4, state_dim=6, episode_limit=limit)
-        self.rewards = rewards
-        self.t, self.rng = 0, np.random.default_rng(seed)
-
-    def reset(self, seed: int) -> None:
-        self.t, self.rng = 0, np.random.default_rng(seed)
-        self._obs = self.rng.standard_normal((2, 4)).astype(np.float32)
-
-    def get_obs(self):
-        return self._obs.copy()
-
-    def get_state(self):
-        return self._obs.ravel()[:6].copy()
-
-    def get_avail_actions(self):
-        av = np.ones((2, 3), bool)
-        av[0, 2] = False
-        return av
-
-    def step(self, actions):
-        actions = np.asarray(actions)
-        assert actions.shape == (2,) and self.get_avail_actions()[np.arange(2), actions].all()
-        r = float(self.rewards[self.t]) if self.rewards is not None else float((actions == 0).all())
-        self.t += 1
-        self._obs = self.rng.standard_normal((2, 4)).astype(np.float32)
-        limit = self.t >= self.info.episode_limit
-        return r, False, {"episode_limit": limit}
-
-    def close(self) -> None:
-        pass
-
-
-def fake_make_env(cfg, seed):
-    return FakeEnv(seed)
 
 
 def tiny_cfg(tmp_path, name="run", **kw) -> TrainConfig:
@@ -214,9 +166,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
 
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     out = tmp_path / "sig"
-    # PYTHONPATH made absolute: the child runs in tmp_path and must import this checkout's res_core
-    pythonpath = os.pathsep.join([str(REPO / "python"), *filter(None, [os.environ.get("PYTHONPATH")])])
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": pythonpath}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the interpreter's own environment finds res_core
     proc = subprocess.Popen(
         [sys.executable, "-m", "res_core.app.cli", "--env", "predator_prey", "--algo", "res_qmix", "--t-max", "1000000",
          "--batch-size", "2", "--log-interval", "25", "--test-interval", "100000", "--test-nepisode", "1", "--save-interval", "100000",
@@ -254,29 +204,30 @@ def test_cli_errors_before_anything_starts(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- value estimates
 def test_q_estimate_and_true_return_on_hand_built_episodes(tmp_path):
-    """test_round: the mixer's Q_tot of the joint action actually taken at each step vs the
+    """evaluate: the mixer's Q_tot of the joint action actually taken at each step vs the
     discounted return collected from that step, averaged over all steps of the test episodes."""
     rewards = [1.0, 0.0, 2.0, 0.5]
     cfg = tiny_cfg(tmp_path, gamma=0.9, test_nepisode=3)
     torch.manual_seed(0)
-    env = FakeEnv(limit=4, rewards=rewards)
     L = Learner(cfg, 2, 3, 4, 6)
-    got = run_test_round(cfg, env, L, test_round_index=0)
+    seeds = eval_episode_seeds(cfg.seed, 0, 3)
+    got = evaluate(FakeTeamEnv(3, limit=4, rewards=rewards), L, seeds)
     # by hand: replay each greedy episode step by step with the agent and the mixer
     q_all, ret_all = [], []
     disc = [sum(0.9 ** (k - t) * rewards[k] for k in range(t, 4)) for t in range(4)]
+    env = FakeTeamEnv(1, limit=4, rewards=rewards)
     for i in range(3):
-        env.reset(derive_seed(cfg.seed, 1, 0, i))
+        env.reset(seeds.env[i:i + 1])
         h = L.agent.init_hidden(1)
         last = torch.full((1, 2), -1)
         with torch.no_grad():
             for t in range(4):
-                obs, state, avail = env.get_obs(), env.get_state(), env.get_avail_actions()
-                qs, h = L.agent.step(L.agent.build_inputs(torch.from_numpy(obs)[None], last), h)
-                a = res_core.greedy_actions(qs[0], torch.from_numpy(avail))
-                q_all.append(float(L.mixer(qs[0, torch.arange(2), a][None], torch.from_numpy(state)[None])))
+                ob = env.observe()
+                qs, h = L.agent.step(L.agent.build_inputs(torch.from_numpy(ob.obs), last), h)
+                a = res_core.greedy_actions(qs[0], torch.from_numpy(ob.avail[0]))
+                q_all.append(float(L.mixer(qs[0, torch.arange(2), a][None], torch.from_numpy(ob.state))))
                 ret_all.append(disc[t])
-                env.step(a.numpy())
+                env.step(a.numpy()[None])
                 last = a[None]
     assert got["q_estimate"] == pytest.approx(np.mean(q_all), rel=1e-5, abs=1e-6)
     assert got["true_return"] == pytest.approx(np.mean(ret_all))
@@ -299,10 +250,26 @@ def test_epsilon_schedule_and_rollout_respects_avail(tmp_path):
     cfg = tiny_cfg(tmp_path)
     assert epsilon_at(cfg, 0) == 1.0 and epsilon_at(cfg, 100) == pytest.approx(0.05) and epsilon_at(cfg, 10**6) == pytest.approx(0.05)
     L = Learner(cfg, 2, 3, 4, 6)
-    rng = np.random.default_rng(0)
-    for k in range(20):
-        ep, _ = run_episode(FakeEnv(), L.agent, k, 1.0, rng)
-        assert not (ep.actions[0, :, 0] == 2).any()  # agent 0's action 2 is never available
+    env = FakeTeamEnv(20)
+    seeds, explore = train_episode_seeds(0, 0, 20)
+    ro = collect(env, Controller(L.agent, 20), seeds, explore_seeds=explore, epsilon=1.0)
+    assert not (ro.batch.actions[:, :, 0] == 2).any()  # agent 0's action 2 is never available
+    assert len(np.unique(ro.batch.actions[:, :, 1].numpy())) == 3  # epsilon 1: every action of agent 1 is tried
+
+
+def test_terminated_episodes_are_recorded_up_to_their_end(tmp_path):
+    """Episodes that reach a terminal state before the limit: terminated 1 at that step, padding
+    after it (filled 0, zero observations), and their s' recorded; cut ones bootstrap (0)."""
+    cfg = tiny_cfg(tmp_path)
+    L = Learner(cfg, 2, 3, 4, 6)
+    seeds, _ = train_episode_seeds(0, 0, 2)
+    ro = collect(FakeTeamEnv(2, limit=5, terminate_at=3), Controller(L.agent, 2), seeds)
+    b = ro.batch
+    np.testing.assert_array_equal(b.filled.numpy(), [[1, 1, 1, 0, 0]] * 2)
+    np.testing.assert_array_equal(b.terminated.numpy(), [[0, 0, 1, 0, 0]] * 2)
+    assert b.obs[:, 3].abs().sum() > 0 and b.obs[:, 4:].abs().sum() == 0  # s' of step 2 kept, then zeros
+    cut = collect(FakeTeamEnv(2, limit=5), Controller(L.agent, 2), seeds).batch
+    assert cut.terminated.sum() == 0 and cut.filled.sum() == 10
 
 
 FAULTS_AFTER_REUSE = """

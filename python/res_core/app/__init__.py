@@ -17,8 +17,8 @@ _OWNERS = {
     "TrainConfig": "config", "resolve": "config", "validate": "config", "ConfigError": "config",
     "PRESETS": "config", "TASK_DEFAULTS": "config", "Preset": "config",
     "EpisodeBatch": "buffer", "EpisodeRecorder": "buffer", "ReplayBuffer": "buffer",
-    "Learner": "learner", "NonFiniteLossError": "learner", "value_estimates": "learner",
-    "TIMING_KEYS": "rundir", "RunDirError": "rundir",
+    "Learner": "learner", "NonFiniteLossError": "learner", "value_estimates": "evaluate",
+    "TIMING_KEYS": "metrics", "RunDirError": "rundir",
     "train": "loop", "TrainResult": "loop", "StopTraining": "loop",
 }
 

@@ -21,9 +21,10 @@ from typing import Any, Iterator, NoReturn, Optional, Sequence
 
 from res_core.app import rundir
 from res_core.app.config import (
-    FIELDS, ConfigError, describe_presets, env_names, field_docs, field_type, from_dict, load_json,
-    opponent_names, resolve, upgrade_saved_config, validate,
+    FIELDS, ConfigError, describe_presets, field_docs, field_type, from_dict, load_json, resolve,
+    upgrade_saved_config, validate,
 )
+from res_core.app.envs.registry import SUITES
 from res_core.app.rundir import RESUME_OVERRIDABLE, RunDirError
 
 
@@ -117,9 +118,13 @@ def to_argv(settings: dict[str, Any]) -> list[str]:
 
 
 def _print_list() -> None:
-    print("environments (--env): " + ", ".join(env_names()))
-    print("opponents (--opponent): paper suite: " + ", ".join(opponent_names("paper"))
-          + "; mpe2 suite: " + ", ".join(opponent_names("mpe2")))
+    print("environments (--env-suite, --env, --opponent; the first opponent is the default):")
+    for suite in SUITES.values():
+        if suite.tasks is None:
+            print(f"  {suite.name}: any PettingZoo ParallelEnv, --env MODULE[:FACTORY] (e.g. pettingzoo.sisl.pursuit_v6)")
+            continue
+        for task in suite.tasks:
+            print(f"  {suite.name}: {task} (opponents: {', '.join(suite.opponent_names(task))})")
     print(describe_presets())
 
 

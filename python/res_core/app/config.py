@@ -15,52 +15,28 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import json
 import math
 import os
 import textwrap
 from dataclasses import dataclass
 from typing import Any, Optional
 
+from res_core._validate import BACKENDS
 from res_core.app import rundir
+from res_core.app.envs.registry import SUITES, EnvOptions, check_env_names, env_label
+from res_core.ops import MAX_THREADS
 
 MIXERS = ("qmix", "vdn")
 TARGETS = ("max", "subspace", "full", "agentwise")
 REGULARIZERS = ("none", "re", "re_plus")
-BACKENDS = ("auto", "rust", "torch")
-
-# The contract of res_core.app.envs; the real names are taken from the module when it is importable.
-_FALLBACK_ENV_NAMES = ("predator_prey", "physical_deception", "world", "covert_communication")
-_FALLBACK_OPPONENT_NAMES = ("scripted", "random")
-ENV_SUITES = ("paper", "mpe2")
-ACTION_ORDERS = ("by_role", "authors")
 #: true_value_recurrent: how the DRQN's recurrent state runs in the continuation past the limit.
 TRUE_VALUE_RECURRENT = ("restart", "carry")
 RUNNERS = ("episode", "parallel")
-#: The paper suite's opponents (res_core.app.envs.paper.opponent_policies.PAPER_OPPONENT_NAMES).
-PAPER_OPPONENT_NAMES = ("maddpg", "scripted", "random")
-#: Default opponent and batch_size_run of each suite.
-SUITE_DEFAULT_OPPONENT = {"paper": "maddpg", "mpe2": "scripted"}
-SUITE_DEFAULT_BATCH_SIZE_RUN = {"paper": 8, "mpe2": 1}
+#: team_reward (pettingzoo suite): how the agents' rewards make the team reward.
+TEAM_REWARDS = ("sum", "mean")
 #: true_value: the neglected tail weight gamma^(H+1) of the last step's continued return is below this.
 TRUE_VALUE_TAIL = 0.01
-
-
-def env_names() -> tuple[str, ...]:
-    try:
-        from res_core.app.envs import ENV_NAMES
-    except ImportError:  # environment layer not installed / importable
-        return _FALLBACK_ENV_NAMES
-    return tuple(ENV_NAMES)
-
-
-def opponent_names(env_suite: str = "mpe2") -> tuple[str, ...]:
-    if env_suite == "paper":
-        return PAPER_OPPONENT_NAMES
-    try:
-        from res_core.app.envs import OPPONENT_NAMES
-    except ImportError:
-        return _FALLBACK_OPPONENT_NAMES
-    return tuple(OPPONENT_NAMES)
 
 
 class ConfigError(ValueError):
@@ -110,23 +86,31 @@ _GENERIC_TASK_DEFAULTS = {"res_beta": 0.05, "res_lambda": 0.05}
 
 # Appendix E.1: epsilon anneals over 50000 steps (the paper's "warmup").
 PAPER_EPSILON_ANNEAL_TIME = 50_000
+#: The largest run seed: torch.manual_seed takes a signed 64-bit integer.
+MAX_SEED = 2**63 - 1
 
 
 @dataclass
 class TrainConfig:
     # ---- experiment ----
     env: str = "predator_prey"
-    """Task: predator_prey, physical_deception, world or covert_communication (res-train --list)."""
+    """Task: predator_prey, physical_deception, world or covert_communication (mpe2 also cooperative_navigation; res-train --list); env_suite pettingzoo: a module path MODULE[:FACTORY] (FACTORY defaults to parallel_env), e.g. pettingzoo.sisl.pursuit_v6."""
     algo: str = "res_qmix"
     """Preset (res-train --list): mixer + target operator + regularizer."""
     env_suite: str = "paper"
-    """Task implementation: paper (the authors' MPE fork as they trained it, batched: res_core.app.envs.paper) or mpe2 (PettingZoo's mpe2, one environment at a time)."""
+    """Task implementation: paper (the authors' MPE fork as they trained it, native and batched), mpe2 (PettingZoo's mpe2 1.1, N copies) or pettingzoo (any PettingZoo ParallelEnv with Discrete actions)."""
     opponent: Optional[str] = None
-    """Policy of the opponents that do not learn. paper suite: maddpg (the authors' pretrained networks, default), scripted or random; mpe2 suite: scripted (default) or random."""
+    """Policy of the opponents that do not learn. paper suite: maddpg (the authors' pretrained networks, default), scripted or random; mpe2 suite: scripted (default) or random; none where every agent learns (pettingzoo, cooperative_navigation)."""
     action_order: str = "by_role"
     """paper suite: by_role (each learner drives its own agent) or authors (the published runner's concat(learners, opponents) on world order, which hands the adversary / Eve to the learners in physical_deception and covert_communication; the paper's numbers for those two tasks)."""
     sticky_prob: float = 0.0
-    """Sticky actions (appendix E.3): each agent repeats its previous action with this probability."""
+    """Sticky actions (appendix E.3): in training episodes each agent repeats its previous executed action with this probability (greedy test rounds run without)."""
+    env_kwargs: str = "{}"
+    """env_suite pettingzoo: a JSON object of keyword arguments for the env's factory, e.g. '{"max_cycles": 100}'."""
+    team_reward: str = "sum"
+    """env_suite pettingzoo: the team reward is the sum or the mean of the agents' rewards."""
+    episode_limit: Optional[int] = None
+    """env_suite pettingzoo: the most steps of an episode, reaching it is truncation (bootstrapped); default: the env's max_cycles. The particle suites fix it at 25."""
     seed: int = 0
     """Run seed: network init, exploration, sampling and every episode's environment seed derive from it."""
     t_max: int = 200_000
@@ -158,7 +142,7 @@ class TrainConfig:
     runner: str = "episode"
     """episode: one learner update per collected episode (the paper's update-to-data ratio; PyMARL's episode runner), the batch_size_run episodes still collected in lockstep; parallel: one update per batch_size_run episodes (PyMARL's parallel runner)."""
     batch_size_run: Optional[int] = None
-    """Episodes collected in lockstep per rollout (one batched agent forward per step for all of them). Default: 8 on the paper suite; the mpe2 suite runs 1."""
+    """Episodes collected in lockstep per rollout (one batched agent forward per step for all of them). Default: 8 on the paper suite, 1 on mpe2 and pettingzoo."""
 
     # ---- optimisation (PyMARL names) ----
     gamma: float = 0.99
@@ -198,7 +182,7 @@ class TrainConfig:
     test_nepisode: int = 16
     """Greedy test episodes per test round (0 disables testing)."""
     true_value_horizon: Optional[int] = None
-    """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99)."""
+    """paper suite: steps each greedy test episode is continued past the time limit to measure true_value, the return Q_tot estimates (0 disables). Default: the smallest H with gamma^(H+1) < 0.01 (458 for gamma 0.99); 0 on suites whose episodes cannot run past their limit."""
     true_value_recurrent: str = "restart"
     """paper suite, the continuation past the limit: restart (the agents' recurrent state and last actions are reset every episode_limit steps, as at an episode's start, while the world runs on: the DRQN never runs longer on one state than it was trained to) or carry (the state runs on through all H steps; off its training horizon the policy decays, see docs/results). Runs written before this setting used carry."""
     true_value_interval: int = 5
@@ -302,25 +286,16 @@ def true_value_horizon_for(gamma: float) -> int:
 
 
 def _check_names(cfg: TrainConfig) -> list[str]:
-    errs = []
-    if cfg.env_suite not in ENV_SUITES:
-        errs.append(f"unknown env_suite {cfg.env_suite!r}; valid suites: {', '.join(ENV_SUITES)}")
-    envs, opps = env_names(), opponent_names(cfg.env_suite)
-    if cfg.env not in envs:
-        errs.append(f"unknown env {cfg.env!r}; valid envs: {', '.join(envs)}")
+    errs = check_env_names(cfg.env_suite, cfg.env, cfg.opponent, cfg.action_order)
     if cfg.algo not in PRESETS:
         errs.append(f"unknown algo {cfg.algo!r}; valid presets: {', '.join(PRESETS)}")
-    if cfg.opponent is not None and cfg.opponent not in opps:
-        errs.append(f"unknown opponent {cfg.opponent!r} for env_suite {cfg.env_suite!r}; valid opponents: {', '.join(opps)}")
-    if cfg.action_order not in ACTION_ORDERS:
-        errs.append(f"unknown action_order {cfg.action_order!r}; valid orders: {', '.join(ACTION_ORDERS)}")
     if cfg.runner not in RUNNERS:
         errs.append(f"unknown runner {cfg.runner!r}; valid runners: {', '.join(RUNNERS)}")
     return errs
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-    """Fill every None from the preset and the task defaults; then validate.
+    """Fill every None from the preset, the suite and the task defaults; then validate.
 
     Nothing depends on t_max (so extending a run with a larger t_max equals a fresh run to it).
 
@@ -331,14 +306,14 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
     p = PRESETS[cfg.algo]
     task = TASK_DEFAULTS.get(cfg.env, _GENERIC_TASK_DEFAULTS)
+    suite = SUITES[cfg.env_suite]
     r = dataclasses.replace(cfg)
-    suite = cfg.env_suite if cfg.env_suite in ENV_SUITES else "paper"
     if cfg.opponent is None:
-        r.opponent = SUITE_DEFAULT_OPPONENT[suite]
+        r.opponent = suite.opponent_names(cfg.env)[0]
     if cfg.batch_size_run is None:
-        r.batch_size_run = SUITE_DEFAULT_BATCH_SIZE_RUN[suite]
+        r.batch_size_run = suite.default_batch_size_run
     if cfg.true_value_horizon is None:
-        r.true_value_horizon = true_value_horizon_for(cfg.gamma) if suite == "paper" else 0
+        r.true_value_horizon = true_value_horizon_for(cfg.gamma) if suite.can_continue else 0
     r.mixer = p.mixer if cfg.mixer is None else cfg.mixer
     r.target = p.target if cfg.target is None else cfg.target
     r.regularizer = p.regularizer if cfg.regularizer is None else cfg.regularizer
@@ -351,29 +326,47 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if cfg.target_update_interval is None:
         r.target_update_interval = p.target_update_interval
     if r.out is None:
-        r.out = f"runs/{r.env}-{r.algo}-s{r.seed}"
+        r.out = f"runs/{env_label(r.env)}-{r.algo}-s{r.seed}"
     validate(r)
     return r
+
+
+def _check_suite_settings(cfg: TrainConfig, errs: list[str]) -> None:
+    """The settings that exist only on some suites."""
+    suite = SUITES.get(cfg.env_suite)
+    if suite is None:
+        return
+    if not suite.can_continue and isinstance(cfg.true_value_horizon, int) and cfg.true_value_horizon != 0:
+        errs.append(f"true_value_horizon needs the paper suite ({cfg.env_suite} episodes cannot run past their limit)")
+    if cfg.env_suite != "pettingzoo":
+        for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None)):
+            if getattr(cfg, name) != default:
+                errs.append(f"{name} applies to the pettingzoo suite only (env_suite {cfg.env_suite!r})")
+        return
+    try:
+        kwargs = json.loads(cfg.env_kwargs) if isinstance(cfg.env_kwargs, str) else None
+    except json.JSONDecodeError as e:
+        kwargs, why = None, f"not valid JSON ({e.msg})"
+    else:
+        why = "not a JSON object"
+    if not isinstance(kwargs, dict):
+        errs.append(f"env_kwargs must be a JSON object such as '{{\"max_cycles\": 100}}', got {cfg.env_kwargs!r}: {why}")
+    if cfg.team_reward not in TEAM_REWARDS:
+        errs.append(f"unknown team_reward {cfg.team_reward!r}; valid: {', '.join(TEAM_REWARDS)}")
 
 
 def validate(cfg: TrainConfig) -> None:
     """Check a resolved config; raise ConfigError listing every problem."""
     errs = _check_names(cfg)
 
-    def num(name: str) -> Any:
-        v = getattr(cfg, name)
-        if isinstance(v, float) and not math.isfinite(v):
-            errs.append(f"{name} must be finite, got {v}")
-            return None
-        return v
-
     def check(name: str, ok, why: str) -> None:
-        v = num(name)
+        v = getattr(cfg, name)
         if v is None:
             if name in FIELDS and field_type(name)[1]:
                 errs.append(f"{name} is unresolved (None)")
-            return
-        if not ok(v):
+        elif isinstance(v, float) and not math.isfinite(v):
+            errs.append(f"{name} must be finite, got {v}")
+        elif not ok(v):
             errs.append(f"{name} {why}, got {v}")
 
     for name in FIELDS:
@@ -398,8 +391,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.mixer == "vdn" and cfg.target == "full":
         errs.append("target 'full' needs the qmix mixer (use target 'subspace' with vdn)")
     check("t_max", lambda v: v > 0, "must be > 0")
-    check("seed", lambda v: v >= 0, "must be >= 0")
-    check("threads", lambda v: v >= 1, "must be >= 1")
+    check("seed", lambda v: 0 <= v <= MAX_SEED, f"must be in [0, {MAX_SEED}] (torch.manual_seed's range)")
+    check("threads", lambda v: 1 <= v <= MAX_THREADS, f"must be in [1, {MAX_THREADS}]")
     check("sticky_prob", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
     check("gamma", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
     check("lr", lambda v: v > 0, "must be > 0")
@@ -419,19 +412,15 @@ def validate(cfg: TrainConfig) -> None:
         check(name, lambda v: v >= 1, "must be >= 1")
     check("test_nepisode", lambda v: v >= 0, "must be >= 0")
     check("batch_size_run", lambda v: v >= 1, "must be >= 1 (episodes)")
+    if cfg.episode_limit is not None:  # None: the env's own limit
+        check("episode_limit", lambda v: v >= 1, "must be >= 1 (steps)")
     check("true_value_horizon", lambda v: v >= 0, "must be >= 0 (steps)")
     check("true_value_interval", lambda v: v >= 1, "must be >= 1 (test rounds)")
     if cfg.opponent is None:
         errs.append("opponent is unresolved (None)")
     if cfg.true_value_recurrent not in TRUE_VALUE_RECURRENT:
         errs.append(f"unknown true_value_recurrent {cfg.true_value_recurrent!r}; valid: {', '.join(TRUE_VALUE_RECURRENT)}")
-    if cfg.env_suite == "mpe2":
-        if cfg.action_order != "by_role":
-            errs.append(f"action_order {cfg.action_order!r} exists only on the paper suite (mpe2 maps actions by role)")
-        if isinstance(cfg.batch_size_run, int) and cfg.batch_size_run != 1:
-            errs.append(f"batch_size_run must be 1 on the mpe2 suite (one environment at a time), got {cfg.batch_size_run}")
-        if isinstance(cfg.true_value_horizon, int) and cfg.true_value_horizon != 0:
-            errs.append("true_value_horizon needs the paper suite (mpe2 episodes cannot run past their limit)")
+    _check_suite_settings(cfg, errs)
     if isinstance(cfg.batch_size, int) and isinstance(cfg.buffer_size, int) and cfg.batch_size > cfg.buffer_size:
         errs.append(f"batch_size ({cfg.batch_size}) must not exceed buffer_size ({cfg.buffer_size})")
     if cfg.regularizer == "none" and isinstance(cfg.res_lambda, (int, float)) and cfg.res_lambda > 0:
@@ -445,12 +434,16 @@ def validate(cfg: TrainConfig) -> None:
 def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
     """A saved config (config.json, or a checkpoint's) written before a setting existed: fill the
     settings it predates with the values that run used. Before the paper suite (no env_suite): an
-    mpe2 run; before true_value_recurrent: the continuation carried the recurrent state."""
+    mpe2 run; before true_value_recurrent: the continuation carried the recurrent state; before the
+    pettingzoo suite: its settings at their defaults."""
     if "env_suite" not in d:
         d = {**d, "env_suite": "mpe2", "batch_size_run": 1, "runner": "episode", "action_order": "by_role",
              "true_value_horizon": 0}
     if "true_value_recurrent" not in d:
         d = {**d, "true_value_recurrent": "carry"}
+    for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None)):
+        if name not in d:
+            d = {**d, name: default}
     return d
 
 
@@ -499,6 +492,24 @@ def check_memory(cfg: TrainConfig, n_agents: int, n_actions: int, obs_dim: int, 
             f"{_gib(buffer_bytes)}, held twice while checkpointing) and the networks (rnn_hidden_dim={cfg.rnn_hidden_dim}, "
             f"mixing_embed_dim={cfg.mixing_embed_dim}, hypernet_embed={cfg.hypernet_embed}: {_gib(net_bytes)}) need about "
             f"{_gib(need)}, more than this machine's {_gib(memory)} of memory: lower --buffer-size or the network sizes")
+
+
+def env_options(cfg: TrainConfig) -> EnvOptions:
+    """What the run's environments are built from (``registry.make_team_env``)."""
+    return EnvOptions(env_suite=cfg.env_suite, env=cfg.env, opponent=cfg.opponent, action_order=cfg.action_order,
+                      sticky_prob=cfg.sticky_prob, env_kwargs=cfg.env_kwargs, team_reward=cfg.team_reward,
+                      episode_limit=cfg.episode_limit)
+
+
+def check_env_sizes(cfg: TrainConfig, info: Any) -> None:
+    """The rules that need the env's sizes (``info``: EnvInfo), before anything is allocated:
+    ``check_memory``, and the full-space target's K^n <= full_space_max_joint_actions. ConfigError."""
+    check_memory(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, info.episode_limit)
+    joint = info.n_actions ** info.n_agents
+    if cfg.target == "full" and joint > cfg.full_space_max_joint_actions:
+        raise ConfigError(
+            f"invalid configuration: target 'full' needs K^n = {info.n_actions}^{info.n_agents} = {joint} joint actions "
+            f"on {cfg.env}, more than full_space_max_joint_actions={cfg.full_space_max_joint_actions}")
 
 
 def network_parameter_count(cfg: TrainConfig, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> int:

@@ -26,7 +26,6 @@ from res_core.app.buffer import EpisodeBatch
 from res_core.app.config import TrainConfig
 from res_core.app.flat_rmsprop import FlatRMSprop
 from res_core.nn import QMixer, RNNAgent, VDNMixer
-from res_core.app.rundir import normalized_bias
 
 
 class NonFiniteLossError(RuntimeError):
@@ -52,10 +51,6 @@ class Learner:
         self.optimiser = FlatRMSprop(self.params, lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps)
         self.last_target_update_episode = 0
         self.n_updates = 0
-        if cfg.target == "full" and n_actions ** n_agents > cfg.full_space_max_joint_actions:
-            raise ValueError(
-                f"target 'full' needs K^n = {n_actions}^{n_agents} = {n_actions ** n_agents} joint actions, "
-                f"more than full_space_max_joint_actions={cfg.full_space_max_joint_actions}")
 
     # ------------------------------------------------------------------ forward passes
     def agent_inputs(self, batch: EpisodeBatch) -> torch.Tensor:
@@ -228,50 +223,3 @@ class Learner:
         self.optimiser.load_state_dict(sd["optimiser"])
         self.last_target_update_episode = int(sd["last_target_update_episode"])
         self.n_updates = int(sd["n_updates"])
-
-
-def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tensor, gamma: float,
-                    backend: str = "auto", continued_reward: torch.Tensor | None = None,
-                    continued_mask: torch.Tensor | None = None) -> dict[str, float | None]:
-    """The paper's section-4 measure on (greedy test) episodes, and its time-limit-consistent variant.
-
-    q_tot, reward, mask (E, T): Q_tot of the joint action actually taken at each step, the team
-    reward, and 1 for real steps. q_estimate is the mean of Q_tot(s_t, u_t) over all real steps;
-    true_return the mean over the same steps of the discounted return actually collected from t,
-    R_t = sum_{k >= t} gamma^(k-t) r_k (res_core.discounted_returns), cut at the episode's end;
-    bias = q_estimate - true_return; normalized_bias = bias / |true_return| (None when true_return is 0:
-    res_core.app.rundir.normalized_bias).
-
-    continued_reward, continued_mask (E, T + H): the same episodes' team rewards continued H steps
-    past the time limit with the same greedy policy (issue 12). Q_tot bootstraps through the limit,
-    so it estimates V_t = sum_{k=t}^{T+H-1} gamma^(k-t) r_k over the continued trajectory:
-    true_value is the mean of V_t over the real steps t < T, bias_value = q_estimate - true_value,
-    normalized_bias_value = bias_value / |true_value|. Without them these three are None.
-    """
-    returns = res_core.discounted_returns(reward, mask, gamma, backend=backend)  # (E, T)
-    n = mask.sum()
-    none = {"q_estimate": None, "true_return": None, "bias": None, "normalized_bias": None,
-            "true_value": None, "bias_value": None, "normalized_bias_value": None}
-    if float(n) == 0:
-        return none
-    q_est = float((q_tot * mask).sum() / n)
-    true = float((returns * mask).sum() / n)
-    bias = q_est - true
-    out = {
-        **none,
-        "q_estimate": q_est,
-        "true_return": true,
-        "bias": bias,
-        "normalized_bias": normalized_bias(bias, true),
-    }
-    if continued_reward is not None:
-        T = reward.shape[1]
-        if continued_mask is None or continued_reward.shape != continued_mask.shape or continued_reward.shape[1] < T:
-            raise ValueError(f"continued_reward and continued_mask must both be (E, T + H) with T = {T}, got "
-                             f"{tuple(continued_reward.shape)} and {None if continued_mask is None else tuple(continued_mask.shape)}")
-        continued = res_core.discounted_returns(continued_reward, continued_mask, gamma, backend=backend)[:, :T]  # (E, T)
-        value = float((continued * mask.to(continued.dtype)).sum() / n)
-        out["true_value"] = value
-        out["bias_value"] = q_est - value
-        out["normalized_bias_value"] = normalized_bias(q_est - value, value)
-    return out

@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Optional
 
-from res_core.app import rundir
+from res_core.app import metrics, rundir
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
@@ -51,13 +51,13 @@ def _save(fig, path: Path) -> None:
 
 def _series(rows: list[dict], key: str) -> tuple[list, list]:
     """(steps, values) of metric ``key``: rows where it is null (a true_value not measured in that
-    round, a non-finite value) are skipped; test-round metrics (rundir.TEST_ROUND_KEYS) are placed at
+    round, a non-finite value) are skipped; test-round metrics (metrics.TEST_ROUND_KEYS) are placed at
     their ``test_t_env`` and a round repeated on consecutive rows counts once."""
     xs, ys = [], []
     for r in rows:
         v = r.get(key)
         if isinstance(v, (int, float)) and not isinstance(v, bool):  # null (non-finite) or foreign: skipped
-            x = r.get("test_t_env") if key in rundir.TEST_ROUND_KEYS and r.get("test_t_env") is not None else r["t_env"]
+            x = r.get("test_t_env") if key in metrics.TEST_ROUND_KEYS and r.get("test_t_env") is not None else r["t_env"]
             if xs and x == xs[-1]:
                 continue  # the same test round repeated on consecutive lines
             xs.append(x)
@@ -105,10 +105,10 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
         x, y = _series(rows, "q_estimate")
         ax.plot(x, y, color=col, lw=2, label=f"{label} estimate Q_tot")
         x, y = _series(rows, "true_return")
-        ax.plot(x, y, color=col, lw=2, ls="--", label=f"{label} {rundir.TRUE_RETURN_LABEL}")
+        ax.plot(x, y, color=col, lw=2, ls="--", label=f"{label} {metrics.TRUE_RETURN_LABEL}")
         x, y = _series(rows, "true_value")
         if x:  # sparse: measured every true_value_interval-th test round; absent on mpe2-suite and older runs
-            ax.plot(x, y, color=col, lw=1.5, ls=":", marker="o", ms=4, label=f"{label} {rundir.TRUE_VALUE_LABEL}")
+            ax.plot(x, y, color=col, lw=1.5, ls=":", marker="o", ms=4, label=f"{label} {metrics.TRUE_VALUE_LABEL}")
     if log_scale:
         ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("environment steps")

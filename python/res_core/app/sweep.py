@@ -398,18 +398,10 @@ def _check_passthrough(extra: list[str]) -> Optional[str]:
 
 
 def _validate_names(envs: list[str], algos: list[str]) -> Optional[str]:
-    try:
-        from res_core.app.config import PRESETS, env_names
-    except Exception:  # noqa: BLE001 - the trainer is not importable here: let res-train judge
-        return None
-    errs = []
-    valid_envs = env_names()
-    bad_envs = [e for e in envs if e not in valid_envs]
-    if bad_envs:
-        errs.append(f"unknown env(s) {', '.join(bad_envs)}; valid: {', '.join(valid_envs)}")
-    bad_algos = [a for a in algos if a not in PRESETS]
-    if bad_algos:
-        errs.append(f"unknown algo(s) {', '.join(bad_algos)}; valid: {', '.join(PRESETS)}")
+    from res_core.app.config import PRESETS
+
+    errs = [f"unknown algo(s) {', '.join(a for a in algos if a not in PRESETS)}; valid: {', '.join(PRESETS)}"] \
+        if any(a not in PRESETS for a in algos) else []
     return "; ".join(errs) or None
 
 

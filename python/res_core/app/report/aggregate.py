@@ -21,8 +21,8 @@ import numpy as np
 from res_core.app.config import upgrade_saved_config
 from res_core.app.report.labels import method_key
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
-from res_core.app.rundir import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS
-from res_core.app.rundir import CONFIG, normalized_bias, read_metrics
+from res_core.app.metrics import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
+from res_core.app.rundir import CONFIG, read_metrics
 from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 
 #: Test-round metrics, taken at their ``test_t_env`` (res_core.app.rundir owns the list).
@@ -129,7 +129,7 @@ _RATIO_OF = {"normalized_bias": ("bias", "true_return"), "normalized_bias_value"
 
 
 def _renormalized(row: dict) -> dict:
-    """``row`` with its normalized biases recomputed by today's rule (rundir.normalized_bias), so
+    """``row`` with its normalized biases recomputed by today's rule (metrics.normalized_bias), so
     that runs logged before it (a float-residue baseline made a ratio of 1e15) read the same."""
     out = dict(row)
     for key, (bias, baseline) in _RATIO_OF.items():
@@ -282,7 +282,7 @@ def _ratio(bias: float, baseline: float) -> float:
 def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
     """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none).
 
-    Rows where ``key`` is null are not values: for the sparse ``rundir.TRUE_VALUE_KEYS`` this is the mean of
+    Rows where ``key`` is null are not values: for the sparse ``metrics.TRUE_VALUE_KEYS`` this is the mean of
     the last ``window`` test rounds that measured ``true_value`` (window 1: the latest measured row).
     The normalized biases are the ratio of those means (as in :func:`second_half_values`), so a last
     round whose baseline is 0 gives NaN, not an older round's ratio.

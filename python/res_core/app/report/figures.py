@@ -15,7 +15,7 @@ import numpy as np
 from res_core.app.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
 from res_core.app.report.labels import ABLATION, label, method_key, task_label
 from res_core.app.report.stats import level_text
-from res_core.app.rundir import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
+from res_core.app.metrics import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
 
 
 def _plt():

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from res_core.app.envs.paper.actions import world_actions
-from res_core.app.envs.paper.opponent_policies import draw_per_episode, make_paper_opponent
+from res_core.app.envs.base import draw_per_episode
+from res_core.app.envs.paper.opponent_policies import make_paper_opponent
 from res_core.app.envs.paper.vec_env import EPISODE_LIMIT, PaperVecEnv
 
 __all__ = ["RandomTeamEpisodes", "random_team_episodes"]

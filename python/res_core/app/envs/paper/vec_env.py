@@ -18,7 +18,7 @@ import numpy as np
 from res_core import _core
 from res_core.app.envs.paper import physics as numpy_physics
 from res_core.app.envs.paper.tasks import PaperTask, WorldArrays, get_task
-from res_core.app.envs.spec import EnvInfo
+from res_core.app.envs.base import EnvInfo
 
 __all__ = [
     "PaperVecEnv", "EPISODE_LIMIT", "MAX_SEED", "PHYSICS_BACKENDS", "check_seeds",
@@ -88,7 +88,7 @@ class PaperVecEnv:
             ``core.py``); the two are bit-identical.
 
     Attributes:
-        info: :class:`~res_core.app.envs.spec.EnvInfo` of the learner team (n_agents = learners,
+        info: :class:`~res_core.app.envs.base.EnvInfo` of the learner team (n_agents = learners,
             obs_dim = their common observation length, state_dim = S, episode_limit).
         n_envs: N.
         n_world_agents: Na.
