@@ -30,8 +30,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from res_core.app.config import TrainConfig, resolve
-    from res_core.app.loop import train
+    try:
+        from res_core.app import TrainConfig, resolve, train
+    except ImportError:  # a baseline commit from before the app subpackage
+        from res_core.learn.config import TrainConfig, resolve
+        from res_core.train import train
 
     t_warm, t_max = 25 * warmup, 25 * (warmup + episodes)
     cfg = resolve(TrainConfig(env="predator_prey", algo="res_qmix", t_max=t_warm, threads=1, test_nepisode=0,

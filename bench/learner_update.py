@@ -68,14 +68,12 @@ def load_old_learner_class(ref: str, tmp: str):
 
 def fixed_batch(learner: Learner):
     """B paper predator_prey episodes (epsilon 0.5, MADDPG prey), collected with the learner's agent."""
-    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.app.loop import run_paper_episodes
+    from res_core.app.collect import collect
+    from res_core.app.controller import Controller
+    from res_core.app.envs import EnvOptions, make_team_env
 
-    env = PaperVecEnv(ENV, B)
-    return run_paper_episodes(env, learner.agent, make_paper_opponent(ENV, "maddpg"),
-                              lambda a, o: world_actions(ENV, a, o, action_order="by_role"),
-                              env_seeds=np.arange(B), opponent_seeds=np.arange(B), explore_seeds=np.arange(B),
-                              n_steps=25, epsilon=0.5).batch  # (B, T+1, ...)
+    env = make_team_env(EnvOptions("paper", ENV, "maddpg"), B)
+    return collect(env, Controller(learner.agent, B), np.arange(B), explore_seeds=np.arange(B), epsilon=0.5).batch
 
 
 def zero_grads(learner) -> None:

@@ -1,18 +1,18 @@
 #!/usr/bin/env python
 """End-to-end training speed of res-train: environment steps per second, side by side in one run.
 
-    python bench/train_speed.py            # 3 interleaved rounds, 96 measured episodes each (~6 min)
-    python bench/train_speed.py --quick    # 1 round, 48 episodes
-    python bench/train_speed.py --issue-ref NONE   # without the issue-time baseline (no build)
+    python bench/train_speed.py                      # 3 interleaved rounds, 96 measured episodes each
+    python bench/train_speed.py --quick              # 1 round, 48 episodes
+    python bench/train_speed.py --baseline-ref REF   # and the same paper run on commit REF, side by side
+    python bench/train_speed.py --baseline-ref f78be1e --baseline-settings '{}'   # the mpe2-only code of long ago
 
 Setting: predator_prey, res_qmix, 1 thread (torch and res_core), batch_size 32, no test rounds
-during the measured interval. Variants (each a full res_core.app.loop.train run, in its own process):
+during the measured interval. Variants (each a full res-train run, in its own process):
 
-  * mpe2 at filing      the code issue 10 was filed against (``--issue-ref``, f78be1e): its only
-                        path, the mpe2 suite, one environment, scripted prey, one update per
-                        episode; a checkout of that commit with its own Rust extension, built once
-                        into target/issue-time (cargo, ~3 min)
-  * mpe2 (today)        this code, env_suite=mpe2: the same path with today's learner and agent
+  * baseline (REF)      ``--baseline-ref``: commit REF's code with ``--baseline-settings`` (default:
+                        the paper, episode N=8 variant's); a checkout of REF with its own Rust
+                        extension, built once into target/baseline/REF (cargo, ~3 min)
+  * mpe2                env_suite=mpe2: one copy of the mpe2 task, scripted prey
   * paper, episode N=8  env_suite=paper, 8 episodes in lockstep, MADDPG prey, one update per episode
                         (the paper's update-to-data ratio)
   * paper, episode N=1  the same, one episode at a time (the lockstep's own gain)
@@ -61,24 +61,21 @@ from res_core.app.learner import Learner  # noqa: E402
 from _timing import machine_info, print_table, set_threads, write_json  # noqa: E402
 
 ENV, ALGO, WARMUP_EPISODES = "predator_prey", "res_qmix", 32
-ISSUE_REF = "f78be1ef767e60043918b8f2f6b919809635fb5b"  # main when issue 10 was filed ("today's path")
-ISSUE_VARIANT = "mpe2 at filing"
-BASELINE = "mpe2 (today)"
+HEADLINE = "paper, episode N=8"
 VARIANTS = {
-    ISSUE_VARIANT: {},  # that code has no env_suite: mpe2 was its only path
-    BASELINE: dict(env_suite="mpe2"),
-    "paper, episode N=8": dict(env_suite="paper", runner="episode", batch_size_run=8),
+    "mpe2": dict(env_suite="mpe2"),
+    HEADLINE: dict(env_suite="paper", runner="episode", batch_size_run=8),
     "paper, episode N=1": dict(env_suite="paper", runner="episode", batch_size_run=1),
     "paper, parallel N=8": dict(env_suite="paper", runner="parallel", batch_size_run=8),
 }
 
 
-def build_issue_checkout(ref: str) -> str:
-    """The python/ directory of commit ``ref``, with its own native module, under target/issue-time/REF.
+def build_checkout(ref: str) -> str:
+    """The python/ directory of commit ``ref``, with its own native module, under target/baseline/REF.
 
     Extracted with ``git archive`` and built with ``cargo build --release`` (its own lock and
     target directory) the first time; reused afterwards."""
-    base = os.path.join(ROOT, "target", "issue-time", ref[:12])
+    base = os.path.join(ROOT, "target", "baseline", ref[:12])
     python_dir = os.path.join(base, "src", "python")
     module = os.path.join(python_dir, "res_core", "_core.abi3.so")
     if os.path.exists(module):
@@ -99,14 +96,14 @@ def build_issue_checkout(ref: str) -> str:
     return python_dir
 
 
-def run_variant(name: str, episodes: int, tmp: str, round_index: int, issue_python: str | None) -> dict:
+def run_variant(name: str, settings: dict, episodes: int, tmp: str, round_index: int, python_dir: str | None) -> dict:
     """One measured interval of variant ``name`` in a fresh process (bench/_train_run.py)."""
     env = dict(os.environ)
-    if name == ISSUE_VARIANT:
-        env["PYTHONPATH"] = issue_python  # that commit's res_core, not the installed one
-    out = os.path.join(tmp, f"{name.replace(' ', '_').replace(',', '')}-r{round_index}")
+    if python_dir is not None:
+        env["PYTHONPATH"] = python_dir  # that commit's res_core, not the installed one
+    out = os.path.join(tmp, f"{name.replace(' ', '_').replace(',', '').replace('(', '').replace(')', '')}-r{round_index}")
     proc = subprocess.run([sys.executable, os.path.join(HERE, "_train_run.py"), out, str(episodes),
-                           str(WARMUP_EPISODES), json.dumps(VARIANTS[name])],
+                           str(WARMUP_EPISODES), json.dumps(settings)],
                           env=env, capture_output=True, text=True, cwd=tmp)
     if proc.returncode != 0:
         raise RuntimeError(f"{name}: bench/_train_run.py failed:\n{proc.stderr[-3000:]}")
@@ -115,20 +112,19 @@ def run_variant(name: str, episodes: int, tmp: str, round_index: int, issue_pyth
 
 def profile_update(n_updates: int) -> dict:
     """cProfile of Learner.train at B = 32 on paper predator_prey episodes, by stage; torch.profiler top ops."""
-    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.app.loop import keep_freed_memory, run_paper_episodes
+    from res_core.app.collect import collect
+    from res_core.app.controller import Controller
+    from res_core.app.envs import EnvOptions, make_team_env
+    from res_core.app.loop import keep_freed_memory
 
     set_threads(1)
     keep_freed_memory()  # as res-train runs its updates
     cfg = resolve(TrainConfig(env=ENV, algo=ALGO, out="unused", threads=1))
-    env = PaperVecEnv(ENV, 32)
+    env = make_team_env(EnvOptions("paper", ENV, "maddpg"), 32)
     info = env.info
     torch.manual_seed(0)
     learner = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
-    batch = run_paper_episodes(env, learner.agent, make_paper_opponent(ENV, "maddpg"),
-                               lambda a, o: world_actions(ENV, a, o, action_order="by_role"),
-                               env_seeds=np.arange(32), opponent_seeds=np.arange(32), explore_seeds=np.arange(32),
-                               n_steps=25, epsilon=0.5).batch  # (32, 26, ...)
+    batch = collect(env, Controller(learner.agent, 32), np.arange(32), explore_seeds=np.arange(32), epsilon=0.5).batch
     for _ in range(5):
         learner.train(batch, episode=0)
     times = []
@@ -164,23 +160,23 @@ def profile_update(n_updates: int) -> dict:
 
 
 def time_test_round(rounds: int) -> dict:
-    from res_core.app.envs.paper import PaperVecEnv, make_paper_opponent, world_actions
-    from res_core.app.loop import run_paper_test_round
+    from res_core.app.envs import EnvOptions, make_team_env
+    from res_core.app.evaluate import evaluate
+    from res_core.app.seeding import eval_episode_seeds
 
     set_threads(1)
     out = {}
     for horizon in (0, 458):
         cfg = resolve(TrainConfig(env=ENV, algo=ALGO, out="unused", threads=1, true_value_horizon=horizon))
-        env = PaperVecEnv(ENV, cfg.test_nepisode, episode_limit=None if horizon else 25)
+        env = make_team_env(EnvOptions("paper", ENV, "maddpg"), cfg.test_nepisode, horizon=25 + horizon)
         info = env.info
         torch.manual_seed(0)
         learner = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
-        opp = make_paper_opponent(ENV, "maddpg")
-        tw = lambda a, o: world_actions(ENV, a, o, action_order="by_role")  # noqa: E731
         ts = []
         for r in range(rounds):
             t0 = time.perf_counter()
-            run_paper_test_round(cfg, env, learner, opp, tw, r, 25, horizon)
+            evaluate(env, learner, eval_episode_seeds(cfg.seed, r, cfg.test_nepisode), continue_steps=horizon,
+                     restart_every=25)
             ts.append(time.perf_counter() - t0)
         out[f"H={horizon}"] = 1000 * statistics.median(ts)
     return out
@@ -191,23 +187,27 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=None)
     p.add_argument("--episodes", type=int, default=None, help="measured episodes per run (after the 32 warm-up ones)")
-    p.add_argument("--issue-ref", default=ISSUE_REF, help="commit of the issue-time baseline (NONE: leave it out)")
+    p.add_argument("--baseline-ref", default=None, help="a commit to run beside this code (built once)")
+    p.add_argument("--baseline-settings", default=None,
+                   help=f"res-train settings (JSON) of the baseline run (default: the {HEADLINE!r} variant's)")
     args = p.parse_args()
     rounds = args.rounds or (1 if args.quick else 3)
     episodes = args.episodes or (48 if args.quick else 96)
     set_threads(1)
-    names = list(VARIANTS)
-    issue_python = None
-    if args.issue_ref.upper() == "NONE":
-        names.remove(ISSUE_VARIANT)
-    else:
-        issue_python = build_issue_checkout(args.issue_ref)
+    variants = {n: (s, None) for n, s in VARIANTS.items()}  # name -> (settings, python dir: None = installed)
+    baseline = None
+    if args.baseline_ref:
+        baseline = f"baseline ({args.baseline_ref[:12]})"
+        settings = json.loads(args.baseline_settings) if args.baseline_settings else VARIANTS[HEADLINE]
+        variants = {baseline: (settings, build_checkout(args.baseline_ref)), **variants}
+    names = list(variants)
     results: dict[str, list[dict]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             order = names[r % len(names):] + names[:r % len(names)]
             for name in order:
-                results[name].append(run_variant(name, episodes, tmp, r, issue_python))
+                settings, python_dir = variants[name]
+                results[name].append(run_variant(name, settings, episodes, tmp, r, python_dir))
                 print(f"round {r} {name}: {results[name][-1]['loop_steps_per_s']:.0f} steps/s", file=sys.stderr)
 
     def median(rs: list[dict], key: str):
@@ -217,7 +217,7 @@ def main() -> None:
     med = {n: {k: median(rs, k) for k in rs[0]} for n, rs in results.items()}
     # per round, each variant over the baseline timed beside it: the ratio the noise hits least
     ratios = {b: {n: statistics.median(x["loop_steps_per_s"] / y["loop_steps_per_s"] for x, y in zip(rs, results[b]))
-                  for n, rs in results.items()} for b in (ISSUE_VARIANT, BASELINE) if b in results}
+                  for n, rs in results.items()} for b in (baseline, "mpe2") if b in results}
     pct = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
     ms = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
     rows = [[n, f"{m['loop_steps_per_s']:.0f}", *(f"{ratios[b][n]:.1f}x" for b in ratios), f"{m['steps_per_s']:.0f}",
@@ -237,7 +237,8 @@ def main() -> None:
     print("\none greedy test round of 16 episodes (ms): " + ", ".join(f"{k}: {v:.0f}" for k, v in test.items()))
     write_json(os.path.join(HERE, "train_speed.json"), {
         "machine": machine_info(), "settings": {"env": ENV, "algo": ALGO, "rounds": rounds, "episodes": episodes,
-                                                "warmup_episodes": WARMUP_EPISODES, "issue_ref": args.issue_ref},
+                                                "warmup_episodes": WARMUP_EPISODES, "baseline_ref": args.baseline_ref,
+                                                "baseline_settings": variants[baseline][0] if baseline else None},
         "runs": results, "median": med, "loop_speedup_per_round": ratios, "update_profile": prof, "test_round_ms": test})
 
 

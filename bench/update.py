@@ -36,8 +36,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import res_core  # noqa: E402
-import res_core.app.loop as rtrain  # noqa: E402
-from res_core.app.envs import make_env  # noqa: E402
+from res_core.app import train  # noqa: E402
+from res_core.app.envs import EnvOptions, make_team_env  # noqa: E402
 from res_core.app.buffer import EpisodeBatch  # noqa: E402
 from res_core.app.config import TrainConfig, resolve  # noqa: E402
 from res_core.app.learner import Learner  # noqa: E402
@@ -105,7 +105,7 @@ def random_batch(info, batch_size: int, seed: int = 0) -> EpisodeBatch:
 
 def update_rows(threads: int, rounds: int, budget: float) -> tuple[list, dict]:
     set_threads(threads)
-    info = make_env(ENV, seed=0).info
+    info = make_team_env(EnvOptions("mpe2", ENV, "scripted"), 1).info
     learners, batch = {}, None
     for name, (algo, backend, cls) in VARIANTS.items():
         cfg = config(algo, backend, threads)
@@ -142,7 +142,7 @@ def update_rows(threads: int, rounds: int, budget: float) -> tuple[list, dict]:
 
 
 def e2e_rows(threads: int, t_max: int, rounds: int) -> list:
-    """env steps/s of res_core.app.loop.train for each variant, a fresh run each, variants alternated."""
+    """env steps/s of res_core.app.train for each variant, a fresh run each, variants alternated."""
     out = []
     times = {name: [] for name in VARIANTS}
     for r in range(rounds):
@@ -153,7 +153,7 @@ def e2e_rows(threads: int, t_max: int, rounds: int) -> list:
                 cfg = config(algo, backend, threads, t_max=t_max, out=os.path.join(tmp, "run"), seed=0,
                              test_nepisode=0, test_interval=10 * t_max, log_interval=t_max, save_interval=10 ** 9)
                 t0 = time.perf_counter()
-                rtrain.train(cfg, plots=False, learner_cls=cls)
+                train(cfg, plots=False, learner_cls=cls)
                 times[name].append(time.perf_counter() - t0)
     qmix_t = sorted(times["qmix"])[len(times["qmix"]) // 2]
     for name, ts in times.items():

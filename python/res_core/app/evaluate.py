@@ -55,7 +55,7 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
     res_core.app.metrics.normalized_bias).
 
     continued_reward, continued_mask (E, T + H): the same episodes' team rewards continued H steps
-    past the time limit with the same greedy policy (issue 12). Q_tot bootstraps through the limit,
+    past the time limit with the same greedy policy. Q_tot bootstraps through the limit,
     so it estimates V_t = sum_{k=t}^{T+H-1} gamma^(k-t) r_k over the continued trajectory:
     true_value is the mean of V_t over the real steps t < T, bias_value = q_estimate - true_value,
     normalized_bias_value = bias_value / |true_value|. Without them these three are None.

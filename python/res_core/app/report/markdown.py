@@ -54,7 +54,7 @@ BASELINES_TEXT = (
     "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about, "
     "once training is long enough to reach it: a frozen target network backs the value up by about one step per "
     "target update, so after k updates even an unbiased learner is at about r̄·(1−γ^k)/(1−γ), not r̄/(1−γ) "
-    "(docs/results/paper/target_horizon.py). "
+    "(`res-analyze --horizon`). "
     "With `true_value_recurrent=\"restart\"` (the default) the agents' recurrent state restarts every 25 steps of "
     "the continuation, as at an episode's start, while the world runs on, so the DRQN never runs longer on one "
     "state than it was trained to; with `carry` it runs on, and the policy's decay off its training horizon "
