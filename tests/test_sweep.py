@@ -72,7 +72,7 @@ def check_finished_run(run_dir: Path, algo: str, seed: int, t_max: int) -> None:
 
 def test_parse_seeds_and_passthrough_errors(capsys):
     assert parse_seeds("0-4") == [0, 1, 2, 3, 4]
-    assert parse_seeds("3,1,1") == [1, 3]
+    assert parse_seeds("3,1,1") == [3, 1, 1]  # res-sweep drops the repeat and says so
     assert parse_seeds("0-1,5") == [0, 1, 5]
     with pytest.raises(SystemExit):
         res_sweep_main(["--envs", ENVS, "--algos", "qmix", "--t-max", "10", "--out", "/tmp/x", "--seed", "3"])
@@ -250,3 +250,47 @@ def test_retried_attempt_stops_the_orphan_and_resumes(tmp_path):
     # Another sweep's unfinished attempt is not "lost" to this one: attempt 1 again, no orphan hunt.
     (rd / sweep.ATTEMPT).write_text(json.dumps({"sweep_id": "S0", "attempt": 3, "host": "elsewhere", "pid": 1}))
     assert sweep.sweep_task(ENVS, "qmix", 0, str(rd), 400, [], [sys.executable, "-c", "pass"], None, "S1")["attempt"] == 1
+
+
+def test_repeated_grid_entries_run_once_and_say_so(tmp_path, capsys):
+    argv = ["--envs", "predator_prey,predator_prey", "--algos", "qmix,qmix", "--seeds", "1,0,1", "--t-max", "50",
+            "--out", str(tmp_path / "s"), "--dry-run", *TRAIN_OPTS]
+    assert res_sweep_main(argv) == 0
+    cap = capsys.readouterr()
+    assert cap.out.splitlines() == [f"predator_prey-qmix-s{s}: res-train " + line.split(": res-train ", 1)[1]
+                                    for s, line in zip((0, 1), cap.out.splitlines())]  # two runs, seeds 0 and 1
+    assert "--envs lists predator_prey more than once; each runs once" in cap.err
+    assert "--algos lists qmix more than once" in cap.err and "--seeds lists 1 more than once" in cap.err
+
+
+def test_an_implausible_grid_needs_yes(tmp_path, capsys):
+    argv = ["--envs", ENVS, "--algos", "qmix", "--seeds", "0-1000000", "--t-max", "50", "--out", str(tmp_path / "s")]
+    assert res_sweep_main(argv + ["--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["res-sweep: 1000001 runs planned (1 envs x 1 algos x 1000001 seeds), more than 200: check --seeds, "
+                   "or pass --yes to start them"]
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--num-cpus", "0"], "--num-cpus must be >= 1, got 0"),
+    (["--num-cpus", "2", "--address", "auto"], "--num-cpus applies to a local Ray only"),
+    (["--refresh", "0"], "--refresh must be > 0 seconds"),
+])
+def test_bad_sweep_options_exit_2(extra, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        res_sweep_main(["--envs", ENVS, "--algos", "qmix", "--t-max", "50", "--out", str(tmp_path / "s"), *extra])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_dry_run_checks_what_a_real_run_checks(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    base = ["--envs", ENVS, "--algos", "qmix,res_qmix", "--t-max", "50", "--dry-run"]
+    assert res_sweep_main(base + ["--out", str(a_file)]) == 2
+    assert capsys.readouterr().err.strip() == f"res-sweep: --out {a_file} is a file, not a directory"
+    assert res_sweep_main(base + ["--out", str(tmp_path / "s"), "--lr", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("res-sweep: res-train would refuse these runs: predator_prey / qmix:")
+    assert "lr must be > 0, got -1.0" in err[0]
+    assert not (tmp_path / "s").exists()

@@ -182,62 +182,49 @@ def _diff_verdict(d: float, h: float, pos: str, neg: str) -> str:
     return "not distinguishable: the interval contains 0"
 
 
-def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log_scale: bool = False,
-                 confidence: float = 0.95, final_window: int = 1, notes: Optional[str] = None,
-                 title: Optional[str] = None, command: Optional[str] = None, smooth: int = 1) -> Path:
-    """Write OUT/REPORT.md and OUT/figures/*.png; return the REPORT.md path."""
-    col = collect(paths)
-    out = Path(out) if out is not None else Path(paths[0])
-    fig_dir = out / FIG_DIR
-    fig_dir.mkdir(parents=True, exist_ok=True)
+def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool, smooth: int) -> list[tuple[str, Path, str]]:
+    """Draw the figures into fig_dir: (title, path, caption) of each."""
     figs: list[tuple[str, Path, str]] = []
-    if col.runs:
-        figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
-                     f"Mean greedy test return (ε = 0, `test_nepisode` episodes per test round) over seeds with the "
-                     f"{level_text(confidence)} confidence band, per task and method."))
-        figs.append(("Learning curves (training return, ε-greedy)",
-                     fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
-                                         ylabel="training return (ε-greedy)", smooth=smooth),
-                     "Mean return of the training episodes (ε-greedy, ε annealed to its floor, then at it) of each "
-                     "`log_interval`, over seeds. The authors' runner skips test runs on MPE, so the paper's MPE curves "
-                     "are most likely this return, not the greedy one."))
-        figs.append(("Value estimates against both baselines (paper's figure 9)",
-                     fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
-                     "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
-                     "true return cut at the 25-step limit (the discounted return collected from the same steps up to "
-                     "the limit; the gap to it is the bias vs the cut return); dotted with markers: the true value of "
-                     "the same episodes continued past the limit, measured only in every `true_value_interval`-th test "
-                     "round (the gap to it is the bias vs the continued value, the overestimation itself)."))
-        if log_scale:
-            figs.append(("Value estimates, symmetric log scale",
-                         fig_value_estimates(col, fig_dir / "value_estimates_log.png", confidence, log_scale=True, smooth=smooth), ""))
-        figs.append(("Normalized bias", fig_normalized_bias(col, fig_dir / "normalized_bias.png", confidence, log_scale, smooth),
-                     "Top row: bias vs the cut return, (q_estimate - true_return) / |true_return|, at each test round "
-                     "(includes the time-limit bootstrapping effect); bottom row: bias vs the continued value, "
-                     "(q_estimate - true_value) / |true_value|, at the rounds that measured true_value (markers). "
-                     "Undefined, so absent, where the baseline is 0."))
-        figs.append(("Mean normalized return across tasks (paper's figure 7)",
-                     fig_normalized_returns(col, fig_dir / "normalized_returns.png", confidence, smooth),
-                     "Each task's test returns min-max normalized with the minimum and maximum of the methods' mean "
-                     "curves in that task, then averaged over tasks."))
-        abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
-        if abl is not None:
-            figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
-                         "Top: greedy test return; middle: bias of the value estimate vs the cut return; bottom: vs the "
-                         "continued value (markers: the rounds that measured it)."))
+    figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
+                 f"Mean greedy test return (ε = 0, `test_nepisode` episodes per test round) over seeds with the "
+                 f"{level_text(confidence)} confidence band, per task and method."))
+    figs.append(("Learning curves (training return, ε-greedy)",
+                 fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
+                                     ylabel="training return (ε-greedy)", smooth=smooth),
+                 "Mean return of the training episodes (ε-greedy, ε annealed to its floor, then at it) of each "
+                 "`log_interval`, over seeds. The authors' runner skips test runs on MPE, so the paper's MPE curves "
+                 "are most likely this return, not the greedy one."))
+    figs.append(("Value estimates against both baselines (paper's figure 9)",
+                 fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
+                 "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
+                 "true return cut at the 25-step limit (the discounted return collected from the same steps up to "
+                 "the limit; the gap to it is the bias vs the cut return); dotted with markers: the true value of "
+                 "the same episodes continued past the limit, measured only in every `true_value_interval`-th test "
+                 "round (the gap to it is the bias vs the continued value, the overestimation itself)."))
+    if log_scale:
+        figs.append(("Value estimates, symmetric log scale",
+                     fig_value_estimates(col, fig_dir / "value_estimates_log.png", confidence, log_scale=True, smooth=smooth), ""))
+    figs.append(("Normalized bias", fig_normalized_bias(col, fig_dir / "normalized_bias.png", confidence, log_scale, smooth),
+                 "Top row: bias vs the cut return, (q_estimate - true_return) / |true_return|, at each test round "
+                 "(includes the time-limit bootstrapping effect); bottom row: bias vs the continued value, "
+                 "(q_estimate - true_value) / |true_value|, at the rounds that measured true_value (markers). "
+                 "Undefined, so absent, where the baseline is 0."))
+    figs.append(("Mean normalized return across tasks (paper's figure 7)",
+                 fig_normalized_returns(col, fig_dir / "normalized_returns.png", confidence, smooth),
+                 "Each task's test returns min-max normalized with the minimum and maximum of the methods' mean "
+                 "curves in that task, then averaged over tasks."))
+    abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
+    if abl is not None:
+        figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
+                     "Top: greedy test return; middle: bias of the value estimate vs the cut return; bottom: vs the "
+                     "continued value (markers: the rounds that measured it)."))
 
-    pct = level_text(confidence)
+    return figs
+
+
+def _runs_section(col: Collection) -> list[str]:
+    """## Runs: what is present, missing and incomplete."""
     L: list[str] = []
-    L.append(f"# {title or 'Results'}")
-    L.append("")
-    L.append(f"Generated by `res-report` on {_dt.datetime.now().isoformat(timespec='seconds')} from "
-             + ", ".join(f"`{s}`" for s in col.sources) + ".")
-    if command:
-        L.append(f"Regenerate with `{command}`.")
-    L.append("")
-    if notes:
-        L.append(notes.rstrip())
-        L.append("")
     g = groups(col.runs)
     L.append("## Runs")
     L.append("")
@@ -265,6 +252,12 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
         L.append("All expected runs are present and finished.")
     L.append("")
 
+    return L
+
+
+def _settings_section(col: Collection) -> list[str]:
+    """## Settings: shared and per-method settings, versions, the code's commits."""
+    L: list[str] = []
     common, per_method = _common_settings(col.runs)
     if common:
         L.append("## Settings")
@@ -287,80 +280,97 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
                      + " (every start and resume of every run; `unrecorded`: written before runs recorded their commit, or not run from a checkout).")
             L.append("")
 
-    if col.runs:
-        table = final_table(col, confidence, final_window)
-        which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
-        L.append("## Two baselines: which bias is which")
-        L.append("")
-        L.append(BASELINES_TEXT + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
-                 "return; dotted with markers: continued value); the normalized-bias figure shows the bias vs the cut "
-                 "return in its top row and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
-        L.append("")
-        L.append("## Final values")
-        L.append("")
-        L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
-        L.append("")
-        cols = ("test_return_mean", "return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
-                "true_value", "bias_value", "normalized_bias_value")
-        head = ("greedy test return | training return (ε-greedy) | estimate Q_tot | true return (cut) | bias vs cut return | "
-                "normalized | true value (continued) | bias vs continued value | normalized")
-        L.append(f"| task | method | seeds | t_env | {head} |")
-        L.append("|---|---|---|---|" + "---|" * len(cols))
-        for row in table:
-            t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
-            L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
-                     + " | ".join(_cell(row[k], row["n"]) for k in cols) + " |")
-        L.append("")
-        L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
-                 f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
-                 "`true_value_interval`-th round and at the end; the other rows log null).")
-        stale = [(r, r.series("true_value")[0][-1], r.series("q_estimate")[0][-1]) for r in col.runs
-                 if r.has_true_value and r.series("q_estimate")[0].size
-                 and r.series("true_value")[0][-1] < r.series("q_estimate")[0][-1]]
-        if stale:
-            L.append("In these runs the latest round that measured `true_value` is before the last test round "
-                     "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
-            L.extend(f"- {r.env} / {r.algo} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
-                     f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
-        missing_value = _value_missing_lines(col)
-        if missing_value:
-            L.append("")
-            n_missing = sum(not r.has_true_value for r in col.runs)
-            L.append(f"**n/a**: {n_missing} of {len(col.runs)} runs logged no `true_value`, so their value-based "
-                     "columns are n/a (or average the other seeds, as noted). Why:")
-            L.extend(missing_value)
-        L.append("")
-        L.append(f"Averaged over each run's test rounds in the second half of training (t_env >= t_max / 2), less noisy "
-                 f"than a single round (normalized bias here: mean bias / |mean baseline| per run, for the continued "
-                 f"value over the rounds that measured it); same {pct} intervals:")
-        L.append("")
-        L.append(f"| task | method | {head} |")
-        L.append("|---|---|" + "---|" * len(cols))
-        for row in table:
-            L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
-                     + " | ".join(_cell(row[k + "_2nd_half"], row["n"]) for k in cols) + " |")
-        L.append("")
-        L.append("## The paper's claims against these runs")
-        L.append("")
-        L.append(f"Computed from the tables above (differences: {pct} Welch t-intervals over seeds).")
-        L.append("")
-        L.extend(c + "\n" for c in _claims(col, confidence, final_window))
+    return L
 
-    if figs:
-        L.append("## Figures")
+
+def _values_section(col: Collection, confidence: float, final_window: int) -> list[str]:
+    """The baselines, the final and second-half tables, and the paper's claims."""
+    pct = level_text(confidence)
+    L: list[str] = []
+    table = final_table(col, confidence, final_window)
+    which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
+    L.append("## Two baselines: which bias is which")
+    L.append("")
+    L.append(BASELINES_TEXT + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
+             "return; dotted with markers: continued value); the normalized-bias figure shows the bias vs the cut "
+             "return in its top row and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
+    L.append("")
+    L.append("## Final values")
+    L.append("")
+    L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
+    L.append("")
+    cols = ("test_return_mean", "return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
+            "true_value", "bias_value", "normalized_bias_value")
+    head = ("greedy test return | training return (ε-greedy) | estimate Q_tot | true return (cut) | bias vs cut return | "
+            "normalized | true value (continued) | bias vs continued value | normalized")
+    L.append(f"| task | method | seeds | t_env | {head} |")
+    L.append("|---|---|---|---|" + "---|" * len(cols))
+    for row in table:
+        t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
+        L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
+                 + " | ".join(_cell(row[k], row["n"]) for k in cols) + " |")
+    L.append("")
+    L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
+             f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
+             "`true_value_interval`-th round and at the end; the other rows log null).")
+    stale = [(r, r.series("true_value")[0][-1], r.series("q_estimate")[0][-1]) for r in col.runs
+             if r.has_true_value and r.series("q_estimate")[0].size
+             and r.series("true_value")[0][-1] < r.series("q_estimate")[0][-1]]
+    if stale:
+        L.append("In these runs the latest round that measured `true_value` is before the last test round "
+                 "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
+        L.extend(f"- {r.env} / {r.algo} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
+                 f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
+    missing_value = _value_missing_lines(col)
+    if missing_value:
         L.append("")
-        if smooth > 1:
-            L.append(f"Every run's curve is a centred moving average over {smooth} logged points before the seeds are "
-                     "aggregated (`--smooth`); the tables are not smoothed.")
+        n_missing = sum(not r.has_true_value for r in col.runs)
+        L.append(f"**n/a**: {n_missing} of {len(col.runs)} runs logged no `true_value`, so their value-based "
+                 "columns are n/a (or average the other seeds, as noted). Why:")
+        L.extend(missing_value)
+    L.append("")
+    L.append(f"Averaged over each run's test rounds in the second half of training (t_env >= t_max / 2), less noisy "
+             f"than a single round (normalized bias here: mean bias / |mean baseline| per run, for the continued "
+             f"value over the rounds that measured it); same {pct} intervals:")
+    L.append("")
+    L.append(f"| task | method | {head} |")
+    L.append("|---|---|" + "---|" * len(cols))
+    for row in table:
+        L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
+                 + " | ".join(_cell(row[k + "_2nd_half"], row["n"]) for k in cols) + " |")
+    L.append("")
+    L.append("## The paper's claims against these runs")
+    L.append("")
+    L.append(f"Computed from the tables above (differences: {pct} Welch t-intervals over seeds).")
+    L.append("")
+    L.extend(c + "\n" for c in _claims(col, confidence, final_window))
+    return L
+
+
+def _figures_section(figs: list[tuple[str, Path, str]], smooth: int) -> list[str]:
+    if not figs:
+        return []
+    L: list[str] = []
+    L.append("## Figures")
+    L.append("")
+    if smooth > 1:
+        L.append(f"Every run's curve is a centred moving average over {smooth} logged points before the seeds are "
+                 "aggregated (`--smooth`); the tables are not smoothed.")
+        L.append("")
+    for name, path, caption in figs:
+        L.append(f"### {name}")
+        L.append("")
+        L.append(f"![{name}]({FIG_DIR}/{path.name})")
+        L.append("")
+        if caption:
+            L.append(caption)
             L.append("")
-        for name, path, caption in figs:
-            L.append(f"### {name}")
-            L.append("")
-            L.append(f"![{name}]({FIG_DIR}/{path.name})")
-            L.append("")
-            if caption:
-                L.append(caption)
-                L.append("")
+    return L
+
+
+def _method_section(confidence: float) -> list[str]:
+    pct = level_text(confidence)
+    L: list[str] = []
     L.append("## How the numbers are computed")
     L.append("")
     L.append("Curves are aligned on `t_env` (each run linearly interpolated on the union of logged steps, inside its own "
@@ -371,6 +381,30 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
              "return from the same steps over the episode continued past the limit with the same greedy policy "
              "(paper suite, every `true_value_interval`-th test round and the last), `bias_value` = q_estimate − true_value.")
     L.append("")
+    return L
+
+
+def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log_scale: bool = False,
+                 confidence: float = 0.95, final_window: int = 1, notes: Optional[str] = None,
+                 title: Optional[str] = None, command: Optional[str] = None, smooth: int = 1) -> Path:
+    """Write OUT/REPORT.md and OUT/figures/*.png; return the REPORT.md path."""
+    col = collect(paths)
+    out = Path(out) if out is not None else Path(paths[0])
+    fig_dir = out / FIG_DIR
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    figs = _figures(col, fig_dir, confidence, log_scale, smooth)
+    L = [f"# {title or 'Results'}", "",
+         f"Generated by `res-report` on {_dt.datetime.now().isoformat(timespec='seconds')} from "
+         + ", ".join(f"`{s}`" for s in col.sources) + "."]
+    if command:
+        L.append(f"Regenerate with `{command}`.")
+    L.append("")
+    if notes:
+        L += [notes.rstrip(), ""]
+    L += _runs_section(col) + _settings_section(col)
+    if col.runs:
+        L += _values_section(col, confidence, final_window)
+    L += _figures_section(figs, smooth) + _method_section(confidence)
     out.mkdir(parents=True, exist_ok=True)
     path = out / REPORT
     path.write_text("\n".join(L))
