@@ -265,3 +265,54 @@ def test_res_plot_warns_about_a_torn_line_and_plots_the_rest(runs, tmp_path, cap
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip() == f"res-plot: warning: {run / 'metrics.jsonl'}: skipped line 3 (not valid JSON (Unterminated string starting at): '{{\"t_env\": 75, \"retu')"
     assert (tmp_path / "plots" / "returns.png").stat().st_size > 1000
+
+
+# ----------------------------------------------------------------------------- arguments checked before anything runs
+@pytest.mark.parametrize("args, message", [
+    (["--threads", "5000"], "threads must be in [1, 1024], got 5000"),
+    (["--seed", "99999999999999999999"], "seed must be in [0, 9223372036854775807]"),
+    (["--res-beta", "nan"], "res_beta must be finite, got nan"),
+])
+def test_out_of_range_settings_are_one_line(args, message, tmp_path, capsys):
+    proc = inproc(capsys, "--env", "predator_prey", *TINY, *args, "--out", str(tmp_path / "run"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines == ["res-train: invalid configuration:", f"  - {lines[-1][4:]}"] and message in lines[-1], lines
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_cannot_shorten_a_run_and_a_finished_run_reports_its_last_row(runs, tmp_path, capsys):
+    run = copy_run(runs, tmp_path)  # finished at t_max 50
+    before = snapshot(run)
+    line = error_line(inproc(capsys, "--resume", str(run), "--t-max", "25"))
+    assert line == (f"res-train: cannot resume {run} with --t-max 25: it has already trained 50 steps "
+                    "(a run cannot be shortened); pass --t-max 50 or more")
+    assert snapshot(run) == before
+    proc = inproc(capsys, "--resume", str(run), "--t-max", "50")
+    assert proc.returncode == 0
+    last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert f"res-train: {run} had already reached t_max=50 (nothing to train); its last metrics row: " in proc.stdout
+    assert f'"t_env": 50, "return_mean": {json.dumps(last["return_mean"])}' in proc.stdout and "null" not in proc.stdout.split("row: ")[1]
+    assert json.loads((run / "done.json").read_text())["t_env"] == 50
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("truncated", "is not a readable opponent checkpoint (EOFError"),
+    ("no_agent_params", "is not a MADDPG checkpoint of predator_prey's opponents (expected agent_params"),
+    ("too_few_agents", "is not a MADDPG checkpoint of predator_prey's opponents"),
+])
+def test_corrupted_opponent_weights_name_the_file(damage, message, tmp_path, monkeypatch, capsys):
+    from res_core.app.envs.paper import opponent_policies as op
+
+    src = op.OPPONENT_DATA_DIR / "simple_tag_maddpg_episode_10000.pt"
+    dst = tmp_path / "opponents" / src.name
+    dst.parent.mkdir()
+    if damage == "truncated":
+        dst.write_bytes(src.read_bytes()[:1000])
+    else:
+        ck = torch.load(src, map_location="cpu", weights_only=True)
+        torch.save({"nothing": 1} if damage == "no_agent_params" else {"agent_params": ck["agent_params"][:2]}, dst)
+    monkeypatch.setattr(op, "OPPONENT_DATA_DIR", dst.parent)
+    line = error_line(inproc(capsys, "--env", "predator_prey", *TINY[2:], "--out", str(tmp_path / "run")))
+    assert line.startswith(f"res-train: {dst} ") and message in line, line
+    assert not (tmp_path / "run").exists()

@@ -147,3 +147,17 @@ def test_scripted_opponents_on_hand_built_observations():
     a = evader.act(w, 0)  # (2000, 2)
     assert abs(np.mean(a[:, 0] == 3) - 0.6) < 4 * np.sqrt(0.24 / 2000)
     assert abs(np.mean(a[:, 1] == 2) - 0.6) < 4 * np.sqrt(0.24 / 2000)
+
+
+@pytest.mark.parametrize("name", ["maddpg", "scripted", "random"])
+def test_non_finite_opponent_observations_are_refused(name):
+    """An argmax over NaN logits (or a script over NaN positions) would silently pick action 0."""
+    opp = make_paper_opponent("predator_prey", name)
+    opp.reset(np.arange(2), 25)
+    obs = np.zeros((2, 1, 14), np.float32)
+    obs[1, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="obs: the predator_prey opponents' observations hold NaN or inf"):
+        opp.act(obs, 0)
+    obs[1, 0, 3] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        opp.act(obs, 0)

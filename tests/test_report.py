@@ -522,3 +522,40 @@ def test_report_recomputes_normalized_bias_of_old_rows(tmp_path):
     # The final value is the last round's ratio: undefined there, not the earlier round's 0.5.
     assert math.isnan(report.final_values([run], "normalized_bias")[0])
     assert report.final_values([run], "bias")[0] == pytest.approx(1.8 - 5e-8)
+
+
+def test_a_row_takes_all_its_values_from_one_round_and_non_finite_is_shown(tmp_path):
+    """The last test round (t_env 3000) had a NaN test return and an inf Q_tot (written as null and
+    named in non_finite): the final row must not fill them from the round before, and its cut
+    return must be round 3000's; the seed is named as non-finite."""
+    from res_core.app.rundir import MetricsWriter
+
+    root = tmp_path / "sweep"
+    for seed in (0, 1):
+        d = root / f"world-qmix-s{seed}"
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"env": "world", "algo": "qmix", "seed": seed, "t_max": 3000,
+                                                   "gamma": 0.99, "target_update_interval": 800}))
+        w = MetricsWriter(d / "metrics.jsonl", keep_rows=None)
+        for t in (1000, 2000, 3000):
+            bad = seed == 1 and t == 3000
+            q, true = (float("inf") if bad else 10.0 + t / 1000), 4.0 + t / 1000
+            w.write({"t_env": t, "episode": t // 25, "test_t_env": t, "return_mean": 1.0,
+                     "test_return_mean": float("nan") if bad else 5.0 + t / 1000, "q_estimate": q,
+                     "true_return": true, "bias": q - true, "normalized_bias": (q - true) / true})
+        w.close()
+    rows = [json.loads(line) for line in (root / "world-qmix-s1" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["test_return_mean"] is None and set(rows[-1]["non_finite"]) == {"test_return_mean", "q_estimate", "bias",
+                                                                                     "normalized_bias"}
+    col = collect([root])
+    runs = sorted(col.runs, key=lambda r: r.seed)
+    assert report.final_values(runs, "true_return") == [7.0, 7.0]  # round 3000's cut return in both
+    assert report.final_values(runs, "test_return_mean") == [8.0, math.inf]  # not seed 1's 7.0 of round 2000
+    assert report.final_values(runs, "bias")[1] == math.inf
+    assert res_report_main([str(root)]) == 0
+    text = (root / "REPORT.md").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("| world | QMIX | 2 | 3000 |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[4] == "8.00 (1 of 2 seeds; non-finite in seed 1)"  # greedy test return
+    assert cells[6] == "13.00 (1 of 2 seeds; non-finite in seed 1)"  # Q_tot: seed 0's 13, not seed 1's 12 of round 2000
+    assert cells[7].startswith("7.00")  # the cut return of round 3000, both seeds

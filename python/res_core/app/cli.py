@@ -24,6 +24,7 @@ from res_core.app.config import (
     FIELDS, ConfigError, describe_presets, field_docs, field_type, from_dict, load_json, resolve,
     upgrade_saved_config, validate,
 )
+from res_core.app.envs.paper.opponent_policies import OpponentFileError
 from res_core.app.envs.registry import SUITES
 from res_core.app.rundir import RESUME_OVERRIDABLE, RunDirError
 
@@ -187,11 +188,15 @@ def _res_train(argv: Optional[Sequence[str]]) -> int:
     except StopTraining as e:
         print(f"res-train: {e}", file=sys.stderr)
         return 1
-    except (ConfigError, RunDirError) as e:
+    except (ConfigError, RunDirError, OpponentFileError) as e:
         print(f"res-train: {e}", file=sys.stderr)
         return 2
     row = result.last_metrics or {}
     summary = {k: row.get(k) for k in ("t_env", "return_mean", "test_return_mean", "q_estimate", "true_return")}
+    if result.steps_this_call == 0:
+        print(f"res-train: {result.out} had already reached t_max={cfg.t_max} (nothing to train); "
+              f"its last metrics row: {json.dumps(summary)}")
+        return 0
     print(f"res-train: {result.reason} after {result.t_env} steps, {result.episode} episodes: {json.dumps(summary)}")
     if result.reason == "signal":
         print(f"res-train: interrupted; checkpoint saved. Continue with: res-train --resume {result.out} --t-max {cfg.t_max}")

@@ -42,7 +42,7 @@ import res_core
 from res_core.app import provenance, rundir
 from res_core.app.buffer import ReplayBuffer
 from res_core.app.collect import collect
-from res_core.app.config import TrainConfig, check_env_sizes, env_options, validate
+from res_core.app.config import ConfigError, TrainConfig, check_env_sizes, env_options, validate
 from res_core.app.controller import Controller
 from res_core.app.envs.registry import make_team_env
 from res_core.app.evaluate import evaluate
@@ -66,7 +66,8 @@ class TrainResult:
     episode: int
     reason: str  # "t_max", "signal" or "non_finite_loss"
     plots: list[Path] = field(default_factory=list)
-    last_metrics: Optional[dict] = None
+    last_metrics: Optional[dict] = None  #: the last row this call wrote, or the file's last row if it wrote none
+    steps_this_call: int = 0  #: environment steps this call trained (0: the run had reached t_max)
 
 
 def epsilon_at(cfg: TrainConfig, t_env: int) -> float:
@@ -280,6 +281,9 @@ def start_run(cfg: TrainConfig, resume: bool, make_env: Callable, learner_cls: t
         state, keep_rows = TrainState(), None
         if resume:
             state, keep_rows = restore(out / CHECKPOINT, cfg, learner, buffer, rng_sample)
+            if cfg.t_max < state.t_env:  # a run cannot be shortened: its record stays as it is
+                raise ConfigError(f"cannot resume {out} with --t-max {cfg.t_max}: it has already trained {state.t_env} "
+                                  f"steps (a run cannot be shortened); pass --t-max {state.t_env} or more")
         metrics = MetricsWriter(out / METRICS, keep_rows=keep_rows)
         write_config(out, cfg, state.t_env)
         run = Run(cfg, out, train_env, test_env, learner, buffer, Controller(learner.agent, train_env.n_envs, cfg.backend),
@@ -318,6 +322,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, make_env: Optional[Callable
         progress = tqdm(total=cfg.t_max, initial=min(run.state.t_env, cfg.t_max), unit="step", dynamic_ncols=True,
                         desc=f"{cfg.algo} {cfg.env}", file=sys.stderr)
     rundir.clear_done(run.out)  # a resumed run is unfinished until it reaches its new t_max
+    t_env_at_start = run.state.t_env
     try:
         with StopRequest() as stop:
             reason = iterate(run, stop, progress, stop_after_episodes)
@@ -331,7 +336,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, make_env: Optional[Callable
     if reason == "t_max":  # done.json first: the run is complete whatever happens to its plots
         rundir.write_done(run.out, {"reason": reason, "t_env": st.t_env, "episode": st.episode, "time": time.time()})
     plot_paths = draw_plots(run.out) if plots else []
-    return TrainResult(out=run.out, t_env=st.t_env, episode=st.episode, reason=reason, plots=plot_paths, last_metrics=row)
+    return TrainResult(out=run.out, t_env=st.t_env, episode=st.episode, reason=reason, plots=plot_paths,
+                       last_metrics=row if row is not None else rundir.last_metrics(run.out),
+                       steps_this_call=st.t_env - t_env_at_start)
 
 
 # ----------------------------------------------------------------------------- around the loop

@@ -17,6 +17,9 @@ TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
 CUT_RETURN_KEYS = ("q_estimate", "true_return", "bias", "normalized_bias")
 TRUE_VALUE_KEYS = ("true_value", "bias_value", "normalized_bias_value")
 TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+# A row's keys whose value was non-finite (NaN or inf): written as null, and named in this list so
+# that a reader tells "non-finite" from "not measured".
+NON_FINITE_KEY = "non_finite"
 # A baseline this close to 0 is 0: what is left when rewards of opposite sign cancel (float32
 # sums: 5e-8 seen in covert communication), far below any task's reward per step.
 ZERO_BASELINE = 1e-4

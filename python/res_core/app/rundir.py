@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional
 
+from res_core.app.metrics import NON_FINITE_KEY
+
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 CONFIG = "config.json"
@@ -258,7 +260,8 @@ def _finite_or_none(v: Any) -> Any:
 
 
 class MetricsWriter:
-    """metrics.jsonl: one JSON object per line (non-finite floats as null), appended and flushed.
+    """metrics.jsonl: one JSON object per line, appended and flushed; non-finite floats are written as
+    null and named in the row's ``non_finite`` list (``metrics.NON_FINITE_KEY``).
 
     Opening for a fresh run (``keep_rows`` None) refuses an existing non-empty file. Opening for a
     resume keeps the first ``keep_rows`` lines, the ones the checkpoint counted, and drops the rest
@@ -309,7 +312,11 @@ class MetricsWriter:
     def write(self, row: Mapping[str, Any]) -> None:
         """Append one row (a line of JSON) and flush it. RunDirError if the disk refuses it; a
         partly written line is cut off again so that the file still ends with a newline."""
-        line = json.dumps({k: _finite_or_none(v) for k, v in row.items()}) + "\n"
+        bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+        out = {k: _finite_or_none(v) for k, v in row.items()}
+        if bad:
+            out[NON_FINITE_KEY] = bad
+        line = json.dumps(out) + "\n"
         start = self.f.tell()
         try:
             self.f.write(line)

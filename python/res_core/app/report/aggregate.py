@@ -21,7 +21,7 @@ import numpy as np
 from res_core.app.config import upgrade_saved_config
 from res_core.app.report.labels import method_key
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
-from res_core.app.metrics import CUT_RETURN_KEYS, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
+from res_core.app.metrics import CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
 from res_core.app.rundir import CONFIG, read_metrics
 from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 
@@ -279,43 +279,73 @@ def _ratio(bias: float, baseline: float) -> float:
     return float("nan") if v is None else v
 
 
-def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
-    """Per run: the mean of its last ``window`` values of ``key`` (NaN if it has none).
-
-    Rows where ``key`` is null are not values: for the sparse ``metrics.TRUE_VALUE_KEYS`` this is the mean of
-    the last ``window`` test rounds that measured ``true_value`` (window 1: the latest measured row).
-    The normalized biases are the ratio of those means (as in :func:`second_half_values`), so a last
-    round whose baseline is 0 gives NaN, not an older round's ratio.
-    """
-    if key in _RATIO_OF:
-        num, den = (final_values(runs, k, window) for k in _RATIO_OF[key])
-        return [_ratio(a, b) for a, b in zip(num, den)]
-    out = []
-    for r in runs:
-        _, y = r.series(key)
-        out.append(float(np.mean(y[-window:])) if y.size else float("nan"))
+def _rounds(run: Run, key: str) -> list[tuple[float, dict]]:
+    """(step, row) of every round that carries ``key``, in order: for test metrics the test rounds
+    (the first row of each ``test_t_env``; the sparse ``TRUE_VALUE_KEYS`` only the rounds that
+    measured true_value), for the others every logged row. All of a round's values come from its row."""
+    sparse = key in TRUE_VALUE_KEYS or key == "normalized_bias_value"
+    if key not in TEST_KEYS and not sparse:
+        return [(float(r["t_env"]), r) for r in run.rows]
+    out: list[tuple[float, dict]] = []
+    for r in run.rows:
+        x = r.get("test_t_env")
+        if not isinstance(x, (int, float)) or (out and x <= out[-1][0]):
+            continue  # no test round yet, or the same round repeated on the next line
+        if sparse and r.get("true_value") is None and "true_value" not in r.get(NON_FINITE_KEY, ()):
+            continue  # a round that did not measure true_value
+        out.append((float(x), r))
     return out
 
 
+def _value(row: dict, key: str) -> float:
+    """A round's value of ``key``: the number, inf when it was non-finite (logged null and named in
+    the row's ``non_finite``), NaN when the round has none."""
+    v = row.get(key)
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+        return float(v)
+    return math.inf if key in row.get(NON_FINITE_KEY, ()) else math.nan
+
+
+def _mean_of_rounds(rows: list[dict], key: str) -> float:
+    """The mean of ``key`` over these rounds: inf if one of them was non-finite, NaN if none has it."""
+    if key in _RATIO_OF:
+        num, den = (_mean_of_rounds(rows, k) for k in _RATIO_OF[key])
+        return math.inf if math.isinf(num) or math.isinf(den) else _ratio(num, den)
+    values = np.array([_value(r, key) for r in rows], float)
+    if np.isinf(values).any():
+        return math.inf
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else math.nan
+
+
+def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:
+    """Per run: ``key`` over its last ``window`` rounds (``_rounds``: for the sparse true_value keys
+    the last rounds that measured it), every value from those rounds' own rows; inf when one of them
+    was non-finite (never an older round's value in its place), NaN when the run has none. The
+    normalized biases are the ratio of the means (as in :func:`second_half_values`), so a last round
+    whose baseline is 0 gives NaN, not an older round's ratio."""
+    return [_mean_of_rounds([row for _, row in _rounds(r, key)][-window:], key) for r in runs]
+
+
 def second_half_values(runs: Sequence[Run], key: str) -> list[float]:
-    """Per run: the mean of ``key`` over its test rounds at t_env >= t_max / 2.
+    """Per run: the mean of ``key`` over its rounds at t_env >= t_max / 2 (inf if one was non-finite).
 
     For ``normalized_bias`` the ratio of the means, (mean q_estimate - mean true_return) /
     |mean true_return| = mean bias / |mean true_return|: a per-round ratio explodes when a round's
     true return is near 0. Likewise ``normalized_bias_value`` = mean bias_value / |mean true_value|,
-    both over the rounds that measured true_value (null rows skipped), so the estimate and the value
-    are averaged over the same rounds.
+    both over the rounds that measured true_value, so the estimate and the value are averaged over
+    the same rounds.
     """
-    if key in _RATIO_OF:
-        num, den = (second_half_values(runs, k) for k in _RATIO_OF[key])
-        return [_ratio(a, b) for a, b in zip(num, den)]
     out = []
     for r in runs:
-        x, y = r.series(key)
         half = (r.t_max or r.t_env) / 2
-        sel = y[x >= half]
-        out.append(float(sel.mean()) if sel.size else float("nan"))
+        out.append(_mean_of_rounds([row for x, row in _rounds(r, key) if x >= half], key))
     return out
+
+
+def non_finite_seeds(runs: Sequence[Run], values: Sequence[float]) -> list[int]:
+    """The seeds of ``runs`` whose value (of final_values / second_half_values) is non-finite."""
+    return [r.seed for r, v in zip(runs, values) if math.isinf(v)]
 
 
 def groups(runs: Sequence[Run]) -> dict[str, dict[str, list[Run]]]:
@@ -384,7 +414,8 @@ def final_table(col: Collection, confidence: float, window: int = 1) -> list[dic
     """One row per (task, method): for every key of :data:`TABLE_KEYS`, ``row[key]`` = (mean,
     half-width, n) of :func:`final_values` over the seeds and ``row[key + "_2nd_half"]`` the same of
     :func:`second_half_values` (``mean_ci`` at ``confidence``; runs without the key are left out, so
-    n counts the seeds that have it: 0 when no run of the group logged ``true_value``), plus
+    n counts the seeds that have it: 0 when no run of the group logged ``true_value``; the seeds
+    whose value was non-finite are in ``row[key + "_non_finite"]``), plus
     ``n_true_value`` (seeds with a true_value) and ``no_true_value`` ({seed: why} for the others)."""
     rows = []
     for env, methods in groups(col.runs).items():
@@ -395,9 +426,8 @@ def final_table(col: Collection, confidence: float, window: int = 1) -> list[dic
             row["n_true_value"] = len(rs) - len(no_value)
             row["no_true_value"] = no_value
             for k in TABLE_KEYS:
-                m, h, n = mean_ci(final_values(rs, k, window), confidence)
-                row[k] = (m, h, n)
-                m2, h2, n2 = mean_ci(second_half_values(rs, k), confidence)
-                row[k + "_2nd_half"] = (m2, h2, n2)
+                for suffix, values in (("", final_values(rs, k, window)), ("_2nd_half", second_half_values(rs, k))):
+                    row[k + suffix] = mean_ci(values, confidence)  # (mean, half-width, n) of the finite ones
+                    row[k + suffix + "_non_finite"] = non_finite_seeds(rs, values)
             rows.append(row)
     return rows

@@ -32,14 +32,15 @@ def _pm(m: float, h: float, nd: int = 2) -> str:
     return f"{m:.{nd}f} ± {h:.{nd}f}"
 
 
-def _cell(stat: tuple[float, float, int], n_runs: int) -> str:
+def _cell(stat: tuple[float, float, int], n_runs: int, non_finite: Sequence[int] = ()) -> str:
     """A table cell of a (mean, half-width, n) over seeds: '_pm', '(n of N seeds)' appended when only
     some of the group's N runs have the value, 'n/a' when none has (a value-based column of runs
-    without true_value)."""
+    without true_value); the seeds whose value was non-finite are named, never averaged away."""
     m, h, n = stat
+    bad = f"non-finite in seed{'s' if len(non_finite) > 1 else ''} {', '.join(map(str, non_finite))}" if non_finite else ""
     if n == 0:
-        return "n/a"
-    return _pm(m, h) + (f" ({n} of {n_runs} seeds)" if n < n_runs else "")
+        return bad or "n/a"
+    return _pm(m, h) + (f" ({n} of {n_runs} seeds{'; ' + bad if bad else ''})" if n < n_runs else "")
 
 
 #: The two baselines of the value estimate, explained once (REPORT.md's "Two baselines" section).
@@ -308,7 +309,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     for row in table:
         t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
         L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
-                 + " | ".join(_cell(row[k], row["n"]) for k in cols) + " |")
+                 + " | ".join(_cell(row[k], row["n"], row[k + "_non_finite"]) for k in cols) + " |")
     L.append("")
     L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
              f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
@@ -337,7 +338,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     L.append("|---|---|" + "---|" * len(cols))
     for row in table:
         L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
-                 + " | ".join(_cell(row[k + "_2nd_half"], row["n"]) for k in cols) + " |")
+                 + " | ".join(_cell(row[k + "_2nd_half"], row["n"], row[k + "_2nd_half_non_finite"]) for k in cols) + " |")
     L.append("")
     L.append("## The paper's claims against these runs")
     L.append("")

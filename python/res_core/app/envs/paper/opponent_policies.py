@@ -27,7 +27,7 @@ from res_core.app.envs.paper.tasks import SCENARIO_OF, get_task
 from res_core.app.envs.scripted import FORK_MOVES, Encoding, RandomOpponents, ScriptedOpponents
 
 __all__ = [
-    "FORK_ENCODING", "OPPONENT_DATA_DIR", "PAPER_OPPONENT_NAMES", "PAPER_TASKS", "MaddpgOpponents", "load_opponents",
+    "FORK_ENCODING", "OPPONENT_DATA_DIR", "OpponentFileError", "PAPER_OPPONENT_NAMES", "PAPER_TASKS", "MaddpgOpponents", "load_opponents",
     "make_paper_opponent",
 ]
 
@@ -137,16 +137,34 @@ class MaddpgOpponents:
         """Nothing to draw: the MADDPG policies are deterministic (spec 5.2, no exploration noise)."""
 
 
-def load_opponents(task: str) -> MaddpgOpponents:
+class OpponentFileError(ValueError):
+    """A shipped opponent file cannot be used (missing, truncated, not of the expected layout); the
+    message is one line naming the file."""
+
+
+def load_opponents(task: str, data_dir: Optional[Path] = None) -> MaddpgOpponents:
     """The published MADDPG opponents of ``task`` (predator_prey, physical_deception, world,
-    covert_communication), loaded from the package data with ``torch.load(weights_only=True)``."""
+    covert_communication), loaded from the package data (``data_dir``: another directory holding the
+    same files) with ``torch.load(weights_only=True)``. OpponentFileError naming the file if it is
+    missing, unreadable, or not a MADDPG checkpoint with the task's agents and networks."""
     _check_task(task)
-    path = OPPONENT_DATA_DIR / f"{PAPER_TASKS[task]}_maddpg_episode_10000.pt"
+    path = Path(data_dir or OPPONENT_DATA_DIR) / f"{PAPER_TASKS[task]}_maddpg_episode_10000.pt"
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: the package was installed without its opponent data")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    params = ckpt["agent_params"]
-    return MaddpgOpponents(task, [params[int(j)]["policy"] for j in _opponent_shape(task)[0]])
+        raise OpponentFileError(f"{path} is missing: the package was installed without its opponent data")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch.load raises many types (EOFError with no message, ...)
+        why = (str(e).splitlines() or [""])[0][:120] or "truncated or not a torch file"
+        raise OpponentFileError(f"{path} is not a readable opponent checkpoint ({type(e).__name__}: {why})") from None
+    idx = _opponent_shape(task)[0]
+    try:
+        params = ckpt["agent_params"]
+        policies = [params[int(j)]["policy"] for j in idx]
+        return MaddpgOpponents(task, policies)
+    except (KeyError, IndexError, TypeError, AttributeError, ValueError, RuntimeError) as e:
+        raise OpponentFileError(f"{path} is not a MADDPG checkpoint of {task}'s opponents (expected agent_params "
+                                f"with a policy for agents {', '.join(map(str, idx))}; {type(e).__name__}: "
+                                f"{str(e)[:100]})") from None
 
 
 def make_paper_opponent(task: str, name: str):

@@ -1,0 +1,39 @@
+"""The operator library imports without the experiment app: after ``import res_core``, its drop-in
+and one operator call, no module of res_core.app, nor ray, matplotlib, pettingzoo or mpe2 is loaded."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+CODE = """
+import json, sys, torch
+import res_core, res_core.compat, res_core.reference, res_core.nn
+B, n, K, E = 2, 3, 4, 5
+q = torch.randn(B, n, K)
+w = res_core.QMixWeights(torch.rand(B, n, E), torch.randn(B, E), torch.rand(B, E), torch.randn(B))
+values, greedy = res_core.qmix_subspace_target(q, q, w, w, 0.05)
+assert values.shape == (B,) and greedy.shape == (B, n)
+print(json.dumps(sorted(sys.modules)))
+"""
+
+
+def test_the_library_loads_no_app_module_and_no_app_dependency():
+    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120, check=True)
+    modules = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "res_core._core" in modules and "res_core.compat" in modules  # the library did load
+    app = [m for m in modules if m == "res_core.app" or m.startswith("res_core.app.")]
+    third = [m for m in modules if m.split(".")[0] in ("ray", "matplotlib", "pettingzoo", "mpe2", "gymnasium", "tensorboard")]
+    assert app == [] and third == [], (app, third)
+
+
+def test_the_library_does_not_import_the_app_in_its_source():
+    """No module of the library names the app (a lazy import inside a function would pass the test above)."""
+    from pathlib import Path
+
+    import res_core
+
+    root = Path(res_core.__file__).parent
+    library = [p for p in root.rglob("*.py") if "app" not in p.relative_to(root).parts]
+    offenders = [str(p.relative_to(root)) for p in library if "res_core.app" in p.read_text() or "from .app" in p.read_text()]
+    assert library and offenders == []
