@@ -14,7 +14,7 @@ export UV_PYTHON_DOWNLOADS := never
 export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 SYNC := $(UV) sync --locked --all-extras --python $(PY)
 
-.PHONY: develop test demo train bench wheel lock-upgrade clean
+.PHONY: develop test test-fast mutants demo train bench wheel lock-upgrade clean
 
 $(UV): requirements/uv.txt
 	$(PY) -m venv $(TOOLS)
@@ -29,6 +29,14 @@ develop: $(UV)
 test: develop
 	cargo test -q -p res_core_kernels
 	$(BIN)/python -m pytest -q
+
+# The developers' quick loop (about 2 minutes): the tests not marked slow.
+test-fast: develop
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# Mutation probes over the learner, the returns and the targets (tools/mutants.py); not part of make test.
+mutants: develop
+	$(BIN)/python tools/mutants.py
 
 demo: develop
 	$(BIN)/python -m res_core.demo

@@ -23,6 +23,8 @@ import torch
 from res_core.app.cli import build_config, res_plot_main, res_train_main
 from res_core.app.loop import train
 
+pytestmark = pytest.mark.slow  # res-train child processes
+
 # The mpe2 suite steps one 25-step episode at a time, which the step counts below rely on; the
 # run-directory rules are the same for both suites.
 TINY = ["--env-suite", "mpe2", "--algo", "res_qmix", "--t-max", "50", "--batch-size", "1", "--buffer-size", "4", "--test-nepisode", "1",

@@ -35,7 +35,9 @@ import res_core
 from res_core.app import sweep
 from res_core.app.loop import TIMING_KEYS
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kills a node by its /proc session")
+
+pytestmark = [pytest.mark.slow,  # a two-node Ray cluster
+              pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kills a node by its /proc session")]
 
 RAY_CLI = Path(sys.executable).parent / "ray"
 PYTHON_SRC = Path(res_core.__file__).resolve().parents[1]  # the res_core under test, for the Ray workers

@@ -169,6 +169,7 @@ def test_normalized_return_across_tasks(sweep_dir):
     assert curves["res_qmix"].half[j] == pytest.approx(half)
 
 
+@pytest.mark.slow
 def test_report_names_the_commits_of_every_start_and_resume(sweep_dir):
     history = {0: [{"commit": "1" * 40, "dirty": False}], 1: [{"commit": "1" * 40, "dirty": False}, {"commit": "2" * 40, "dirty": True}]}
     for d in sweep_dir.glob("*-s[01]"):
@@ -276,6 +277,7 @@ def test_mean_ci_and_welch_at_other_levels_hand_computed():
     assert h == pytest.approx(t_closed_form(0.95, 2) * math.sqrt(2), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_report_text_follows_the_confidence_level(sweep_dir):
     assert res_report_main([str(sweep_dir), "--confidence", "0.9"]) == 0
     text = (sweep_dir / "REPORT.md").read_text()
@@ -409,6 +411,7 @@ def test_final_table_value_bias_uses_the_latest_measured_round(value_dir):
         assert w["bias"][0] == pytest.approx(7.0)  # the cut bias is still there
 
 
+@pytest.mark.slow
 def test_report_shows_both_baselines_and_na(value_dir):
     assert res_report_main([str(value_dir), "--confidence", "0.9"]) == 0
     text = (value_dir / "REPORT.md").read_text()

@@ -224,6 +224,7 @@ def test_read_only_directory_is_a_one_line_error(tmp_path, monkeypatch, capsys):
 
 # ----------------------------------------------------------------------------- extension = fresh run
 @pytest.mark.parametrize("suite", ["mpe2", "paper"])
+@pytest.mark.slow
 def test_extending_a_finished_run_equals_a_fresh_run_to_the_new_budget(tmp_path, suite):
     """The issue's case: a run finished at X = 3000 steps, extended with --resume --t-max 6000,
     writes exactly the metrics of a straight 6000-step run (epsilon anneal and target updates

@@ -24,6 +24,8 @@ except ImportError as e:  # fail loudly, never skip: CI must have the sweep extr
 from res_core.app import sweep
 from res_core.app.sweep import parse_seeds, res_sweep_main
 
+pytestmark = pytest.mark.slow  # a local Ray and real sweeps
+
 ENVS = "predator_prey"
 ALGOS = ["qmix", "res_qmix"]
 SEEDS = [0, 1]

@@ -164,6 +164,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
         assert torch.isfinite(v).all()
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     out = tmp_path / "sig"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the interpreter's own environment finds res_core
@@ -236,6 +237,7 @@ def test_q_estimate_and_true_return_on_hand_built_episodes(tmp_path):
 
 
 @pytest.mark.parametrize("algo", ["res_qmix", "qmix"])
+@pytest.mark.slow
 def test_learns_the_fake_coordination_task(algo, tmp_path):
     """End to end: the greedy team learns to pick action 0 together (return 5 of 5)."""
     cfg = tiny_cfg(tmp_path, algo=algo, t_max=1000, batch_size=8, buffer_size=200, test_interval=1000,
@@ -289,6 +291,7 @@ print(faults() - f0)
 
 
 @pytest.mark.skipif(sys.platform != "linux" or __import__("platform").libc_ver()[0] != "glibc", reason="glibc's mallopt")
+@pytest.mark.slow
 def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
     def faults(mode: str) -> int:
         out = subprocess.run([sys.executable, "-c", FAULTS_AFTER_REUSE, mode], check=True, capture_output=True, text=True)
