@@ -18,7 +18,7 @@ from res_core.app.envs.base import SeedsLike
 from res_core.app.learner import Learner
 from res_core.app.metrics import normalized_bias
 
-__all__ = ["evaluate", "value_estimates"]
+__all__ = ["evaluate", "random_team_returns", "value_estimates"]
 
 
 @torch.no_grad()
@@ -87,3 +87,23 @@ def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tenso
         out["bias_value"] = q_est - value
         out["normalized_bias_value"] = normalized_bias(q_est - value, value)
     return out
+
+
+def random_team_returns(env, seeds: SeedsLike, team_seed: int = 7) -> np.ndarray:
+    """The undiscounted returns (E,) float64 of E = env.n_envs episodes in which every agent of the
+    team picks uniformly among its available actions, from ``numpy.random.default_rng(team_seed)``:
+    the score of a team that learned nothing, for any TeamVecEnv (opponents and sticky actions are
+    the env's own). Episodes end at their limit (or earlier, on termination)."""
+    rng = np.random.default_rng(team_seed)
+    env.reset(seeds)
+    N, T = env.n_envs, env.info.episode_limit
+    returns, running = np.zeros(N), np.ones(N, bool)
+    for _ in range(T):
+        avail = env.observe().avail  # (N, n, K)
+        actions = np.where(avail, rng.random(avail.shape), -1.0).argmax(axis=2)  # (N, n): uniform among the available
+        res = env.step(actions)
+        returns += np.where(running, res.reward, 0.0)
+        running &= ~(res.terminated | res.truncated)
+        if not running.any():
+            break
+    return returns
