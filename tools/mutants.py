@@ -69,6 +69,11 @@ MUTANTS = [
 ]
 
 
+#: The fast test set, the files that check the mutated code first (pytest runs each file once).
+FAST_SET = ["-m", "not slow", "tests/test_learner_reference.py", "tests/test_returns.py", "tests/test_parity.py",
+            "tests/test_paper_pin.py", "tests/test_train.py", "tests/test_paper_train.py", "tests/test_mpe2_env.py", "tests"]
+
+
 def package_dir() -> Path:
     import res_core
     return Path(res_core.__file__).resolve().parent
@@ -100,7 +105,7 @@ def run_mutant(m: Mutant, tests: list[str], pkg: Path, root: Path) -> tuple[bool
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--only", nargs="+", help="names (or parts of names) of the mutants to run")
-    p.add_argument("--tests", nargs="+", default=["-m", "not slow"], help="pytest arguments (default: the fast set)")
+    p.add_argument("--tests", nargs="+", default=FAST_SET, help="pytest arguments (default: the fast set, the likely killers first)")
     a = p.parse_args()
     root = Path(__file__).resolve().parents[1]
     pkg = package_dir()
