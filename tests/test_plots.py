@@ -55,33 +55,50 @@ def two_runs(tmp_path):
     return paper, mpe2
 
 
-def test_value_figure_shows_both_baselines(two_runs, tmp_path, monkeypatch):
+def capture_figures(monkeypatch) -> list:
+    """(file name, [{label: line} of each axis], [title of each axis]) of every figure plots saves."""
     figs = []
     real_save = plots._save
 
     def save(fig, path):
-        figs.append((Path(path).name, {ln.get_label(): ln for ax in fig.axes for ln in ax.get_lines()},
+        figs.append((Path(path).name, [{ln.get_label(): ln for ln in ax.get_lines()} for ax in fig.axes],
                      [ax.get_title() for ax in fig.axes]))
         real_save(fig, path)
 
     monkeypatch.setattr(plots, "_save", save)
+    return figs
+
+
+def test_value_figure_shows_both_baselines(two_runs, tmp_path, monkeypatch):
+    """Q_tot and the cut return share the top axis; the continued value (much larger in practice)
+    has its own panel below, with Q_tot again for reference, for the runs that measured it."""
+    figs = capture_figures(monkeypatch)
     paths = plots.plot_runs(two_runs, tmp_path / "out")
     assert [p.name for p in paths] == ["returns.png", "value_estimates.png"]
     assert all(p.read_bytes()[:8] == PNG for p in paths)
-    name, lines, titles = figs[1]
+    name, (top, low), titles = figs[1]
     assert name == "value_estimates.png"
-    assert set(lines) == {"qmix predator_prey s0 estimate Q_tot", f"qmix predator_prey s0 {CUT}", f"qmix predator_prey s0 {CONTINUED}",
-                          "res_qmix predator_prey s1 estimate Q_tot", f"res_qmix predator_prey s1 {CUT}"}
+    a, b = "qmix predator_prey s0: ", "res_qmix predator_prey s1: "
+    assert set(top) == {a + "estimate Q_tot", a + CUT, b + "estimate Q_tot", b + CUT}
+    assert set(low) == {a + CONTINUED, a + "estimate Q_tot"}  # the mpe2 run measured no true_value
     # each test round once, at its test_t_env (the repeated lines in between do not count)
-    q = lines["qmix predator_prey s0 estimate Q_tot"]
+    q = top[a + "estimate Q_tot"]
     assert list(q.get_xdata()) == [1000, 2000, 3000, 4000] and list(q.get_ydata()) == [4.0, 5.0, 6.0, 7.0]
-    assert list(lines[f"qmix predator_prey s0 {CUT}"].get_ydata()) == [0.5] * 4
+    assert list(top[a + CUT].get_ydata()) == [0.5] * 4
     # true_value: only the rounds that measured it, with markers
-    v = lines[f"qmix predator_prey s0 {CONTINUED}"]
+    v = low[a + CONTINUED]
     assert list(v.get_xdata()) == [1000, 3000, 4000] and list(v.get_ydata()) == [2.0, 6.0, 8.0]
     assert v.get_marker() == "o" and v.get_linestyle() == ":"
-    assert list(lines["res_qmix predator_prey s1 estimate Q_tot"].get_ydata()) == [8.0, 7.0]
-    assert "cut return" in titles[0] and "continued value" in titles[0]
+    assert list(top[b + "estimate Q_tot"].get_ydata()) == [8.0, 7.0]
+    assert "return cut at the limit" in titles[0] and "continued past the limit" in titles[1]
+    returns_title = figs[0][2][0]
+    assert "greedy test" in returns_title and "ε-greedy training" in returns_title
+
+
+def test_value_figure_without_a_continued_value_has_one_panel(two_runs, tmp_path, monkeypatch):
+    figs = capture_figures(monkeypatch)
+    plots.plot_runs([two_runs[1]], tmp_path / "out")
+    assert len(figs[1][1]) == 1
 
 
 def test_res_plot_cli_writes_the_figures(two_runs, tmp_path, capsys):

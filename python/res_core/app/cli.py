@@ -29,6 +29,10 @@ from res_core.app.envs.registry import SUITES
 from res_core.app.rundir import RESUME_OVERRIDABLE, RunDirError
 
 
+#: Other spellings of some options (a field keeps its own flag, ``--field-name``, too).
+FLAG_SYNONYMS = {"use_tensorboard": ("--tensorboard",)}
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a one-line error (the usage of res-train is one line per setting)."""
 
@@ -84,18 +88,19 @@ def _train_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--list", action="store_true", help="print the environments, opponents and presets, then exit")
     p.add_argument("--config", metavar="FILE.json", help="JSON object of settings (overridden by the command line)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its checkpoint (only --t-max, --save-interval, --progress may change)")
+    overridable = ", ".join("--" + k.replace("_", "-") for k in RESUME_OVERRIDABLE)
+    p.add_argument("--resume", metavar="RUN_DIR", help=f"continue the run in RUN_DIR from its checkpoint (only {overridable} may change)")
     docs = field_docs()
     for name in FIELDS:
         typ, optional = field_type(name)
-        flag = "--" + name.replace("_", "-")
+        flags = ["--" + name.replace("_", "-"), *FLAG_SYNONYMS.get(name, ())]
         default = FIELDS[name].default
         help_ = docs.get(name, "") + ("" if optional else f" [default: {default}]")
         if typ is bool:
-            p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, help=help_)
+            p.add_argument(*flags, dest=name, action=argparse.BooleanOptionalAction, help=help_)
         else:
             parse = {int: _int_arg, float: _float_arg}.get(typ, typ)
-            p.add_argument(flag, dest=name, type=parse, metavar=typ.__name__.upper(), help=help_)
+            p.add_argument(*flags, dest=name, type=parse, metavar=typ.__name__.upper(), help=help_)
     return p
 
 

@@ -193,6 +193,8 @@ class TrainConfig:
     """Episodes between checkpoints (a checkpoint is also written at the end and on Ctrl-C/SIGTERM)."""
     progress: bool = True
     """Show the tqdm progress bar."""
+    use_tensorboard: bool = False
+    """Also write every metrics row to RUN_DIR/tensorboard (PyMARL's name; res-train --tensorboard too). Needs the tensorboard extra."""
 
 
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(TrainConfig)}
@@ -435,13 +437,13 @@ def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
     """A saved config (config.json, or a checkpoint's) written before a setting existed: fill the
     settings it predates with the values that run used. Before the paper suite (no env_suite): an
     mpe2 run; before true_value_recurrent: the continuation carried the recurrent state; before the
-    pettingzoo suite: its settings at their defaults."""
+    pettingzoo suite and TensorBoard: their settings at their defaults."""
     if "env_suite" not in d:
         d = {**d, "env_suite": "mpe2", "batch_size_run": 1, "runner": "episode", "action_order": "by_role",
              "true_value_horizon": 0}
     if "true_value_recurrent" not in d:
         d = {**d, "true_value_recurrent": "carry"}
-    for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None)):
+    for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None), ("use_tensorboard", False)):
         if name not in d:
             d = {**d, name: default}
     return d

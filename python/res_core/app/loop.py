@@ -51,6 +51,7 @@ from res_core.app.metrics import TIMING_KEYS  # noqa: F401 - re-exported
 from res_core.app.rundir import CHECKPOINT, CONFIG, METRICS, MetricsWriter, RunDirError
 from res_core.app.seeding import sample_generator, eval_episode_seeds, train_episode_seeds
 from res_core.app.state import TrainState, checkpoint, restore
+from res_core.app.tensorboard import TensorBoardWriter
 
 __all__ = ["TrainResult", "StopTraining", "train", "epsilon_at", "default_make_env", "keep_freed_memory"]
 
@@ -112,6 +113,7 @@ class Run:
     rng_sample: np.random.Generator
     state: TrainState
     metrics: MetricsWriter
+    tensorboard: Optional[TensorBoardWriter] = None  # --use-tensorboard
     timers: Timers = field(default_factory=Timers)
 
     def save(self) -> None:
@@ -121,6 +123,8 @@ class Run:
 
     def close(self) -> None:
         self.metrics.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
         for env in (self.train_env, self.test_env):
             if env is not None:
                 env.close()
@@ -153,6 +157,8 @@ def write_row(run: Run, final: bool) -> dict[str, Any]:
     """Append the interval's metrics row and start the next interval."""
     row = metrics_row(run, final)
     run.metrics.write(row)
+    if run.tensorboard is not None:
+        run.tensorboard.write(row)
     run.state.last_log_t = run.state.t_env
     run.state.start_interval()
     run.timers.start_interval(run.state.t_env)
@@ -285,9 +291,13 @@ def start_run(cfg: TrainConfig, resume: bool, make_env: Callable, learner_cls: t
                 raise ConfigError(f"cannot resume {out} with --t-max {cfg.t_max}: it has already trained {state.t_env} "
                                   f"steps (a run cannot be shortened); pass --t-max {state.t_env} or more")
         metrics = MetricsWriter(out / METRICS, keep_rows=keep_rows)
+        tensorboard = None
+        if cfg.use_tensorboard:  # purge what a stopped process logged after the rows this run kept
+            kept = rundir.last_metrics(out) if resume else None
+            tensorboard = TensorBoardWriter(out, purge_step=int(kept["t_env"]) + 1 if kept else None)
         write_config(out, cfg, state.t_env)
         run = Run(cfg, out, train_env, test_env, learner, buffer, Controller(learner.agent, train_env.n_envs, cfg.backend),
-                  rng_sample, state, metrics)
+                  rng_sample, state, metrics, tensorboard)
         run.timers.start_interval(state.t_env)
         return run, lock
     except BaseException:

@@ -41,7 +41,7 @@ def _save(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     try:
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, bbox_inches="tight")  # legends below the axes stay in the picture
     except OSError as e:
         Path(path).unlink(missing_ok=True)
         raise rundir.RunDirError(f"cannot write {path}: {e.strerror}") from None
@@ -66,8 +66,15 @@ def _series(rows: list[dict], key: str) -> tuple[list, list]:
 
 
 def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = False, labels: Optional[list[str]] = None) -> list[Path]:
-    """Write returns.png and value_estimates.png (q_estimate, true_return and, where measured,
-    true_value) for one or more runs into ``out_dir``; return the paths [returns.png, value_estimates.png]."""
+    """Write returns.png and value_estimates.png for one or more runs into ``out_dir``; return the
+    paths [returns.png, value_estimates.png].
+
+    returns.png: the training return (ε-greedy episodes, thin) and the greedy test return (ε = 0,
+    markers) per run. value_estimates.png: top, the estimate Q_tot of the taken joint actions and the
+    return cut at the limit on one axis (the bias the paper measures is the gap between them);
+    below, where some run measured it, the continued value on its own axis with Q_tot again for
+    reference (it is usually an order of magnitude larger and would flatten the top panel).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,41 +89,60 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     except OSError as e:
         raise rundir.RunDirError(f"cannot create plot directory {out_dir}: {e.strerror}") from None
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    returns_png, values_png = out_dir / "returns.png", out_dir / "value_estimates.png"
+    _save(_returns_figure(plt, data, labels, colors), returns_png)
+    _save(_values_figure(plt, data, labels, colors, log_scale), values_png)
+    return [returns_png, values_png]
 
+
+def _returns_figure(plt, data: list[list[dict]], labels: list[str], colors: list[str]):
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for i, (rows, label) in enumerate(zip(data, labels)):
         col = colors[i % len(colors)]
         x, y = _series(rows, "return_mean")
-        ax.plot(x, y, color=col, alpha=0.35, lw=1, label=f"{label} (train)")
+        ax.plot(x, y, color=col, alpha=0.35, lw=1, label=f"{label}: training return (ε-greedy)")
         x, y = _series(rows, "test_return_mean")
-        ax.plot(x, y, color=col, lw=2, marker="o", ms=3, label=f"{label} (test, greedy)")
+        ax.plot(x, y, color=col, lw=2, marker="o", ms=3, label=f"{label}: greedy test return (ε = 0)")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("episode return")
-    ax.set_title("Returns")
+    ax.set_ylabel("undiscounted episode return")
+    ax.set_title("Returns: greedy test episodes and ε-greedy training episodes", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    returns_png = out_dir / "returns.png"
-    _save(fig, returns_png)
+    return fig
 
-    fig, ax = plt.subplots(figsize=(8, 4.5 + 0.25 * len(data)))
+
+def _values_figure(plt, data: list[list[dict]], labels: list[str], colors: list[str], log_scale: bool):
+    continued = any(_series(rows, "true_value")[0] for rows in data)
+    fig, axes = plt.subplots(2 if continued else 1, 1, figsize=(8, (8.5 if continued else 4.5) + 0.5 * len(data)),
+                             sharex=True, squeeze=False)
+    top = axes[0, 0]
     for i, (rows, label) in enumerate(zip(data, labels)):
         col = colors[i % len(colors)]
-        x, y = _series(rows, "q_estimate")
-        ax.plot(x, y, color=col, lw=2, label=f"{label} estimate Q_tot")
-        x, y = _series(rows, "true_return")
-        ax.plot(x, y, color=col, lw=2, ls="--", label=f"{label} {metrics.TRUE_RETURN_LABEL}")
-        x, y = _series(rows, "true_value")
-        if x:  # sparse: measured every true_value_interval-th test round; absent on mpe2-suite and older runs
-            ax.plot(x, y, color=col, lw=1.5, ls=":", marker="o", ms=4, label=f"{label} {metrics.TRUE_VALUE_LABEL}")
-    if log_scale:
-        ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("value (discounted)" + (" [symlog]" if log_scale else ""))
-    ax.set_title("Value estimates (Q_tot of taken actions) vs the cut return and the continued value", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)  # below the axes: 3 lines per run
+        top.plot(*_series(rows, "q_estimate"), color=col, lw=2, label=f"{label}: estimate Q_tot")
+        top.plot(*_series(rows, "true_return"), color=col, lw=2, ls="--", label=f"{label}: {metrics.TRUE_RETURN_LABEL}")
+    top.set_title("Greedy test episodes: Q_tot of the taken joint actions vs the return cut at the limit", fontsize=10)
+    top.set_ylabel("discounted value" + (" [symlog]" if log_scale else ""))
+    panels = [top]
+    if continued:  # sparse: every true_value_interval-th test round; absent where episodes cannot continue
+        low = axes[1, 0]
+        for i, (rows, label) in enumerate(zip(data, labels)):
+            x, y = _series(rows, "true_value")
+            if not x:  # this run never measured it
+                continue
+            col = colors[i % len(colors)]
+            low.plot(x, y, color=col, lw=1.5, ls=":", marker="o", ms=4, label=f"{label}: {metrics.TRUE_VALUE_LABEL}")
+            low.plot(*_series(rows, "q_estimate"), color=col, lw=1, alpha=0.5, label=f"{label}: estimate Q_tot")
+        low.set_title("The same episodes continued past the limit (the value Q_tot bootstraps towards)", fontsize=10)
+        low.set_ylabel("discounted value" + (" [symlog]" if log_scale else ""))
+        panels.append(low)
+    for ax in panels:
+        if log_scale:
+            ax.set_yscale("symlog", linthresh=1.0)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelbottom=True)
+        below = -0.17 if ax is panels[-1] else -0.1  # under the x label of the last panel
+        ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, below))  # 2 lines per run
+    panels[-1].set_xlabel("environment steps")
     fig.tight_layout()
-    values_png = out_dir / "value_estimates.png"
-    _save(fig, values_png)
-    return [returns_png, values_png]
+    return fig

@@ -47,13 +47,14 @@ CHECKPOINT_FORMAT = 2
 READABLE_CHECKPOINT_FORMATS = (1, 2)
 
 # Names a run directory of ours may contain (temporary files end in ".tmp" or ".tmp<pid>").
-_OURS = (CHECKPOINT, METRICS, CONFIG, DONE, LOCK, PLOTS, TRAIN_LOG, ATTEMPT)
+TENSORBOARD = "tensorboard"  # the event files of --use-tensorboard (res_core.app.tensorboard)
+_OURS = (CHECKPOINT, METRICS, CONFIG, DONE, LOCK, PLOTS, TRAIN_LOG, ATTEMPT, TENSORBOARD)
 # A directory with one of these is a run of ours (plots/ alone is not enough).
 _MARKERS = (CHECKPOINT, METRICS, CONFIG, DONE, LOCK, TRAIN_LOG, ATTEMPT)
 
 # Settings that --resume may change: they do not change what the run computes (t_max: an extended
 # run equals a fresh run to the new budget, because no setting is derived from t_max).
-RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval")
+RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval", "use_tensorboard")
 # Settings that may differ between a run's config.json and its checkpoint without making them two
 # different runs: the resume overrides, and the directory itself (it may have been moved).
 NOT_COMPARED = (*RESUME_OVERRIDABLE, "out")
