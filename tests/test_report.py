@@ -562,3 +562,16 @@ def test_a_row_takes_all_its_values_from_one_round_and_non_finite_is_shown(tmp_p
     assert cells[4] == "8.00 (1 of 2 seeds; non-finite in seed 1)"  # greedy test return
     assert cells[6] == "13.00 (1 of 2 seeds; non-finite in seed 1)"  # Q_tot: seed 0's 13, not seed 1's 12 of round 2000
     assert cells[7].startswith("7.00")  # the cut return of round 3000, both seeds
+
+
+def test_settings_are_listed_per_task_and_method(sweep_dir):
+    """Per-task settings (here the world runs' res_lambda) are shown for their own task, never the
+    last run's values for every task."""
+    for d in sweep_dir.glob("world-res_qmix-s*"):
+        cfg = json.loads((d / "config.json").read_text())
+        (d / "config.json").write_text(json.dumps({**cfg, "res_lambda": 0.5}))
+    assert res_report_main([str(sweep_dir)]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert "- predator-prey, RES-QMIX (`res_qmix`): `res_lambda=0.05`" in text
+    assert "- world, RES-QMIX (`res_qmix`): `res_lambda=0.5`" in text
+    assert "- predator-prey, QMIX (`qmix`): `res_lambda=0.0`" in text

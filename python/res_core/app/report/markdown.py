@@ -80,18 +80,23 @@ def _value_missing_lines(col: Collection) -> list[str]:
 
 
 
-def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """Settings shared by every run, and per method the ones that differ between methods."""
-    skip = {"out", "seed", "_meta", "progress"}
+def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[tuple[str, str], dict[str, list[Any]]]]:
+    """Settings shared by every run, and per (task, method) the others: each with every value its
+    runs have (one value, unless the group's seeds ran with different settings)."""
+    skip = {"out", "seed", "_meta", "progress", "env", "algo"}
     cfgs = [{k: v for k, v in r.config.items() if k not in skip} for r in runs]
     if not cfgs:
         return {}, {}
     keys = set().union(*cfgs)
     common = {k: cfgs[0].get(k) for k in sorted(keys) if all(c.get(k) == cfgs[0].get(k) for c in cfgs)}
-    per_method: dict[str, dict[str, Any]] = {}
+    per_group: dict[tuple[str, str], dict[str, list[Any]]] = {}
     for r, c in zip(runs, cfgs):
-        per_method.setdefault(r.algo, {}).update({k: v for k, v in c.items() if k not in common})
-    return common, dict(sorted(per_method.items(), key=lambda kv: method_key(kv[0])))
+        group = per_group.setdefault((r.env, r.algo), {})
+        for k, v in c.items():
+            if k not in common and v not in group.setdefault(k, []):
+                group[k].append(v)
+    order = sorted(per_group, key=lambda g: (g[0], method_key(g[1])))
+    return common, {g: per_group[g] for g in order}
 
 
 def _claims(col: Collection, confidence: float, window: int) -> list[str]:
@@ -266,9 +271,11 @@ def _settings_section(col: Collection) -> list[str]:
         L.append("Shared by every run: " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in common.items()) + ".")
         L.append("")
         if per_method:
-            L.append("Per method: ")
-            for a, d in per_method.items():
-                L.append(f"- {label(a)} (`{a}`): " + ", ".join(f"`{k}={json.dumps(v)}`" for k, v in sorted(d.items())))
+            L.append("Per task and method (several values: the seeds of that group differ):")
+            for (env, a), d in per_method.items():
+                L.append(f"- {task_label(env)}, {label(a)} (`{a}`): " + ", ".join(
+                    f"`{k}={json.dumps(v[0]) if len(v) == 1 else ' | '.join(json.dumps(x) for x in v)}`"
+                    for k, v in sorted(d.items())))
             L.append("")
         metas = [r.config.get("_meta", {}) for r in col.runs]
         if metas and metas[0]:
