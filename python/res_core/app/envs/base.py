@@ -24,7 +24,7 @@ from typing import Optional, Protocol, Union, runtime_checkable
 
 import numpy as np
 
-__all__ = ["EnvInfo", "EpisodeSeeds", "Observation", "StepResult", "StickyActions", "TeamVecEnv", "check_team_actions",
+__all__ = ["EnvInfo", "EpisodeSeeds", "check_actions", "check_seeds", "Observation", "StepResult", "StickyActions", "TeamVecEnv", "check_team_actions",
            "draw_per_episode", "MAX_SEED"]
 
 #: The largest seed every suite accepts (numpy's legacy RandomState, the paper suite's resets).
@@ -60,7 +60,9 @@ class StepResult:
     truncated: np.ndarray  #: (N,) bool: the episode was cut on this step (time limit): bootstrap
 
 
-def _check_seed_array(seeds: object, name: str, n: Optional[int]) -> np.ndarray:
+def check_seeds(seeds: object, name: str = "seeds", n: Optional[int] = None) -> np.ndarray:
+    """Validate episode seeds: (N,) integers (N = ``n`` if given, else >= 1) in [0, 2**32 − 1], the
+    range of numpy's legacy RandomState -> (N,) int64. TypeError / ValueError naming ``name``."""
     arr = np.asarray(seeds)
     if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
         raise TypeError(f"{name}: expected integer seeds, got dtype {arr.dtype}")
@@ -87,10 +89,10 @@ class EpisodeSeeds:
     sticky: np.ndarray
 
     def __post_init__(self) -> None:
-        env = _check_seed_array(self.env, "seeds.env", None)
+        env = check_seeds(self.env, "seeds.env", None)
         object.__setattr__(self, "env", env)
-        object.__setattr__(self, "opponent", _check_seed_array(self.opponent, "seeds.opponent", len(env)))
-        object.__setattr__(self, "sticky", _check_seed_array(self.sticky, "seeds.sticky", len(env)))
+        object.__setattr__(self, "opponent", check_seeds(self.opponent, "seeds.opponent", len(env)))
+        object.__setattr__(self, "sticky", check_seeds(self.sticky, "seeds.sticky", len(env)))
 
     def __len__(self) -> int:
         return len(self.env)
@@ -99,7 +101,7 @@ class EpisodeSeeds:
     def from_env_seeds(cls, seeds: object) -> "EpisodeSeeds":
         """From plain (N,) episode seeds: the opponent and sticky streams of episode e are the two
         children of ``numpy.random.SeedSequence(seeds[e])``."""
-        env = _check_seed_array(seeds, "seeds", None)
+        env = check_seeds(seeds, "seeds", None)
         children = [np.random.SeedSequence(int(s)).spawn(2) for s in env]
         opp = np.array([int(c[0].generate_state(1, np.uint32)[0]) for c in children], np.int64)
         sticky = np.array([int(c[1].generate_state(1, np.uint32)[0]) for c in children], np.int64)
@@ -159,18 +161,24 @@ class StickyActions:
         return executed
 
 
-def check_team_actions(actions: object, n_envs: int, info: EnvInfo) -> np.ndarray:
-    """Validate the team's (N, n) integer actions in [0, K) -> C-contiguous int64; TypeError /
-    ValueError naming ``actions``. (Availability is the env's to check: it owns the masks.)"""
+def check_actions(actions: object, name: str, shape: tuple[int, ...], n_actions: int) -> np.ndarray:
+    """Validate integer actions of an exact shape with values in [0, n_actions) -> C-contiguous
+    int64 (what the native physics step takes). TypeError / ValueError naming ``name``."""
     a = np.asarray(actions)
     if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
-        raise TypeError(f"actions: expected integer actions, got dtype {a.dtype}")
-    if a.shape != (n_envs, info.n_agents):
-        raise ValueError(f"actions: expected shape ({n_envs}, {info.n_agents}), got {a.shape}")
-    if a.size and (a.min() < 0 or a.max() >= info.n_actions):
-        bad = a[(a < 0) | (a >= info.n_actions)].ravel()[0]
-        raise ValueError(f"actions: action indices must be in [0, {info.n_actions}), got {bad}")
+        raise TypeError(f"{name}: expected integer actions, got dtype {a.dtype}")
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    if a.size and (a.min() < 0 or a.max() >= n_actions):
+        bad = a[(a < 0) | (a >= n_actions)].ravel()[0]
+        raise ValueError(f"{name}: action indices must be in [0, {n_actions}), got {bad}")
     return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def check_team_actions(actions: object, n_envs: int, info: EnvInfo) -> np.ndarray:
+    """The team's (N, n) actions through ``check_actions`` (availability is the env's to check:
+    it owns the masks)."""
+    return check_actions(actions, "actions", (n_envs, info.n_agents), info.n_actions)
 
 
 @runtime_checkable

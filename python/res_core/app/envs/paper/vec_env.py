@@ -18,7 +18,7 @@ import numpy as np
 from res_core import _core
 from res_core.app.envs.paper import physics as numpy_physics
 from res_core.app.envs.paper.tasks import PaperTask, WorldArrays, get_task
-from res_core.app.envs.base import EnvInfo
+from res_core.app.envs.base import MAX_SEED, EnvInfo, check_actions, check_seeds  # noqa: F401 - re-exported
 
 __all__ = [
     "PaperVecEnv", "EPISODE_LIMIT", "MAX_SEED", "PHYSICS_BACKENDS", "check_seeds",
@@ -26,27 +26,8 @@ __all__ = [
 ]
 
 EPISODE_LIMIT: int = 25  #: the wrapper's limit (§4.3)
-MAX_SEED: int = 2**32 - 1  #: the largest seed ``np.random.RandomState`` accepts
 #: ``native``: the Rust kernel (default); ``numpy``: the reference transcription. Bit-identical.
 PHYSICS_BACKENDS: tuple[str, ...] = ("native", "numpy")
-
-
-def check_seeds(seeds: object, name: str = "seeds", n: int | None = None) -> np.ndarray:
-    """Validate seeds: (n,) integer array-like with values in [0, 2**32 − 1] -> (n,) int64.
-
-    Raises TypeError (not integers) or ValueError (shape, range), naming ``name``.
-    """
-    arr = np.asarray(seeds)
-    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"{name}: expected integer seeds, got dtype {arr.dtype}")
-    if arr.ndim != 1 or arr.shape[0] == 0:
-        raise ValueError(f"{name}: expected shape (E,) with E >= 1, got {arr.shape}")
-    if n is not None and arr.shape[0] != n:
-        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    if np.any(arr < 0) or np.any(arr > MAX_SEED):
-        bad = arr[(arr < 0) | (arr > MAX_SEED)][0]
-        raise ValueError(f"{name}: seeds must be in [0, 2**32 - 1] (numpy RandomState), got {bad}")
-    return arr.astype(np.int64)
 
 
 def check_episode_limit(episode_limit: object) -> int | None:
@@ -58,20 +39,6 @@ def check_episode_limit(episode_limit: object) -> int | None:
     if int(episode_limit) < 1:
         raise ValueError(f"episode_limit: expected a positive int or None, got {episode_limit!r}")
     return int(episode_limit)
-
-
-def check_actions(actions: object, name: str, shape: tuple[int, ...], n_actions: int) -> np.ndarray:
-    """Validate integer actions of an exact shape with values in [0, n_actions) -> C-contiguous
-    int64 array (what the native physics step takes)."""
-    a = np.asarray(actions)
-    if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
-        raise TypeError(f"{name}: expected integer actions, got dtype {a.dtype}")
-    if a.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
-    if a.size and (a.min() < 0 or a.max() >= n_actions):
-        bad = a[(a < 0) | (a >= n_actions)].ravel()[0]
-        raise ValueError(f"{name}: action indices must be in [0, {n_actions}), got {bad}")
-    return np.ascontiguousarray(a, dtype=np.int64)
 
 
 class PaperVecEnv:
