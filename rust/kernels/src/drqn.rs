@@ -209,7 +209,9 @@ mod tests {
 
     #[test]
     fn matches_the_equations_in_f64_and_f32() {
-        for &(m, i, h, k) in &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] {
+        // under Miri (a thousand times slower) only the small shapes
+        let cases: &[(usize, usize, usize, usize)] = if cfg!(miri) { &[(1, 1, 1, 1), (7, 3, 9, 4)] } else { &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] };
+        for &(m, i, h, k) in cases {
             let d = DrqnDims::new(m, i, h, k).unwrap();
             let w = params(d, 3);
             let (x, h0) = (fill(m * i, 1, 2.0), fill(m * h, 2, 1.0));

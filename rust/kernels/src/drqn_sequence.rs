@@ -449,8 +449,11 @@ mod tests {
 
     #[test]
     fn forward_matches_the_equations_with_and_without_saving() {
-        // 70 rows: three blocks, the last one partial
-        for &(n, t, i, h, k) in &[(70, 4, 5, 6, 3), (1, 1, 1, 1, 1), (3, 7, 24, 16, 5)] {
+        // 70 rows: three blocks, the last one partial (under Miri, a thousand times slower: 33
+        // rows, two blocks, of smaller sequences)
+        let cases: &[(usize, usize, usize, usize, usize)] =
+            if cfg!(miri) { &[(33, 2, 2, 3, 2), (1, 1, 1, 1, 1)] } else { &[(70, 4, 5, 6, 3), (1, 1, 1, 1, 1), (3, 7, 24, 16, 5)] };
+        for &(n, t, i, h, k) in cases {
             let d = DrqnSequenceDims::new(n, t, i, h, k).unwrap();
             let w = params(d, 11);
             let (x, h0) = (fill(n * t * i, 1, 2.0), fill(n * h, 2, 1.0));
@@ -468,7 +471,8 @@ mod tests {
     #[test]
     fn backward_is_the_gradient_of_the_equations() {
         // central differences of the f64 reference forward, for every parameter entry, h0 and x
-        let d = DrqnSequenceDims::new(35, 3, 4, 3, 2).unwrap(); // two blocks
+        // two blocks (smaller sequences under Miri)
+        let d = if cfg!(miri) { DrqnSequenceDims::new(33, 2, 2, 2, 2) } else { DrqnSequenceDims::new(35, 3, 4, 3, 2) }.unwrap();
         let (n, t, i, h, k) = (d.rows, d.steps, d.inputs, d.hidden, d.actions);
         let w = params(d, 5);
         let (x, h0) = (fill(n * t * i, 1, 2.0), fill(n * h, 2, 1.0));
@@ -511,7 +515,8 @@ mod tests {
 
     #[test]
     fn same_bits_on_any_thread_count_and_without_dx() {
-        let d = DrqnSequenceDims::new(100, 5, 6, 8, 4).unwrap(); // four blocks
+        // four blocks (three of smaller sequences under Miri)
+        let d = if cfg!(miri) { DrqnSequenceDims::new(65, 2, 3, 4, 2) } else { DrqnSequenceDims::new(100, 5, 6, 8, 4) }.unwrap();
         let w = params(d, 9);
         let (x, h0) = (fill(d.rows * d.steps * d.inputs, 1, 2.0), fill(d.rows * d.hidden, 2, 1.0));
         let (cq, ch) = (fill(d.rows * d.steps * d.actions, 3, 1.0), fill(d.rows * d.hidden, 4, 1.0));
@@ -534,7 +539,7 @@ mod tests {
     fn stale_scratch_from_another_batch_changes_nothing() {
         // the same batch through a thread whose scratch pool is empty and through one whose pool
         // holds another batch's buffers (crate::scratch hands them out unwiped)
-        let d = DrqnSequenceDims::new(40, 4, 5, 6, 3).unwrap();
+        let d = if cfg!(miri) { DrqnSequenceDims::new(33, 2, 3, 4, 2) } else { DrqnSequenceDims::new(40, 4, 5, 6, 3) }.unwrap();
         let w = params(d, 21);
         let batch = |seed: u64| (fill(d.rows * d.steps * d.inputs, seed, 2.0), fill(d.rows * d.hidden, seed + 1, 1.0));
         let total: usize = d.param_sizes().iter().sum();

@@ -400,8 +400,8 @@ pub(crate) mod tests {
 
     #[test]
     fn forward_matches_the_equations() {
-        // 70 rows: three tasks, the last one partial
-        let d = GruDims::new(70, 5, 6).unwrap();
+        // 70 rows: three tasks, the last one partial (two, of shorter sequences, under Miri)
+        let d = if cfg!(miri) { GruDims::new(33, 3, 4) } else { GruDims::new(70, 5, 6) }.unwrap();
         let (gi, h0, w, b) = case(d, 1);
         let (out, _) = run_forward(&gi, &h0, &w, &b, d);
         let expected = forward_reference(&gi, &h0, &w, &b, d);
@@ -425,7 +425,7 @@ pub(crate) mod tests {
 
     #[test]
     fn f32_is_close_to_f64() {
-        let d = GruDims::new(40, 26, 64).unwrap();
+        let d = if cfg!(miri) { GruDims::new(3, 4, 8) } else { GruDims::new(40, 26, 64) }.unwrap();
         let (gi, h0, w, b) = case(d, 7);
         let (expected, _) = run_forward(&gi, &h0, &w, &b, d);
         let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
@@ -438,7 +438,7 @@ pub(crate) mod tests {
     /// L = sum(c_out ⊙ out) + sum(c_last ⊙ h_T): compare the backward to central differences.
     #[test]
     fn backward_matches_finite_differences() {
-        let d = GruDims::new(35, 4, 3).unwrap();
+        let d = if cfg!(miri) { GruDims::new(33, 2, 2) } else { GruDims::new(35, 4, 3) }.unwrap();
         let GruDims { rows: n, steps, hidden: hid } = d;
         let (gi, h0, w, b) = case(d, 11);
         let c_out = fill(n * steps * hid, 20, 1.0);
@@ -491,7 +491,7 @@ pub(crate) mod tests {
 
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        let d = GruDims::new(100, 6, 8).unwrap();
+        let d = if cfg!(miri) { GruDims::new(65, 3, 4) } else { GruDims::new(100, 6, 8) }.unwrap();
         let (gi, h0, w, b) = case(d, 3);
         let (out, saved) = run_forward(&gi, &h0, &w, &b, d);
         let (sequential, _) = crate::on_calling_thread(|| run_forward(&gi, &h0, &w, &b, d));

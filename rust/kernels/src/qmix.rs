@@ -879,8 +879,11 @@ mod tests {
     fn both_layouts_match_the_plain_computation() {
         // K = 5 (8 lanes), K = 16 and K = 20 (16 lanes, one partial block); E = 32 (the
         // constant-size path), E = 20 and E = 7 (the general path, partial lanes)
-        for &(n, k, e) in &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)] {
-            let s = 70; // more than one task
+        // under Miri one case of each layout and lane width (it is a thousand times slower)
+        let cases: &[(usize, usize, usize)] =
+            if cfg!(miri) { &[(3, 5, 32), (2, 13, 7), (1, 1, 1)] } else { &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)] };
+        for &(n, k, e) in cases {
+            let s = if cfg!(miri) { 65 } else { 70 }; // more than one task
             let q: Vec<f64> = noise(1, s * n * k).iter().map(|x| 3.0 * x).collect();
             let tq: Vec<f64> = noise(2, s * n * k).iter().map(|x| 3.0 * x).collect();
             let (w, tw) = (weights(10, s, n, e), weights(20, s, n, e));
@@ -953,7 +956,8 @@ mod tests {
 
     #[test]
     fn same_bits_on_any_thread_count_and_nan_stays_in_its_state() {
-        let (s, n, k, e) = (300, 10, 16, 32);
+        // still three tasks under Miri, of smaller states
+        let (s, n, k, e) = if cfg!(miri) { (130, 3, 5, 32) } else { (300, 10, 16, 32) };
         let mut q: Vec<f32> = noise(5, s * n * k).iter().map(|&x| x as f32).collect();
         q[7 * n * k + 3] = f32::NAN; // state 7 only
         let w: Vec<Vec<f32>> = weights(30, s, n, e).iter().map(|v| v.iter().map(|&x| x as f32).collect()).collect();

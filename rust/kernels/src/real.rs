@@ -350,13 +350,15 @@ mod tests {
 
     #[test]
     fn exp_f64_is_within_two_ulp() {
+        // under Miri (a thousand times slower) a coarser grid: the same code, fewer points
+        let (step, near_zero) = if cfg!(miri) { (0.731, 100) } else { (0.000_731, 100_000) };
         let mut worst: f64 = 0.0;
         let mut x = -707.9;
         while x <= 0.0 {
             worst = worst.max(ulps64(f64::exp_nonpositive(x), x.exp()));
-            x += 0.000_731;
+            x += step;
         }
-        for i in 0..100_000 {
+        for i in 0..near_zero {
             let x = -(i as f64) * 1e-6;
             worst = worst.max(ulps64(f64::exp_nonpositive(x), x.exp()));
         }
@@ -366,11 +368,12 @@ mod tests {
     #[test]
     fn exp_f32_is_within_two_ulp() {
         let mut worst: f64 = 0.0;
+        let step = if cfg!(miri) { 0.37 } else { 0.000_37 };
         let mut x = -86.99f32;
         while x <= 0.0 {
             let (got, want) = (f32::exp_nonpositive(x) as f64, (x as f64).exp());
             worst = worst.max(((got - want) / want).abs() / f32::EPSILON as f64);
-            x += 0.000_37;
+            x += step;
         }
         assert!(worst <= 2.0, "worst {worst} ulp");
     }
@@ -388,8 +391,9 @@ mod tests {
 
     #[test]
     fn elu_fast_matches_elu() {
-        for i in -2000..2000 {
-            let x = i as f64 * 0.01;
+        let (points, spacing) = if cfg!(miri) { (200, 0.1) } else { (2000, 0.01) };
+        for i in -points..points {
+            let x = i as f64 * spacing;
             assert!((elu_fast(x) - elu(x)).abs() <= 2.0 * f64::EPSILON, "{x}");
             let x = x as f32;
             assert!((elu_fast(x) - elu(x)).abs() <= 2.0 * f32::EPSILON, "{x}");
