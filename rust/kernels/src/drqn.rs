@@ -55,6 +55,12 @@ impl DrqnDims {
         }
         Ok(Self { rows, inputs, hidden, actions })
     }
+
+    /// These sizes through [`DrqnDims::new`]'s checks (the fields are public: a caller can skip
+    /// them, and the kernel checks again before it indexes).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.inputs, self.hidden, self.actions)
+    }
 }
 
 /// The agent network's parameters, as PyTorch stores them (row-major).
@@ -148,6 +154,7 @@ simd_dispatch!(fn step<T>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, 
 /// One DRQN step (equations in the module docs): `x` (M, I), `h` (M, H) -> `q` (M, K) and
 /// `h_next` (M, H), on the calling thread.
 pub fn drqn_step<T: Real>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, q: &mut [T], h_next: &mut [T]) -> Result<()> {
+    let d = d.checked()?;
     let DrqnDims { rows: m, inputs, hidden: hid, actions } = d;
     check_shape("inputs", x.len(), &[m, inputs])?;
     check_shape("hidden", h.len(), &[m, hid])?;

@@ -61,6 +61,12 @@ impl DrqnSequenceDims {
         Ok(Self { rows, steps, inputs, hidden, actions })
     }
 
+    /// These sizes through [`DrqnSequenceDims::new`]'s checks (the fields are public: a caller
+    /// can skip them, and the kernels check again before they index).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.steps, self.inputs, self.hidden, self.actions)
+    }
+
     /// The element counts of the eight parameters, in the order of [`DrqnParams`]'s fields:
     /// fc1 weight (H·I), fc1 bias (H), W_ih (3H·H), b_ih (3H), W_hh (3H·H), b_hh (3H), fc2 weight
     /// (K·H), fc2 bias (K). Their sum is the length of the backward's flat gradient buffer.
@@ -164,6 +170,7 @@ pub fn drqn_sequence_forward<T: Real>(
     out: &mut [T],
     saved: Option<DrqnSaved<'_, T>>,
 ) -> Result<()> {
+    let d = d.checked()?;
     let DrqnSequenceDims { rows: n, steps, inputs, hidden: hid, actions } = d;
     check_shape("inputs", x.len(), &[n, steps, inputs])?;
     check_shape("h0", h0.len(), &[n, hid])?;
@@ -322,6 +329,7 @@ pub fn drqn_sequence_backward<T: Real>(
     dh0: &mut [T],
     grads: &mut [T],
 ) -> Result<()> {
+    let d = d.checked()?;
     let DrqnSequenceDims { rows: n, steps, inputs, hidden: hid, actions } = d;
     check_shape("dq", dq.len(), &[n, steps, actions])?;
     check_shape("dh_last", dh_last.len(), &[n, hid])?;

@@ -34,6 +34,14 @@ pub(crate) fn check_len(name: &str, len: usize, expected: usize) -> Result<()> {
     Ok(())
 }
 
+/// The number of elements of a buffer of shape `dims` (sizes the caller passes as numbers), or
+/// an error naming `name` if the product does not fit a usize.
+pub(crate) fn elements(name: &str, dims: &[usize]) -> Result<usize> {
+    dims.iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| KernelError::Value(format!("{name}: the shape {dims:?} overflows the address space")))
+}
+
 /// Checks that a scalar is finite and inside [lo, hi].
 pub(crate) fn check_range(name: &str, value: f64, lo: f64, hi: f64) -> Result<()> {
     if !value.is_finite() || value < lo || value > hi {

@@ -54,11 +54,20 @@ impl GruDims {
         }
         Ok(Self { rows, steps, hidden })
     }
+
+    /// These sizes through [`GruDims::new`]'s checks (the fields are public: a caller can skip
+    /// them, and the kernels check again before they index).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.steps, self.hidden)
+    }
 }
 
-/// Checks that `name` holds exactly the elements of `shape` (the message shows the shape).
+/// Checks that `name` holds exactly the elements of `shape` (the message shows the shape); a
+/// shape whose product overflows holds more elements than any buffer.
 pub(crate) fn check_shape(name: &str, len: usize, shape: &[usize]) -> Result<()> {
-    let expected: usize = shape.iter().product();
+    let Some(expected) = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)) else {
+        return Err(KernelError::Value(format!("{name}: the shape {shape:?} overflows the address space")));
+    };
     if len != expected {
         return Err(KernelError::Shape(format!("{name}: expected {expected} elements (shape {shape:?}), got {len}")));
     }
@@ -185,6 +194,7 @@ simd_dispatch!(fn forward_block<T>(args: &ForwardArgs<'_, T>, first: usize, out:
 /// (h_1..h_T) and, when given, `saved` (N, T, 4H): r_t, z_t, n_t and gh_t[n] + b_hh[n], what
 /// [`gru_backward`] needs.
 pub fn gru_forward<T: Real>(gi: &[T], h0: &[T], w_hh: &[T], b_hh: &[T], d: GruDims, out: &mut [T], saved: Option<&mut [T]>) -> Result<()> {
+    let d = d.checked()?;
     let GruDims { rows: n, steps, hidden: hid } = d;
     check_shape("gi", gi.len(), &[n, steps, 3 * hid])?;
     check_shape("h0", h0.len(), &[n, hid])?;
@@ -313,6 +323,7 @@ pub fn gru_backward<T: Real>(
     dgh: &mut [T],
     dh0: &mut [T],
 ) -> Result<()> {
+    let d = d.checked()?;
     let GruDims { rows: n, steps, hidden: hid } = d;
     check_shape("dout", dout.len(), &[n, steps, hid])?;
     check_shape("dh_last", dh_last.len(), &[n, hid])?;

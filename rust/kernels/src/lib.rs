@@ -15,6 +15,8 @@ mod packed;
 pub mod particle;
 pub mod qmix;
 pub mod real;
+#[cfg(test)]
+mod regressions;
 pub mod returns;
 mod scratch;
 pub mod softmax;

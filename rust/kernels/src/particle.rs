@@ -73,6 +73,12 @@ impl ParticleDims {
         }
         Ok(Self { envs, agents, entities, colliders, actions })
     }
+
+    /// These sizes through [`ParticleDims::new`]'s checks (the fields are public: a caller can
+    /// skip them, and the step checks again before it indexes).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.envs, self.agents, self.entities, self.colliders, self.actions)
+    }
 }
 
 /// The static tables of one task.
@@ -156,6 +162,7 @@ pub fn particle_step(
     vel: &[f64],
     out: ParticleOut<'_>,
 ) -> Result<()> {
+    let d = d.checked()?;
     let (n, na, ne, nc, k) = (d.envs, d.agents, d.entities, d.colliders, d.actions);
     t.check(d)?;
     check_len("actions", actions.len(), n * na)?;

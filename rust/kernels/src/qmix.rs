@@ -41,9 +41,13 @@ impl<'a, T: Real> QMixWeights<'a, T> {
             return Err(KernelError::Shape(format!("{name}.w1: the embedding size E is 0")));
         }
         let (s, n, e) = (dims.states, dims.agents, self.embed);
-        check_len(&format!("{name}.w1"), self.w1.len(), s * n * e)?;
-        check_len(&format!("{name}.b1"), self.b1.len(), s * e)?;
-        check_len(&format!("{name}.w2"), self.w2.len(), s * e)?;
+        // E comes from the caller unchecked: S·n·E may not fit a usize
+        let (Some(se), Some(sne)) = (s.checked_mul(e), s.checked_mul(n).and_then(|x| x.checked_mul(e))) else {
+            return Err(KernelError::Value(format!("{name}.w1: S·n·E = {s}·{n}·{e} overflows the address space")));
+        };
+        check_len(&format!("{name}.w1"), self.w1.len(), sne)?;
+        check_len(&format!("{name}.b1"), self.b1.len(), se)?;
+        check_len(&format!("{name}.w2"), self.w2.len(), se)?;
         check_len(&format!("{name}.b2"), self.b2.len(), s)
     }
 
@@ -672,6 +676,7 @@ pub fn full_space_target<T: Real>(
     out: &mut [T],
 ) -> Result<()> {
     let beta = beta_as::<T>(beta)?;
+    let dims = dims.checked()?;
     let joint = joint_action_count(dims, max_joint_actions)?;
     let per = dims.per_state();
     check_len("agent_qs", agent_qs.len(), dims.states * per)?;

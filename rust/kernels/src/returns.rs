@@ -1,6 +1,6 @@
 //! Returns over batch-major episode tensors: time is axis 1 of (B, T) or (B, T, A), batch axis 0.
 
-use crate::error::{check_len, check_range, KernelError, Result};
+use crate::error::{check_len, check_range, elements, KernelError, Result};
 use crate::real::Real;
 use crate::tasks::{episodes_per_task, for_each_item};
 
@@ -11,9 +11,10 @@ use crate::tasks::{episodes_per_task, for_each_item};
 /// Shapes: rewards, mask, out (B, T) row-major.
 pub fn discounted_returns<T: Real>(rewards: &[T], mask: &[T], batch: usize, time: usize, gamma: f64, out: &mut [T]) -> Result<()> {
     check_range("gamma", gamma, 0.0, 1.0)?;
-    check_len("rewards", rewards.len(), batch * time)?;
-    check_len("mask", mask.len(), batch * time)?;
-    check_len("out", out.len(), batch * time)?;
+    let size = elements("rewards", &[batch, time])?;
+    check_len("rewards", rewards.len(), size)?;
+    check_len("mask", mask.len(), size)?;
+    check_len("out", out.len(), size)?;
     if time == 0 {
         return Ok(());
     }
@@ -56,11 +57,12 @@ pub fn td_lambda_targets<T: Real>(
         return Err(KernelError::Shape("target_qs: needs at least one time step (T >= 1)".into()));
     }
     let steps = time - 1;
-    check_len("rewards", rewards.len(), batch * steps)?;
-    check_len("terminated", terminated.len(), batch * steps)?;
-    check_len("mask", mask.len(), batch * steps)?;
-    check_len("target_qs", target_qs.len(), batch * time * width)?;
-    check_len("out", out.len(), batch * steps * width)?;
+    let per_step = elements("rewards", &[batch, steps])?;
+    check_len("rewards", rewards.len(), per_step)?;
+    check_len("terminated", terminated.len(), per_step)?;
+    check_len("mask", mask.len(), per_step)?;
+    check_len("target_qs", target_qs.len(), elements("target_qs", &[batch, time, width])?)?;
+    check_len("out", out.len(), elements("out", &[batch, steps, width])?)?;
     if steps == 0 || width == 0 {
         return Ok(());
     }
@@ -105,10 +107,11 @@ pub fn lambda_returns<T: Real>(
 ) -> Result<()> {
     check_range("gamma", gamma, 0.0, 1.0)?;
     check_range("td_lambda", td_lambda, 0.0, 1.0)?;
+    let size = elements("rewards", &[batch, time])?;
     for (name, buf) in [("rewards", rewards), ("next_values", next_values), ("terminated", terminated), ("mask", mask)] {
-        check_len(name, buf.len(), batch * time)?;
+        check_len(name, buf.len(), size)?;
     }
-    check_len("out", out.len(), batch * time)?;
+    check_len("out", out.len(), size)?;
     if time == 0 {
         return Ok(());
     }

@@ -1,6 +1,6 @@
 //! Max-shifted softmax-weighted sums over the last axis (Eq. 19 with precomputed Q_tot values).
 
-use crate::error::{beta_as, check_len, KernelError, Result};
+use crate::error::{beta_as, check_len, elements, KernelError, Result};
 use crate::real::{simd_dispatch, softmax_mean, Real};
 use crate::tasks::{self, STATES_PER_TASK};
 
@@ -47,11 +47,12 @@ pub fn softmax_value<T: Real>(
     out: &mut [T],
 ) -> Result<()> {
     let beta = beta_as::<T>(beta)?;
-    check_len("logits", logits.len(), rows * width)?;
-    check_len("values", values.len(), rows * width)?;
+    let size = elements("logits", &[rows, width])?;
+    check_len("logits", logits.len(), size)?;
+    check_len("values", values.len(), size)?;
     check_len("out", out.len(), rows)?;
     if let Some(m) = mask {
-        check_len("mask", m.len(), rows * width)?;
+        check_len("mask", m.len(), size)?;
         if width > 0 {
             if let Some(row) = m.chunks_exact(width).position(|r| r.iter().all(|&x| x == 0)) {
                 return Err(KernelError::EmptyRow { row });

@@ -28,6 +28,12 @@ impl Dims {
         Ok(Self { states, agents, actions })
     }
 
+    /// These sizes through [`Dims::new`]'s checks: the fields are public, so a caller can build
+    /// `Dims` without them, and every kernel taking `Dims` checks again before it indexes.
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.states, self.agents, self.actions)
+    }
+
     /// Elements of one state's (n, K) block.
     #[inline(always)]
     pub fn per_state(&self) -> usize {
@@ -39,6 +45,7 @@ impl Dims {
 ///
 /// A sequential pass so that the reported (state, agent) is always the first bad one.
 pub fn validate_avail(avail: Option<&[u8]>, dims: Dims) -> Result<()> {
+    let dims = dims.checked()?;
     let Some(avail) = avail else { return Ok(()) };
     check_len("avail_actions", avail.len(), dims.states * dims.per_state())?;
     for (row, actions) in avail.chunks_exact(dims.actions).enumerate() {
@@ -59,6 +66,7 @@ pub(crate) fn validate_subspace_buffers<T>(
     out: &[T],
     greedy_out: &[i64],
 ) -> Result<()> {
+    let dims = dims.checked()?;
     let per = dims.per_state();
     check_len("agent_qs", agent_qs.len(), dims.states * per)?;
     check_len("target_agent_qs", target_agent_qs.len(), dims.states * per)?;
@@ -99,6 +107,7 @@ pub(crate) fn greedy_of_state<T: Real>(q: &[T], avail: Option<&[u8]>, k: usize, 
 ///
 /// Shapes: q (S, n, K), avail (S, n, K) or None, out (S, n). Ties go to the lowest index.
 pub fn greedy_actions<T: Real>(q: &[T], avail: Option<&[u8]>, dims: Dims, out: &mut [i64]) -> Result<()> {
+    let dims = dims.checked()?;
     check_len("agent_qs", q.len(), dims.states * dims.per_state())?;
     check_len("out", out.len(), dims.states * dims.agents)?;
     validate_avail(avail, dims)?;
@@ -147,6 +156,7 @@ pub(crate) fn counts(avail: Option<&[u8]>, g: &[usize], a: usize, k: usize, n_ac
 ///
 /// Shapes: greedy (S, n) int64 in [0, K), avail (S, n, K) or None, out (S, n, K).
 pub fn subspace_mask(greedy: &[i64], avail: Option<&[u8]>, dims: Dims, dedup: bool, out: &mut [bool]) -> Result<()> {
+    let dims = dims.checked()?;
     checked_greedy(greedy, dims)?;
     check_len("out", out.len(), dims.states * dims.per_state())?;
     if let Some(av) = avail {
@@ -170,6 +180,7 @@ pub fn subspace_mask(greedy: &[i64], avail: Option<&[u8]>, dims: Dims, dedup: bo
 ///
 /// Shapes: q (S, n, K), greedy (S, n), out (S, n, K, n).
 pub fn subspace_utilities<T: Real>(q: &[T], greedy: &[i64], dims: Dims, out: &mut [T]) -> Result<()> {
+    let dims = dims.checked()?;
     check_len("agent_qs", q.len(), dims.states * dims.per_state())?;
     checked_greedy(greedy, dims)?;
     let (n, k) = (dims.agents, dims.actions);
