@@ -14,7 +14,7 @@ export UV_PYTHON_DOWNLOADS := never
 export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 SYNC := $(UV) sync --locked --all-extras --python $(PY)
 
-.PHONY: develop test demo train bench wheel lock-upgrade clean
+.PHONY: develop test demo train bench wheel lock-upgrade clean nightly miri fuzz
 
 $(UV): requirements/uv.txt
 	$(PY) -m venv $(TOOLS)
@@ -58,6 +58,35 @@ lock-upgrade: $(UV)
 # maturin finds zig as `python -m ziglang` through the python on PATH, hence .venv/bin first.
 wheel: develop
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/maturin build --profile dist --zig --compatibility manylinux2014 --out target/wheels
+
+# Checks of the native code beyond `make test`, on nightly Rust (docs/contributing-native.md);
+# neither is in CI's path. `make miri` runs the kernels' tests under Miri (undefined behaviour,
+# leaks); `make fuzz` runs every libFuzzer target of rust/kernels/fuzz for FUZZ_SECONDS each, one
+# after the other, and fails if any of them crashed (the input lands in fuzz/artifacts/TARGET).
+FUZZ_SECONDS ?= 600
+CARGO_FUZZ_VERSION := 0.13.2
+CARGO_FUZZ := $(TOOLS)/cargo/bin/cargo-fuzz
+
+nightly:
+	rustup toolchain list | grep -q '^nightly' || rustup toolchain install nightly --profile minimal
+	rustup component add --toolchain nightly miri rust-src
+
+$(CARGO_FUZZ):
+	cargo install --locked cargo-fuzz@$(CARGO_FUZZ_VERSION) --root $(TOOLS)/cargo
+
+# Tree Borrows: rayon's crossbeam-epoch is known to break the (stricter, experimental) Stacked
+# Borrows rules, though not Tree Borrows, so under Stacked Borrows Miri stops inside rayon.
+miri: nightly
+	MIRIFLAGS="-Zmiri-tree-borrows $(MIRIFLAGS)" cargo +nightly miri test -p res_core_kernels
+
+fuzz: nightly $(CARGO_FUZZ)
+	cd rust/kernels && export PATH="$(abspath $(TOOLS)/cargo/bin):$$PATH" && failed= && \
+	for target in $$(cargo +nightly fuzz list); do \
+	  echo "== fuzz $$target for $(FUZZ_SECONDS) s"; \
+	  cargo +nightly fuzz run $$target -- -max_total_time=$(FUZZ_SECONDS) -timeout=30 -print_final_stats=1 \
+	    || failed="$$failed $$target"; \
+	done; \
+	if [ -n "$$failed" ]; then echo "fuzz: crashes in:$$failed (inputs in rust/kernels/fuzz/artifacts)"; exit 1; fi
 
 clean:
 	rm -rf $(VENV) $(TOOLS) target

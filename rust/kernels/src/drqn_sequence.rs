@@ -491,9 +491,11 @@ mod tests {
         drqn_sequence_backward(&cq, &ch, &x, &h0, &as_params(&w), &r.a, &r.out, &r.gates, d, Some(&mut dx), &mut dh0, &mut grads).unwrap();
         let eps = 1e-6;
         let numeric = |f: &dyn Fn(f64) -> f64| (f(eps) - f(-eps)) / (2.0 * eps);
+        // under Miri, where each loss costs a thousand times more, every 3rd parameter entry
+        let (every, every_h0, every_x) = if cfg!(miri) { (3, 23, 31) } else { (1, 7, 11) };
         let mut offset = 0;
         for j in 0..8 {
-            for e in 0..w[j].len() {
+            for e in (0..w[j].len()).step_by(every) {
                 let g = numeric(&|delta| {
                     let mut wp = w.clone();
                     wp[j][e] += delta;
@@ -503,7 +505,7 @@ mod tests {
             }
             offset += w[j].len();
         }
-        for e in (0..h0.len()).step_by(7) {
+        for e in (0..h0.len()).step_by(every_h0) {
             let g = numeric(&|delta| {
                 let mut hp = h0.clone();
                 hp[e] += delta;
@@ -511,7 +513,7 @@ mod tests {
             });
             assert!((dh0[e] - g).abs() < 1e-6 * (1.0 + g.abs()), "h0[{e}]: {} vs {g}", dh0[e]);
         }
-        for e in (0..x.len()).step_by(11) {
+        for e in (0..x.len()).step_by(every_x) {
             let g = numeric(&|delta| {
                 let mut xp = x.clone();
                 xp[e] += delta;

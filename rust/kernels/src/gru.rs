@@ -484,7 +484,8 @@ pub(crate) mod tests {
         }
         let eps = 1e-6;
         let check = |name: &str, analytic: &[f64], which: usize| {
-            for (i, &a) in analytic.iter().enumerate().step_by(7) {
+            // every 7th entry (every 29th under Miri, where each loss costs a thousand times more)
+            for (i, &a) in analytic.iter().enumerate().step_by(if cfg!(miri) { 29 } else { 7 }) {
                 let mut args = [gi.clone(), h0.clone(), w.clone(), b.clone()];
                 args[which][i] += eps;
                 let up = loss(&args[0], &args[1], &args[2], &args[3]);

@@ -63,8 +63,9 @@ impl ParticleDims {
                 "contact_dist: the colliders must include every agent and be entities, got nC = {colliders} for Na = {agents}, Ne = {entities}"
             )));
         }
-        // (N, Na, Ne, 2) is the largest buffer; (Na, K, 2) the table
-        let largest = envs.checked_mul(agents).and_then(|x| x.checked_mul(entities)).and_then(|x| x.checked_mul(2));
+        // (N, Na, Ne, 2) is the largest buffer; (Na, K, 2) the table. Na·Ne·2 first: with N = 0
+        // the buffers are empty, but the tables are not (contact_dist is Na·nC, nC <= Ne)
+        let largest = agents.checked_mul(entities).and_then(|x| x.checked_mul(2)).and_then(|x| x.checked_mul(envs.max(1)));
         let table = agents.checked_mul(actions).and_then(|x| x.checked_mul(2));
         if largest.zip(table).is_none_or(|(a, b)| a.max(b) > isize::MAX as usize / 8) {
             return Err(KernelError::Value(format!(

@@ -113,3 +113,14 @@ fn sizes_passed_as_numbers_that_overflow() {
     refused(td_lambda_targets::<f64>(&[0.0; 2], &[0.0; 2], &[1.0; 2], &[], 1, 3, HUGE, 0.9, 0.5, &mut []));
     refused(softmax_value::<f32>(&[], &[], None, 2, HUGE, 1.0, &mut [0.0; 2]));
 }
+
+#[test]
+fn no_batch_with_sizes_whose_products_overflow() {
+    // fuzz: td_lambda_targets, B = 0 (every buffer empty) but T·A overflowed
+    refused(td_lambda_targets::<f64>(&[], &[], &[], &[], 0, 1 << 33, 1 << 33, 0.9, 0.5, &mut []));
+    // S = 0 (and N = 0) passed Dims::new (ParticleDims::new) whatever n·K (Na·nC) were
+    assert!(Dims::new(0, HUGE, 2).is_err());
+    let dims = Dims { states: 0, agents: HUGE, actions: 2 };
+    refused(vdn_subspace_target::<f32>(&[], &[], None, dims, 1.0, false, &mut [], &mut []));
+    assert!(ParticleDims::new(0, 1 << 31, 1 << 33, 1 << 33, 1).is_err());
+}

@@ -63,12 +63,14 @@ pub fn td_lambda_targets<T: Real>(
     check_len("mask", mask.len(), per_step)?;
     check_len("target_qs", target_qs.len(), elements("target_qs", &[batch, time, width])?)?;
     check_len("out", out.len(), elements("out", &[batch, steps, width])?)?;
+    // with B = 0 every buffer is empty whatever T and A are: their product may still overflow
+    let per_episode = elements("out", &[steps, width])?;
     if steps == 0 || width == 0 {
         return Ok(());
     }
     // PyMARL multiplies the Python floats first: td_lambda * gamma and (1 - td_lambda) * gamma.
     let (lam_gamma, bootstrap) = (T::of(td_lambda * gamma), T::of((1.0 - td_lambda) * gamma));
-    for_each_item(out, steps * width, episodes_per_task(steps * width), |b, o| {
+    for_each_item(out, per_episode, episodes_per_task(per_episode), |b, o| {
         let r = &rewards[b * steps..(b + 1) * steps];
         let d = &terminated[b * steps..(b + 1) * steps];
         let m = &mask[b * steps..(b + 1) * steps];

@@ -22,7 +22,9 @@ impl Dims {
             return Err(KernelError::Shape(format!("agent_qs: need at least one agent and one action, got n={agents}, K={actions}")));
         }
         // every buffer index is below S·n·K·n (subspace_utilities' output): it must not wrap
-        if states.checked_mul(agents).and_then(|x| x.checked_mul(actions)).and_then(|x| x.checked_mul(agents)).is_none() {
+        // (n·K·n first: with S = 0 the buffers are empty, but the kernels still form n·K)
+        let per_state = agents.checked_mul(actions).and_then(|x| x.checked_mul(agents));
+        if per_state.and_then(|x| x.checked_mul(states)).is_none() {
             return Err(KernelError::Value(format!("S·n·K·n = {states}·{agents}·{actions}·{agents} overflows the address space")));
         }
         Ok(Self { states, agents, actions })
