@@ -55,6 +55,12 @@ impl DrqnDims {
         }
         Ok(Self { rows, inputs, hidden, actions })
     }
+
+    /// These sizes through [`DrqnDims::new`]'s checks (the fields are public: a caller can skip
+    /// them, and the kernel checks again before it indexes).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.inputs, self.hidden, self.actions)
+    }
 }
 
 /// The agent network's parameters, as PyTorch stores them (row-major).
@@ -148,6 +154,7 @@ simd_dispatch!(fn step<T>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, 
 /// One DRQN step (equations in the module docs): `x` (M, I), `h` (M, H) -> `q` (M, K) and
 /// `h_next` (M, H), on the calling thread.
 pub fn drqn_step<T: Real>(x: &[T], h: &[T], p: &DrqnParams<'_, T>, d: DrqnDims, q: &mut [T], h_next: &mut [T]) -> Result<()> {
+    let d = d.checked()?;
     let DrqnDims { rows: m, inputs, hidden: hid, actions } = d;
     check_shape("inputs", x.len(), &[m, inputs])?;
     check_shape("hidden", h.len(), &[m, hid])?;
@@ -209,7 +216,9 @@ mod tests {
 
     #[test]
     fn matches_the_equations_in_f64_and_f32() {
-        for &(m, i, h, k) in &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] {
+        // under Miri (a thousand times slower) only the small shapes
+        let cases: &[(usize, usize, usize, usize)] = if cfg!(miri) { &[(1, 1, 1, 1), (7, 3, 9, 4)] } else { &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] };
+        for &(m, i, h, k) in cases {
             let d = DrqnDims::new(m, i, h, k).unwrap();
             let w = params(d, 3);
             let (x, h0) = (fill(m * i, 1, 2.0), fill(m * h, 2, 1.0));

@@ -61,6 +61,12 @@ impl DrqnSequenceDims {
         Ok(Self { rows, steps, inputs, hidden, actions })
     }
 
+    /// These sizes through [`DrqnSequenceDims::new`]'s checks (the fields are public: a caller
+    /// can skip them, and the kernels check again before they index).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.steps, self.inputs, self.hidden, self.actions)
+    }
+
     /// The element counts of the eight parameters, in the order of [`DrqnParams`]'s fields:
     /// fc1 weight (H·I), fc1 bias (H), W_ih (3H·H), b_ih (3H), W_hh (3H·H), b_hh (3H), fc2 weight
     /// (K·H), fc2 bias (K). Their sum is the length of the backward's flat gradient buffer.
@@ -164,6 +170,7 @@ pub fn drqn_sequence_forward<T: Real>(
     out: &mut [T],
     saved: Option<DrqnSaved<'_, T>>,
 ) -> Result<()> {
+    let d = d.checked()?;
     let DrqnSequenceDims { rows: n, steps, inputs, hidden: hid, actions } = d;
     check_shape("inputs", x.len(), &[n, steps, inputs])?;
     check_shape("h0", h0.len(), &[n, hid])?;
@@ -322,6 +329,7 @@ pub fn drqn_sequence_backward<T: Real>(
     dh0: &mut [T],
     grads: &mut [T],
 ) -> Result<()> {
+    let d = d.checked()?;
     let DrqnSequenceDims { rows: n, steps, inputs, hidden: hid, actions } = d;
     check_shape("dq", dq.len(), &[n, steps, actions])?;
     check_shape("dh_last", dh_last.len(), &[n, hid])?;
@@ -449,8 +457,11 @@ mod tests {
 
     #[test]
     fn forward_matches_the_equations_with_and_without_saving() {
-        // 70 rows: three blocks, the last one partial
-        for &(n, t, i, h, k) in &[(70, 4, 5, 6, 3), (1, 1, 1, 1, 1), (3, 7, 24, 16, 5)] {
+        // 70 rows: three blocks, the last one partial (under Miri, a thousand times slower: 33
+        // rows, two blocks, of smaller sequences)
+        let cases: &[(usize, usize, usize, usize, usize)] =
+            if cfg!(miri) { &[(33, 2, 2, 3, 2), (1, 1, 1, 1, 1)] } else { &[(70, 4, 5, 6, 3), (1, 1, 1, 1, 1), (3, 7, 24, 16, 5)] };
+        for &(n, t, i, h, k) in cases {
             let d = DrqnSequenceDims::new(n, t, i, h, k).unwrap();
             let w = params(d, 11);
             let (x, h0) = (fill(n * t * i, 1, 2.0), fill(n * h, 2, 1.0));
@@ -468,7 +479,8 @@ mod tests {
     #[test]
     fn backward_is_the_gradient_of_the_equations() {
         // central differences of the f64 reference forward, for every parameter entry, h0 and x
-        let d = DrqnSequenceDims::new(35, 3, 4, 3, 2).unwrap(); // two blocks
+        // two blocks (smaller sequences under Miri)
+        let d = if cfg!(miri) { DrqnSequenceDims::new(33, 2, 2, 2, 2) } else { DrqnSequenceDims::new(35, 3, 4, 3, 2) }.unwrap();
         let (n, t, i, h, k) = (d.rows, d.steps, d.inputs, d.hidden, d.actions);
         let w = params(d, 5);
         let (x, h0) = (fill(n * t * i, 1, 2.0), fill(n * h, 2, 1.0));
@@ -479,9 +491,11 @@ mod tests {
         drqn_sequence_backward(&cq, &ch, &x, &h0, &as_params(&w), &r.a, &r.out, &r.gates, d, Some(&mut dx), &mut dh0, &mut grads).unwrap();
         let eps = 1e-6;
         let numeric = |f: &dyn Fn(f64) -> f64| (f(eps) - f(-eps)) / (2.0 * eps);
+        // under Miri, where each loss costs a thousand times more, every 3rd parameter entry
+        let (every, every_h0, every_x) = if cfg!(miri) { (3, 23, 31) } else { (1, 7, 11) };
         let mut offset = 0;
         for j in 0..8 {
-            for e in 0..w[j].len() {
+            for e in (0..w[j].len()).step_by(every) {
                 let g = numeric(&|delta| {
                     let mut wp = w.clone();
                     wp[j][e] += delta;
@@ -491,7 +505,7 @@ mod tests {
             }
             offset += w[j].len();
         }
-        for e in (0..h0.len()).step_by(7) {
+        for e in (0..h0.len()).step_by(every_h0) {
             let g = numeric(&|delta| {
                 let mut hp = h0.clone();
                 hp[e] += delta;
@@ -499,7 +513,7 @@ mod tests {
             });
             assert!((dh0[e] - g).abs() < 1e-6 * (1.0 + g.abs()), "h0[{e}]: {} vs {g}", dh0[e]);
         }
-        for e in (0..x.len()).step_by(11) {
+        for e in (0..x.len()).step_by(every_x) {
             let g = numeric(&|delta| {
                 let mut xp = x.clone();
                 xp[e] += delta;
@@ -511,7 +525,8 @@ mod tests {
 
     #[test]
     fn same_bits_on_any_thread_count_and_without_dx() {
-        let d = DrqnSequenceDims::new(100, 5, 6, 8, 4).unwrap(); // four blocks
+        // four blocks (three of smaller sequences under Miri)
+        let d = if cfg!(miri) { DrqnSequenceDims::new(65, 2, 3, 4, 2) } else { DrqnSequenceDims::new(100, 5, 6, 8, 4) }.unwrap();
         let w = params(d, 9);
         let (x, h0) = (fill(d.rows * d.steps * d.inputs, 1, 2.0), fill(d.rows * d.hidden, 2, 1.0));
         let (cq, ch) = (fill(d.rows * d.steps * d.actions, 3, 1.0), fill(d.rows * d.hidden, 4, 1.0));
@@ -534,7 +549,7 @@ mod tests {
     fn stale_scratch_from_another_batch_changes_nothing() {
         // the same batch through a thread whose scratch pool is empty and through one whose pool
         // holds another batch's buffers (crate::scratch hands them out unwiped)
-        let d = DrqnSequenceDims::new(40, 4, 5, 6, 3).unwrap();
+        let d = if cfg!(miri) { DrqnSequenceDims::new(33, 2, 3, 4, 2) } else { DrqnSequenceDims::new(40, 4, 5, 6, 3) }.unwrap();
         let w = params(d, 21);
         let batch = |seed: u64| (fill(d.rows * d.steps * d.inputs, seed, 2.0), fill(d.rows * d.hidden, seed + 1, 1.0));
         let total: usize = d.param_sizes().iter().sum();

@@ -54,11 +54,20 @@ impl GruDims {
         }
         Ok(Self { rows, steps, hidden })
     }
+
+    /// These sizes through [`GruDims::new`]'s checks (the fields are public: a caller can skip
+    /// them, and the kernels check again before they index).
+    pub fn checked(self) -> Result<Self> {
+        Self::new(self.rows, self.steps, self.hidden)
+    }
 }
 
-/// Checks that `name` holds exactly the elements of `shape` (the message shows the shape).
+/// Checks that `name` holds exactly the elements of `shape` (the message shows the shape); a
+/// shape whose product overflows holds more elements than any buffer.
 pub(crate) fn check_shape(name: &str, len: usize, shape: &[usize]) -> Result<()> {
-    let expected: usize = shape.iter().product();
+    let Some(expected) = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)) else {
+        return Err(KernelError::Value(format!("{name}: the shape {shape:?} overflows the address space")));
+    };
     if len != expected {
         return Err(KernelError::Shape(format!("{name}: expected {expected} elements (shape {shape:?}), got {len}")));
     }
@@ -185,6 +194,7 @@ simd_dispatch!(fn forward_block<T>(args: &ForwardArgs<'_, T>, first: usize, out:
 /// (h_1..h_T) and, when given, `saved` (N, T, 4H): r_t, z_t, n_t and gh_t[n] + b_hh[n], what
 /// [`gru_backward`] needs.
 pub fn gru_forward<T: Real>(gi: &[T], h0: &[T], w_hh: &[T], b_hh: &[T], d: GruDims, out: &mut [T], saved: Option<&mut [T]>) -> Result<()> {
+    let d = d.checked()?;
     let GruDims { rows: n, steps, hidden: hid } = d;
     check_shape("gi", gi.len(), &[n, steps, 3 * hid])?;
     check_shape("h0", h0.len(), &[n, hid])?;
@@ -313,6 +323,7 @@ pub fn gru_backward<T: Real>(
     dgh: &mut [T],
     dh0: &mut [T],
 ) -> Result<()> {
+    let d = d.checked()?;
     let GruDims { rows: n, steps, hidden: hid } = d;
     check_shape("dout", dout.len(), &[n, steps, hid])?;
     check_shape("dh_last", dh_last.len(), &[n, hid])?;
@@ -400,8 +411,8 @@ pub(crate) mod tests {
 
     #[test]
     fn forward_matches_the_equations() {
-        // 70 rows: three tasks, the last one partial
-        let d = GruDims::new(70, 5, 6).unwrap();
+        // 70 rows: three tasks, the last one partial (two, of shorter sequences, under Miri)
+        let d = if cfg!(miri) { GruDims::new(33, 3, 4) } else { GruDims::new(70, 5, 6) }.unwrap();
         let (gi, h0, w, b) = case(d, 1);
         let (out, _) = run_forward(&gi, &h0, &w, &b, d);
         let expected = forward_reference(&gi, &h0, &w, &b, d);
@@ -425,7 +436,7 @@ pub(crate) mod tests {
 
     #[test]
     fn f32_is_close_to_f64() {
-        let d = GruDims::new(40, 26, 64).unwrap();
+        let d = if cfg!(miri) { GruDims::new(3, 4, 8) } else { GruDims::new(40, 26, 64) }.unwrap();
         let (gi, h0, w, b) = case(d, 7);
         let (expected, _) = run_forward(&gi, &h0, &w, &b, d);
         let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
@@ -438,7 +449,7 @@ pub(crate) mod tests {
     /// L = sum(c_out ⊙ out) + sum(c_last ⊙ h_T): compare the backward to central differences.
     #[test]
     fn backward_matches_finite_differences() {
-        let d = GruDims::new(35, 4, 3).unwrap();
+        let d = if cfg!(miri) { GruDims::new(33, 2, 2) } else { GruDims::new(35, 4, 3) }.unwrap();
         let GruDims { rows: n, steps, hidden: hid } = d;
         let (gi, h0, w, b) = case(d, 11);
         let c_out = fill(n * steps * hid, 20, 1.0);
@@ -473,7 +484,8 @@ pub(crate) mod tests {
         }
         let eps = 1e-6;
         let check = |name: &str, analytic: &[f64], which: usize| {
-            for (i, &a) in analytic.iter().enumerate().step_by(7) {
+            // every 7th entry (every 29th under Miri, where each loss costs a thousand times more)
+            for (i, &a) in analytic.iter().enumerate().step_by(if cfg!(miri) { 29 } else { 7 }) {
                 let mut args = [gi.clone(), h0.clone(), w.clone(), b.clone()];
                 args[which][i] += eps;
                 let up = loss(&args[0], &args[1], &args[2], &args[3]);
@@ -491,7 +503,7 @@ pub(crate) mod tests {
 
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        let d = GruDims::new(100, 6, 8).unwrap();
+        let d = if cfg!(miri) { GruDims::new(65, 3, 4) } else { GruDims::new(100, 6, 8) }.unwrap();
         let (gi, h0, w, b) = case(d, 3);
         let (out, saved) = run_forward(&gi, &h0, &w, &b, d);
         let (sequential, _) = crate::on_calling_thread(|| run_forward(&gi, &h0, &w, &b, d));
