@@ -1,0 +1,143 @@
+//! The checks and conversions between numpy arrays and the kernels' flat buffers: array views
+//! (dtype, ndim, shape, C-contiguity), fallible output buffers, the float32/float64 dispatch, and
+//! running a kernel with the GIL released, its errors mapped to Python exceptions.
+
+use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use res_core_kernels as kernels;
+use res_core_kernels::KernelError;
+
+use crate::pool::pool;
+
+// ---------------------------------------------------------------------------------------------
+// Running a kernel
+
+/// Runs `work` with the GIL released on the calling thread, joined by res_core's pool workers
+/// when `share` (the job is worth it) and the pool has more than one thread. The caller never
+/// waits for a worker to wake (`pool.install` would: 7 µs when that vCPU is busy, 50–100 µs when
+/// it is idle, more than a small job takes).
+pub(crate) fn run<R: Send>(py: Python<'_>, share: bool, work: impl FnOnce() -> Result<R, KernelError> + Send) -> PyResult<R> {
+    let pool = pool()?;
+    let result = if !share || pool.current_num_threads() == 1 {
+        py.detach(|| kernels::on_calling_thread(work))
+    } else {
+        py.detach(|| kernels::tasks::sharing_with(&pool, work))
+    };
+    result.map_err(|e| match e {
+        KernelError::Alloc(message) => PyMemoryError::new_err(message),
+        other => PyValueError::new_err(other.to_string()),
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Output buffers
+
+/// A zero-filled output buffer of `shape` (row-major) for `what` (the function and, when a
+/// size argument alone decides it, that argument), allocated fallibly: a size whose byte count
+/// overflows the address space is a `ValueError`, an allocation the system refuses a
+/// `MemoryError` (instead of Rust's abort on allocation failure). Sizes depend on user input
+/// (`subspace_mask`'s `n_actions` on nothing else), so every output goes through here.
+pub(crate) fn output<T: Clone>(what: &str, shape: &[usize], zero: T) -> PyResult<Vec<T>> {
+    let too_big = || PyValueError::new_err(format!("{what}: an output of shape {shape:?} exceeds the address space"));
+    let len = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(too_big)?;
+    let bytes = len.checked_mul(std::mem::size_of::<T>()).filter(|&b| b <= isize::MAX as usize).ok_or_else(too_big)?;
+    let mut buffer = Vec::new();
+    buffer
+        .try_reserve_exact(len)
+        .map_err(|_| PyMemoryError::new_err(format!("{what}: cannot allocate the output of shape {shape:?} ({bytes} bytes)")))?;
+    buffer.resize(len, zero);
+    Ok(buffer)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Array checks
+
+/// A read-only, C-contiguous view of `obj` as an array of `T` with `ndim` dimensions.
+pub(crate) fn view<'py, T: Element>(obj: &Bound<'py, PyAny>, name: &str, ndim: usize) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+    let untyped = obj
+        .cast::<PyUntypedArray>()
+        .map_err(|_| PyTypeError::new_err(format!("{name}: expected a numpy array, got {}", type_name(obj))))?;
+    let array = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
+        let want = numpy::dtype::<T>(obj.py());
+        PyTypeError::new_err(format!("{name}: expected dtype {want}, got {}", untyped.dtype()))
+    })?;
+    if array.ndim() != ndim {
+        return Err(PyValueError::new_err(format!("{name}: expected {ndim} dimensions, got shape {:?}", array.shape())));
+    }
+    if !array.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!("{name}: the array must be C-contiguous")));
+    }
+    array.try_readonly().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
+}
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "?".into())
+}
+
+pub(crate) fn slice<'a, T: Element>(array: &'a PyReadonlyArrayDyn<'_, T>, name: &str) -> PyResult<&'a [T]> {
+    array.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
+}
+
+/// Fails unless `array`'s shape equals `expected`.
+pub(crate) fn expect_shape<T: Element>(array: &PyReadonlyArrayDyn<'_, T>, name: &str, expected: &[usize]) -> PyResult<()> {
+    if array.shape() != expected {
+        return Err(PyValueError::new_err(format!("{name}: expected shape {expected:?}, got {:?}", array.shape())));
+    }
+    Ok(())
+}
+
+/// The float dtype of `obj` (float32 or float64), for dispatch.
+pub(crate) enum Float {
+    F32,
+    F64,
+}
+
+pub(crate) fn float_kind(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Float> {
+    if obj.cast::<PyArrayDyn<f32>>().is_ok() {
+        Ok(Float::F32)
+    } else if obj.cast::<PyArrayDyn<f64>>().is_ok() {
+        Ok(Float::F64)
+    } else {
+        let got = obj.cast::<PyUntypedArray>().map(|a| a.dtype().to_string()).unwrap_or_else(|_| type_name(obj));
+        Err(PyTypeError::new_err(format!("{name}: expected float32 or float64, got {got}")))
+    }
+}
+
+/// Calls `$f::<f32>` or `$f::<f64>` by the dtype of `$lead` (named `$name` in errors).
+macro_rules! by_dtype {
+    ($lead:expr, $name:expr, $f:ident($($arg:expr),*)) => {
+        match $crate::convert::float_kind($lead, $name)? {
+            $crate::convert::Float::F32 => $f::<f32>($($arg),*).map($crate::convert::AnyOut::any),
+            $crate::convert::Float::F64 => $f::<f64>($($arg),*).map($crate::convert::AnyOut::any),
+        }
+    };
+}
+pub(crate) use by_dtype;
+
+/// Erases the element type of returned arrays, so both dtype arms of `by_dtype!` agree.
+pub(crate) trait AnyOut<'py> {
+    type Out;
+    fn any(self) -> Self::Out;
+}
+
+impl<'py, T: Element> AnyOut<'py> for Bound<'py, PyArray1<T>> {
+    type Out = Bound<'py, PyAny>;
+    fn any(self) -> Self::Out {
+        self.into_any()
+    }
+}
+
+impl<'py, T: Element> AnyOut<'py> for (Bound<'py, PyArray1<T>>, Option<Bound<'py, PyArray1<T>>>) {
+    type Out = (Bound<'py, PyAny>, Option<Bound<'py, PyAny>>);
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.map(Bound::into_any))
+    }
+}
+
+impl<'py, T: Element> AnyOut<'py> for (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>) {
+    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>);
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.into_any(), self.2.into_any())
+    }
+}

@@ -1,0 +1,175 @@
+//! The fused RES targets: QMIX and VDN over the greedy subspace, and the full joint action space.
+
+use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::PyTypeError;
+use pyo3::prelude::*;
+use res_core_kernels::{self as kernels, Dims, Real};
+
+use super::{agent_view, avail_view};
+use crate::convert::{by_dtype, expect_shape, output, run, slice, view, AnyOut};
+use crate::pool::worth_sharing_states;
+
+/// The four QMIX weight arrays of `mix` (a tuple (w1, b1, w2, b2)), checked against `dims`.
+struct MixViews<'py, T: Element> {
+    w1: PyReadonlyArrayDyn<'py, T>,
+    b1: PyReadonlyArrayDyn<'py, T>,
+    w2: PyReadonlyArrayDyn<'py, T>,
+    b2: PyReadonlyArrayDyn<'py, T>,
+    embed: usize,
+}
+
+impl<'py, T: Real + Element> MixViews<'py, T> {
+    fn new(mix: &Bound<'py, PyAny>, name: &str, dims: Dims) -> PyResult<Self> {
+        let part = |i: usize| mix.get_item(i).map_err(|_| PyTypeError::new_err(format!("{name}: expected a tuple (w1, b1, w2, b2)")));
+        let w1 = view::<T>(&part(0)?, &format!("{name}.w1"), 3)?;
+        let embed = w1.shape()[2];
+        expect_shape(&w1, &format!("{name}.w1"), &[dims.states, dims.agents, embed])?;
+        let b1 = view::<T>(&part(1)?, &format!("{name}.b1"), 2)?;
+        expect_shape(&b1, &format!("{name}.b1"), &[dims.states, embed])?;
+        let w2 = view::<T>(&part(2)?, &format!("{name}.w2"), 2)?;
+        expect_shape(&w2, &format!("{name}.w2"), &[dims.states, embed])?;
+        let b2 = view::<T>(&part(3)?, &format!("{name}.b2"), 1)?;
+        expect_shape(&b2, &format!("{name}.b2"), &[dims.states])?;
+        Ok(Self { w1, b1, w2, b2, embed })
+    }
+
+    fn weights(&self) -> PyResult<kernels::QMixWeights<'_, T>> {
+        Ok(kernels::QMixWeights {
+            w1: slice(&self.w1, "w1")?,
+            b1: slice(&self.b1, "b1")?,
+            w2: slice(&self.w2, "w2")?,
+            b2: slice(&self.b2, "b2")?,
+            embed: self.embed,
+        })
+    }
+}
+
+type Target<'py, T> = (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<i64>>);
+
+impl<'py, T: Element> AnyOut<'py> for Target<'py, T> {
+    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>);
+    fn any(self) -> Self::Out {
+        (self.0.into_any(), self.1.into_any())
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn qmix_subspace_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    avail: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<Target<'py, T>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+    let av = avail_view(avail, dims)?;
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let (mw, mtw) = (m.weights()?, mt.weights()?);
+    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+    let mut out = output("qmix_subspace_target", &[dims.states], T::zero())?;
+    let mut greedy = output("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
+    run(py, worth_sharing_states(dims.states), || {
+        kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
+    })?;
+    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
+}
+
+/// Fused QMIX RES target: (values (S), greedy (S·n)). mix/target_mix are (w1, b1, w2, b2) tuples.
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions=None, dedup=false))]
+#[allow(clippy::too_many_arguments)]
+fn qmix_subspace_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    by_dtype!(agent_qs, "agent_qs", qmix_subspace_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, dedup))
+}
+
+fn vdn_subspace_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    beta: f64,
+    avail: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<Target<'py, T>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let av = avail_view(avail, dims)?;
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+    let mut out = output("vdn_subspace_target", &[dims.states], T::zero())?;
+    let mut greedy = output("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
+    run(py, worth_sharing_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
+    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
+}
+
+/// Fused VDN RES target: (values (S), greedy (S·n)).
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
+fn vdn_subspace_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    beta: f64,
+    avail_actions: Option<&Bound<'py, PyAny>>,
+    dedup: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    by_dtype!(agent_qs, "agent_qs", vdn_subspace_target_impl(py, agent_qs, target_agent_qs, beta, avail_actions, dedup))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn full_space_target_impl<'py, T: Real + Element>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    max_joint_actions: usize,
+) -> PyResult<Bound<'py, PyArray1<T>>> {
+    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", qv.shape())?;
+    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+    let (mw, mtw) = (m.weights()?, mt.weights()?);
+    let mut out = output("full_space_target", &[dims.states], T::zero())?;
+    run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Softmax over all K^n joint actions: values (S).
+#[pyfunction]
+#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions=65536))]
+fn full_space_target<'py>(
+    py: Python<'py>,
+    agent_qs: &Bound<'py, PyAny>,
+    target_agent_qs: &Bound<'py, PyAny>,
+    mix: &Bound<'py, PyAny>,
+    target_mix: &Bound<'py, PyAny>,
+    beta: f64,
+    max_joint_actions: usize,
+) -> PyResult<Bound<'py, PyAny>> {
+    by_dtype!(agent_qs, "agent_qs", full_space_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions))
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(qmix_subspace_target, m)?)?;
+    m.add_function(wrap_pyfunction!(vdn_subspace_target, m)?)?;
+    m.add_function(wrap_pyfunction!(full_space_target, m)?)?;
+    Ok(())
+}
