@@ -1,8 +1,9 @@
 //! The checks and conversions between numpy arrays and the kernels' flat buffers: array views
-//! (dtype, ndim, shape, C-contiguity), fallible output buffers, the float32/float64 dispatch, and
-//! running a kernel with the GIL released, its errors mapped to Python exceptions.
+//! (dtype, ndim, shape, C-contiguity), fallible output buffers, the float32/float64 dispatch
+//! (`float_pyfunction!`), and running a kernel with the GIL released, its errors mapped to
+//! Python exceptions.
 
-use numpy::{Element, PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::{Element, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyMemoryError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use res_core_kernels as kernels;
@@ -104,40 +105,39 @@ pub(crate) fn float_kind(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Float> 
     }
 }
 
-/// Calls `$f::<f32>` or `$f::<f64>` by the dtype of `$lead` (named `$name` in errors).
-macro_rules! by_dtype {
-    ($lead:expr, $name:expr, $f:ident($($arg:expr),*)) => {
-        match $crate::convert::float_kind($lead, $name)? {
-            $crate::convert::Float::F32 => $f::<f32>($($arg),*).map($crate::convert::AnyOut::any),
-            $crate::convert::Float::F64 => $f::<f64>($($arg),*).map($crate::convert::AnyOut::any),
+/// A `#[pyfunction]` over float32 or float64 arrays, written once as a body generic in `T`:
+///
+/// ```ignore
+/// float_pyfunction! {
+///     /// docs
+///     #[pyo3(signature = (x, y=None))]
+///     fn name<'py, T: dtype_of(x)>(py: Python<'py>, x: &Bound<'py, PyAny>, ...) -> Ret { body }
+/// }
+/// ```
+///
+/// expands to `fn name<'py>(py, x, ...) -> PyResult<Ret>` that compiles `body` for `T = f32` and
+/// `T = f64` (`T: Real + Element`) and runs the one matching `x`'s dtype; any other dtype is a
+/// `TypeError` naming `x`. `Ret` must not depend on `T`: the body returns its arrays as
+/// `Bound<'py, PyAny>`.
+macro_rules! float_pyfunction {
+    (
+        $(#[$attr:meta])*
+        fn $name:ident<$lt:lifetime, $T:ident: dtype_of($lead:ident)>($py:ident: Python<$lt2:lifetime> $(, $arg:ident: $ty:ty)* $(,)?)
+            -> $ret:ty
+        $body:block
+    ) => {
+        #[pyo3::pyfunction]
+        $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name<$lt>($py: pyo3::Python<$lt2> $(, $arg: $ty)*) -> pyo3::PyResult<$ret> {
+            #[allow(clippy::too_many_arguments)]
+            fn generic<$lt, $T: res_core_kernels::Real + numpy::Element>($py: pyo3::Python<$lt2> $(, $arg: $ty)*) -> pyo3::PyResult<$ret>
+                $body
+            match $crate::convert::float_kind($lead, stringify!($lead))? {
+                $crate::convert::Float::F32 => generic::<f32>($py $(, $arg)*),
+                $crate::convert::Float::F64 => generic::<f64>($py $(, $arg)*),
+            }
         }
     };
 }
-pub(crate) use by_dtype;
-
-/// Erases the element type of returned arrays, so both dtype arms of `by_dtype!` agree.
-pub(crate) trait AnyOut<'py> {
-    type Out;
-    fn any(self) -> Self::Out;
-}
-
-impl<'py, T: Element> AnyOut<'py> for Bound<'py, PyArray1<T>> {
-    type Out = Bound<'py, PyAny>;
-    fn any(self) -> Self::Out {
-        self.into_any()
-    }
-}
-
-impl<'py, T: Element> AnyOut<'py> for (Bound<'py, PyArray1<T>>, Option<Bound<'py, PyArray1<T>>>) {
-    type Out = (Bound<'py, PyAny>, Option<Bound<'py, PyAny>>);
-    fn any(self) -> Self::Out {
-        (self.0.into_any(), self.1.map(Bound::into_any))
-    }
-}
-
-impl<'py, T: Element> AnyOut<'py> for (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>) {
-    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>);
-    fn any(self) -> Self::Out {
-        (self.0.into_any(), self.1.into_any(), self.2.into_any())
-    }
-}
+pub(crate) use float_pyfunction;

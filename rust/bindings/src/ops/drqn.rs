@@ -7,18 +7,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{by_dtype, expect_shape, output, run, slice, view, AnyOut};
+use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
 use crate::pool::worth_sharing_rows;
-
-/// (q, next hidden); a struct, as a tuple of two `PyArray1<T>` would overlap `Target`'s `AnyOut`.
-struct DrqnStep<'py, T: Element>(Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>);
-
-impl<'py, T: Element> AnyOut<'py> for DrqnStep<'py, T> {
-    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>);
-    fn any(self) -> Self::Out {
-        (self.0.into_any(), self.1.into_any())
-    }
-}
 
 /// The parameters of `drqn_step`, in argument order, with their numbers of dimensions.
 const DRQN_PARAMS: [(&str, usize); 8] = [
@@ -67,57 +57,28 @@ fn drqn_param_slices<'a, T: Real + Element>(
     Ok(kernels::DrqnParams::from_slices([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]))
 }
 
-fn drqn_step_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    inputs: &Bound<'py, PyAny>,
-    hidden: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-) -> PyResult<DrqnStep<'py, T>> {
-    let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
-    let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
-    let (pv, k) = drqn_param_views::<T>(params)?;
-    let d = kernels::DrqnDims::new(m, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
-    expect_shape(&hv, "hidden", &[m, h])?;
-    let p = drqn_param_slices(&pv, i, h, k)?;
-    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
-    let mut q = output("drqn_step", &[m, k], T::zero())?;
-    let mut h_next = output("drqn_step", &[m, h], T::zero())?;
-    run(py, false, || kernels::drqn_step(x, h0, &p, d, &mut q, &mut h_next))?;
-    Ok(DrqnStep(PyArray1::from_vec(py, q), PyArray1::from_vec(py, h_next)))
-}
-
-/// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), then the eight
-/// parameters fc1_weight (H, I), fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H),
-/// bias_hh (3H), fc2_weight (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
-#[pyfunction]
-#[pyo3(signature = (inputs, hidden, *params))]
-fn drqn_step<'py>(
-    py: Python<'py>,
-    inputs: &Bound<'py, PyAny>,
-    hidden: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    by_dtype!(inputs, "inputs", drqn_step_impl(py, inputs, hidden, params))
-}
-
-// ---------------------------------------------------------------------------------------------
-// DRQN over whole sequences
-
-/// (q, out, saved activations, saved gates); a struct for `AnyOut`, as `DrqnStep`.
-struct DrqnSequenceForward<'py, T: Element>(
-    Bound<'py, PyArray1<T>>,
-    Bound<'py, PyArray1<T>>,
-    Option<Bound<'py, PyArray1<T>>>,
-    Option<Bound<'py, PyArray1<T>>>,
-);
-
-/// `DrqnSequenceForward` as Python objects.
-type AnySequenceForward<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>, Option<Bound<'py, PyAny>>, Option<Bound<'py, PyAny>>);
-
-impl<'py, T: Element> AnyOut<'py> for DrqnSequenceForward<'py, T> {
-    type Out = AnySequenceForward<'py>;
-    fn any(self) -> Self::Out {
-        (self.0.into_any(), self.1.into_any(), self.2.map(Bound::into_any), self.3.map(Bound::into_any))
+float_pyfunction! {
+    /// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), then the eight
+    /// parameters fc1_weight (H, I), fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H),
+    /// bias_hh (3H), fc2_weight (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
+    #[pyo3(signature = (inputs, hidden, *params))]
+    fn drqn_step<'py, T: dtype_of(inputs)>(
+        py: Python<'py>,
+        inputs: &Bound<'py, PyAny>,
+        hidden: &Bound<'py, PyAny>,
+        params: &Bound<'py, PyTuple>,
+    ) -> (Bound<'py, PyAny>, Bound<'py, PyAny>) {
+        let (xv, hv) = (view::<T>(inputs, "inputs", 2)?, view::<T>(hidden, "hidden", 2)?);
+        let (m, i, h) = (xv.shape()[0], xv.shape()[1], hv.shape()[1]);
+        let (pv, k) = drqn_param_views::<T>(params)?;
+        let d = kernels::DrqnDims::new(m, i, h, k).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        expect_shape(&hv, "hidden", &[m, h])?;
+        let p = drqn_param_slices(&pv, i, h, k)?;
+        let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
+        let mut q = output("drqn_step", &[m, k], T::zero())?;
+        let mut h_next = output("drqn_step", &[m, h], T::zero())?;
+        run(py, false, || kernels::drqn_step(x, h0, &p, d, &mut q, &mut h_next))?;
+        Ok((PyArray1::from_vec(py, q).into_any(), PyArray1::from_vec(py, h_next).into_any()))
     }
 }
 
@@ -133,125 +94,96 @@ fn drqn_sequence_dims<T: Real + Element>(
     Ok(d)
 }
 
-fn drqn_sequence_forward_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    inputs: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-    save: bool,
-) -> PyResult<DrqnSequenceForward<'py, T>> {
-    let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
-    let (pv, k) = drqn_param_views::<T>(params)?;
-    let d = drqn_sequence_dims(&xv, &hv, k)?;
-    let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
-    let p = drqn_param_slices(&pv, i, h, k)?;
-    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
-    let what = "drqn_sequence_forward";
-    let mut q = output(what, &[n, t, k], T::zero())?;
-    let mut out = output(what, &[n, t, h], T::zero())?;
-    let mut saved = if save {
-        Some((output(what, &[n, t, h], T::zero())?, output(what, &[n, t, kernels::gru::SAVED_PER_STEP * h], T::zero())?))
-    } else {
-        None
-    };
-    run(py, worth_sharing_rows(n), || {
-        let s = saved.as_mut().map(|(a, g)| kernels::DrqnSaved { activations: a, gates: g });
-        kernels::drqn_sequence_forward(x, h0, &p, d, &mut q, &mut out, s)
-    })?;
-    let (a, g) = match saved {
-        Some((a, g)) => (Some(PyArray1::from_vec(py, a)), Some(PyArray1::from_vec(py, g))),
-        None => (None, None),
-    };
-    Ok(DrqnSequenceForward(PyArray1::from_vec(py, q), PyArray1::from_vec(py, out), a, g))
-}
+/// (q, out, saved activations, saved gates) of `drqn_sequence_forward`.
+type SequenceForward<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>, Option<Bound<'py, PyAny>>, Option<Bound<'py, PyAny>>);
 
-/// The DRQN over whole sequences: inputs (N, T, I), h0 (N, H), the eight parameters as for
-/// `drqn_step`, keyword `save` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save`
-/// the activations flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
-#[pyfunction]
-#[pyo3(signature = (inputs, h0, *params, save))]
-fn drqn_sequence_forward<'py>(
-    py: Python<'py>,
-    inputs: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-    save: bool,
-) -> PyResult<AnySequenceForward<'py>> {
-    by_dtype!(inputs, "inputs", drqn_sequence_forward_impl(py, inputs, h0, params, save))
-}
-
-/// (dx or None, dh0, the parameter gradients flat); a struct for `AnyOut`.
-struct DrqnSequenceBackward<'py, T: Element>(Option<Bound<'py, PyArray1<T>>>, Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>);
-
-/// `DrqnSequenceBackward` as Python objects.
-type AnySequenceBackward<'py> = (Option<Bound<'py, PyAny>>, Bound<'py, PyAny>, Bound<'py, PyAny>);
-
-impl<'py, T: Element> AnyOut<'py> for DrqnSequenceBackward<'py, T> {
-    type Out = AnySequenceBackward<'py>;
-    fn any(self) -> Self::Out {
-        (self.0.map(Bound::into_any), self.1.into_any(), self.2.into_any())
+float_pyfunction! {
+    /// The DRQN over whole sequences: inputs (N, T, I), h0 (N, H), the eight parameters as for
+    /// `drqn_step`, keyword `save` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save`
+    /// the activations flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
+    #[pyo3(signature = (inputs, h0, *params, save))]
+    fn drqn_sequence_forward<'py, T: dtype_of(inputs)>(
+        py: Python<'py>,
+        inputs: &Bound<'py, PyAny>,
+        h0: &Bound<'py, PyAny>,
+        params: &Bound<'py, PyTuple>,
+        save: bool,
+    ) -> SequenceForward<'py> {
+        let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
+        let (pv, k) = drqn_param_views::<T>(params)?;
+        let d = drqn_sequence_dims(&xv, &hv, k)?;
+        let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
+        let p = drqn_param_slices(&pv, i, h, k)?;
+        let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
+        let what = "drqn_sequence_forward";
+        let mut q = output(what, &[n, t, k], T::zero())?;
+        let mut out = output(what, &[n, t, h], T::zero())?;
+        let mut saved = if save {
+            Some((output(what, &[n, t, h], T::zero())?, output(what, &[n, t, kernels::gru::SAVED_PER_STEP * h], T::zero())?))
+        } else {
+            None
+        };
+        run(py, worth_sharing_rows(n), || {
+            let s = saved.as_mut().map(|(a, g)| kernels::DrqnSaved { activations: a, gates: g });
+            kernels::drqn_sequence_forward(x, h0, &p, d, &mut q, &mut out, s)
+        })?;
+        let (a, g) = match saved {
+            Some((a, g)) => (Some(PyArray1::from_vec(py, a).into_any()), Some(PyArray1::from_vec(py, g).into_any())),
+            None => (None, None),
+        };
+        Ok((PyArray1::from_vec(py, q).into_any(), PyArray1::from_vec(py, out).into_any(), a, g))
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn drqn_sequence_backward_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    dq: &Bound<'py, PyAny>,
-    dh_last: &Bound<'py, PyAny>,
-    inputs: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-    saved: [&Bound<'py, PyAny>; 3],
-    input_grad: bool,
-) -> PyResult<DrqnSequenceBackward<'py, T>> {
-    let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
-    let (pv, k) = drqn_param_views::<T>(params)?;
-    let d = drqn_sequence_dims(&xv, &hv, k)?;
-    let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
-    let p = drqn_param_slices(&pv, i, h, k)?;
-    let (dqv, dlv) = (view::<T>(dq, "dq", 3)?, view::<T>(dh_last, "dh_last", 2)?);
-    expect_shape(&dqv, "dq", &[n, t, k])?;
-    expect_shape(&dlv, "dh_last", &[n, h])?;
-    let names = ["activations", "out", "gates"];
-    let widths = [h, h, kernels::gru::SAVED_PER_STEP * h];
-    let sv: Vec<PyReadonlyArrayDyn<'py, T>> = saved.iter().zip(names).map(|(a, name)| view::<T>(a, name, 3)).collect::<PyResult<_>>()?;
-    for ((a, name), width) in sv.iter().zip(names).zip(widths) {
-        expect_shape(a, name, &[n, t, width])?;
-    }
-    let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
-    let (g_q, g_last) = (slice(&dqv, "dq")?, slice(&dlv, "dh_last")?);
-    let (a, o, g) = (slice(&sv[0], names[0])?, slice(&sv[1], names[1])?, slice(&sv[2], names[2])?);
-    let what = "drqn_sequence_backward";
-    let mut dx = if input_grad { Some(output(what, &[n, t, i], T::zero())?) } else { None };
-    let mut dh0 = output(what, &[n, h], T::zero())?;
-    let mut grads = output(what, &[d.param_sizes().iter().sum()], T::zero())?;
-    run(py, worth_sharing_rows(n), || {
-        kernels::drqn_sequence_backward(g_q, g_last, x, h0, &p, a, o, g, d, dx.as_deref_mut(), &mut dh0, &mut grads)
-    })?;
-    Ok(DrqnSequenceBackward(dx.map(|v| PyArray1::from_vec(py, v)), PyArray1::from_vec(py, dh0), PyArray1::from_vec(py, grads)))
-}
+/// (dx or None, dh0, the parameter gradients flat) of `drqn_sequence_backward`.
+type SequenceBackward<'py> = (Option<Bound<'py, PyAny>>, Bound<'py, PyAny>, Bound<'py, PyAny>);
 
-/// The backward of `drqn_sequence_forward`: dq (N, T, K), dh_last (N, H), the forward's inputs,
-/// h0 and parameters, keywords `activations`, `out`, `gates` (what the forward saved) and
-/// `input_grad` -> (dx flat (N·T·I) if `input_grad` else None, dh0 flat (N·H), the eight parameter
-/// gradients concatenated flat, in the parameters' order).
-#[pyfunction]
-#[pyo3(signature = (dq, dh_last, inputs, h0, *params, activations, out, gates, input_grad))]
-#[allow(clippy::too_many_arguments)]
-fn drqn_sequence_backward<'py>(
-    py: Python<'py>,
-    dq: &Bound<'py, PyAny>,
-    dh_last: &Bound<'py, PyAny>,
-    inputs: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    params: &Bound<'py, PyTuple>,
-    activations: &Bound<'py, PyAny>,
-    out: &Bound<'py, PyAny>,
-    gates: &Bound<'py, PyAny>,
-    input_grad: bool,
-) -> PyResult<AnySequenceBackward<'py>> {
-    let saved = [activations, out, gates];
-    by_dtype!(dq, "dq", drqn_sequence_backward_impl(py, dq, dh_last, inputs, h0, params, saved, input_grad))
+float_pyfunction! {
+    /// The backward of `drqn_sequence_forward`: dq (N, T, K), dh_last (N, H), the forward's inputs,
+    /// h0 and parameters, keywords `activations`, `out`, `gates` (what the forward saved) and
+    /// `input_grad` -> (dx flat (N·T·I) if `input_grad` else None, dh0 flat (N·H), the eight parameter
+    /// gradients concatenated flat, in the parameters' order).
+    #[pyo3(signature = (dq, dh_last, inputs, h0, *params, activations, out, gates, input_grad))]
+    fn drqn_sequence_backward<'py, T: dtype_of(dq)>(
+        py: Python<'py>,
+        dq: &Bound<'py, PyAny>,
+        dh_last: &Bound<'py, PyAny>,
+        inputs: &Bound<'py, PyAny>,
+        h0: &Bound<'py, PyAny>,
+        params: &Bound<'py, PyTuple>,
+        activations: &Bound<'py, PyAny>,
+        out: &Bound<'py, PyAny>,
+        gates: &Bound<'py, PyAny>,
+        input_grad: bool,
+    ) -> SequenceBackward<'py> {
+        let (xv, hv) = (view::<T>(inputs, "inputs", 3)?, view::<T>(h0, "h0", 2)?);
+        let (pv, k) = drqn_param_views::<T>(params)?;
+        let d = drqn_sequence_dims(&xv, &hv, k)?;
+        let (n, t, i, h) = (d.rows, d.steps, d.inputs, d.hidden);
+        let p = drqn_param_slices(&pv, i, h, k)?;
+        let (dqv, dlv) = (view::<T>(dq, "dq", 3)?, view::<T>(dh_last, "dh_last", 2)?);
+        expect_shape(&dqv, "dq", &[n, t, k])?;
+        expect_shape(&dlv, "dh_last", &[n, h])?;
+        let names = ["activations", "out", "gates"];
+        let widths = [h, h, kernels::gru::SAVED_PER_STEP * h];
+        let saved = [activations, out, gates];
+        let sv: Vec<PyReadonlyArrayDyn<'py, T>> = saved.iter().zip(names).map(|(a, name)| view::<T>(a, name, 3)).collect::<PyResult<_>>()?;
+        for ((a, name), width) in sv.iter().zip(names).zip(widths) {
+            expect_shape(a, name, &[n, t, width])?;
+        }
+        let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
+        let (g_q, g_last) = (slice(&dqv, "dq")?, slice(&dlv, "dh_last")?);
+        let (a, o, g) = (slice(&sv[0], names[0])?, slice(&sv[1], names[1])?, slice(&sv[2], names[2])?);
+        let what = "drqn_sequence_backward";
+        let mut dx = if input_grad { Some(output(what, &[n, t, i], T::zero())?) } else { None };
+        let mut dh0 = output(what, &[n, h], T::zero())?;
+        let mut grads = output(what, &[d.param_sizes().iter().sum()], T::zero())?;
+        run(py, worth_sharing_rows(n), || {
+            kernels::drqn_sequence_backward(g_q, g_last, x, h0, &p, a, o, g, d, dx.as_deref_mut(), &mut dh0, &mut grads)
+        })?;
+        let dx = dx.map(|v| PyArray1::from_vec(py, v).into_any());
+        Ok((dx, PyArray1::from_vec(py, dh0).into_any(), PyArray1::from_vec(py, grads).into_any()))
+    }
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -5,7 +5,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{by_dtype, expect_shape, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
 use crate::pool::worth_sharing_rows;
 
 /// The dims of a GRU call from a sequence array `seq` (N, T, width·H), named `seq_name`, and `h0`
@@ -17,100 +17,75 @@ fn gru_dims<T: Real + Element>(
     h0: &PyReadonlyArrayDyn<'_, T>,
 ) -> PyResult<kernels::GruDims> {
     let (n, t, hid) = (seq.shape()[0], seq.shape()[1], h0.shape()[1]);
+    // validated first: it refuses an N·T·4H that overflows, so the products below cannot
     let dims = kernels::GruDims::new(n, t, hid).map_err(|e| PyValueError::new_err(e.to_string()))?;
     expect_shape(h0, "h0", &[n, hid])?;
     expect_shape(seq, seq_name, &[n, t, width * hid])?;
     Ok(dims)
 }
 
-type GruForward<'py, T> = (Bound<'py, PyArray1<T>>, Option<Bound<'py, PyArray1<T>>>);
-
-fn gru_forward_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    gi: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-    bias_hh: &Bound<'py, PyAny>,
-    save: bool,
-) -> PyResult<GruForward<'py, T>> {
-    let (giv, h0v) = (view::<T>(gi, "gi", 3)?, view::<T>(h0, "h0", 2)?);
-    let d = gru_dims(&giv, "gi", 3, &h0v)?;
-    let (wv, bv) = (view::<T>(weight_hh, "weight_hh", 2)?, view::<T>(bias_hh, "bias_hh", 1)?);
-    expect_shape(&wv, "weight_hh", &[3 * d.hidden, d.hidden])?;
-    expect_shape(&bv, "bias_hh", &[3 * d.hidden])?;
-    let (g, h, w, b) = (slice(&giv, "gi")?, slice(&h0v, "h0")?, slice(&wv, "weight_hh")?, slice(&bv, "bias_hh")?);
-    let mut out = output("gru_forward", &[d.rows, d.steps, d.hidden], T::zero())?;
-    let mut saved =
-        if save { Some(output("gru_forward", &[d.rows, d.steps, kernels::gru::SAVED_PER_STEP * d.hidden], T::zero())?) } else { None };
-    run(py, worth_sharing_rows(d.rows), || kernels::gru_forward(g, h, w, b, d, &mut out, saved.as_deref_mut()))?;
-    Ok((PyArray1::from_vec(py, out), saved.map(|s| PyArray1::from_vec(py, s))))
+float_pyfunction! {
+    /// The GRU recurrence forward: gi (N, T, 3H), h0 (N, H), weight_hh (3H, H), bias_hh (3H) ->
+    /// (out flat (N·T·H), saved flat (N·T·4H) if `save` else None).
+    fn gru_forward<'py, T: dtype_of(gi)>(
+        py: Python<'py>,
+        gi: &Bound<'py, PyAny>,
+        h0: &Bound<'py, PyAny>,
+        weight_hh: &Bound<'py, PyAny>,
+        bias_hh: &Bound<'py, PyAny>,
+        save: bool,
+    ) -> (Bound<'py, PyAny>, Option<Bound<'py, PyAny>>) {
+        let (giv, h0v) = (view::<T>(gi, "gi", 3)?, view::<T>(h0, "h0", 2)?);
+        let d = gru_dims(&giv, "gi", 3, &h0v)?;
+        let (wv, bv) = (view::<T>(weight_hh, "weight_hh", 2)?, view::<T>(bias_hh, "bias_hh", 1)?);
+        expect_shape(&wv, "weight_hh", &[3 * d.hidden, d.hidden])?;
+        expect_shape(&bv, "bias_hh", &[3 * d.hidden])?;
+        let (g, h, w, b) = (slice(&giv, "gi")?, slice(&h0v, "h0")?, slice(&wv, "weight_hh")?, slice(&bv, "bias_hh")?);
+        let mut out = output("gru_forward", &[d.rows, d.steps, d.hidden], T::zero())?;
+        let gates = [d.rows, d.steps, kernels::gru::SAVED_PER_STEP * d.hidden];
+        let mut saved = if save { Some(output("gru_forward", &gates, T::zero())?) } else { None };
+        run(py, worth_sharing_rows(d.rows), || kernels::gru_forward(g, h, w, b, d, &mut out, saved.as_deref_mut()))?;
+        Ok((PyArray1::from_vec(py, out).into_any(), saved.map(|s| PyArray1::from_vec(py, s).into_any())))
+    }
 }
 
-/// The GRU recurrence forward: gi (N, T, 3H), h0 (N, H), weight_hh (3H, H), bias_hh (3H) ->
-/// (out flat (N·T·H), saved flat (N·T·4H) if `save` else None).
-#[pyfunction]
-fn gru_forward<'py>(
-    py: Python<'py>,
-    gi: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-    bias_hh: &Bound<'py, PyAny>,
-    save: bool,
-) -> PyResult<(Bound<'py, PyAny>, Option<Bound<'py, PyAny>>)> {
-    by_dtype!(gi, "gi", gru_forward_impl(py, gi, h0, weight_hh, bias_hh, save))
-}
-
-type GruBackward<'py, T> = (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<T>>);
-
-#[allow(clippy::too_many_arguments)]
-fn gru_backward_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    dout: &Bound<'py, PyAny>,
-    dh_last: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    out: &Bound<'py, PyAny>,
-    saved: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-) -> PyResult<GruBackward<'py, T>> {
-    let (doutv, h0v) = (view::<T>(dout, "dout", 3)?, view::<T>(h0, "h0", 2)?);
-    let d = gru_dims(&doutv, "dout", 1, &h0v)?;
-    let (n, t, hid) = (d.rows, d.steps, d.hidden);
-    let dlv = view::<T>(dh_last, "dh_last", 2)?;
-    expect_shape(&dlv, "dh_last", &[n, hid])?;
-    let outv = view::<T>(out, "out", 3)?;
-    expect_shape(&outv, "out", &[n, t, hid])?;
-    let sv = view::<T>(saved, "saved", 3)?;
-    expect_shape(&sv, "saved", &[n, t, kernels::gru::SAVED_PER_STEP * hid])?;
-    let wv = view::<T>(weight_hh, "weight_hh", 2)?;
-    expect_shape(&wv, "weight_hh", &[3 * hid, hid])?;
-    let (go, gl, h, o, s, w) = (
-        slice(&doutv, "dout")?,
-        slice(&dlv, "dh_last")?,
-        slice(&h0v, "h0")?,
-        slice(&outv, "out")?,
-        slice(&sv, "saved")?,
-        slice(&wv, "weight_hh")?,
-    );
-    let mut dgi = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
-    let mut dgh = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
-    let mut dh0 = output("gru_backward", &[n, hid], T::zero())?;
-    run(py, worth_sharing_rows(n), || kernels::gru_backward(go, gl, h, o, s, w, d, &mut dgi, &mut dgh, &mut dh0))?;
-    Ok((PyArray1::from_vec(py, dgi), PyArray1::from_vec(py, dgh), PyArray1::from_vec(py, dh0)))
-}
-
-/// The GRU recurrence backward (BPTT): dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H),
-/// saved (N, T, 4H), weight_hh (3H, H) -> (dgi, dgh flat (N·T·3H), dh0 flat (N·H)).
-#[pyfunction]
-fn gru_backward<'py>(
-    py: Python<'py>,
-    dout: &Bound<'py, PyAny>,
-    dh_last: &Bound<'py, PyAny>,
-    h0: &Bound<'py, PyAny>,
-    out: &Bound<'py, PyAny>,
-    saved: &Bound<'py, PyAny>,
-    weight_hh: &Bound<'py, PyAny>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    by_dtype!(dout, "dout", gru_backward_impl(py, dout, dh_last, h0, out, saved, weight_hh))
+float_pyfunction! {
+    /// The GRU recurrence backward (BPTT): dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H),
+    /// saved (N, T, 4H), weight_hh (3H, H) -> (dgi, dgh flat (N·T·3H), dh0 flat (N·H)).
+    fn gru_backward<'py, T: dtype_of(dout)>(
+        py: Python<'py>,
+        dout: &Bound<'py, PyAny>,
+        dh_last: &Bound<'py, PyAny>,
+        h0: &Bound<'py, PyAny>,
+        out: &Bound<'py, PyAny>,
+        saved: &Bound<'py, PyAny>,
+        weight_hh: &Bound<'py, PyAny>,
+    ) -> (Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>) {
+        let (doutv, h0v) = (view::<T>(dout, "dout", 3)?, view::<T>(h0, "h0", 2)?);
+        let d = gru_dims(&doutv, "dout", 1, &h0v)?;
+        let (n, t, hid) = (d.rows, d.steps, d.hidden);
+        let dlv = view::<T>(dh_last, "dh_last", 2)?;
+        expect_shape(&dlv, "dh_last", &[n, hid])?;
+        let outv = view::<T>(out, "out", 3)?;
+        expect_shape(&outv, "out", &[n, t, hid])?;
+        let sv = view::<T>(saved, "saved", 3)?;
+        expect_shape(&sv, "saved", &[n, t, kernels::gru::SAVED_PER_STEP * hid])?;
+        let wv = view::<T>(weight_hh, "weight_hh", 2)?;
+        expect_shape(&wv, "weight_hh", &[3 * hid, hid])?;
+        let (go, gl, h, o, s, w) = (
+            slice(&doutv, "dout")?,
+            slice(&dlv, "dh_last")?,
+            slice(&h0v, "h0")?,
+            slice(&outv, "out")?,
+            slice(&sv, "saved")?,
+            slice(&wv, "weight_hh")?,
+        );
+        let mut dgi = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
+        let mut dgh = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
+        let mut dh0 = output("gru_backward", &[n, hid], T::zero())?;
+        run(py, worth_sharing_rows(n), || kernels::gru_backward(go, gl, h, o, s, w, d, &mut dgi, &mut dgh, &mut dh0))?;
+        Ok((PyArray1::from_vec(py, dgi).into_any(), PyArray1::from_vec(py, dgh).into_any(), PyArray1::from_vec(py, dh0).into_any()))
+    }
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

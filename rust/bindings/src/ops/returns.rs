@@ -4,7 +4,7 @@ use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{by_dtype, expect_shape, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
 use crate::pool::worth_sharing_steps;
 
 /// Views of equally shaped (B, T) arrays named by `names`.
@@ -20,98 +20,68 @@ fn same_shape_views<'py, T: Real + Element>(arrays: &[(&Bound<'py, PyAny>, &str)
     Ok(views)
 }
 
-fn discounted_returns_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    gamma: f64,
-) -> PyResult<Bound<'py, PyArray1<T>>> {
-    let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
-    let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
-    let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
-    let mut out = output("discounted_returns", &[b, t], T::zero())?;
-    run(py, worth_sharing_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
-    Ok(PyArray1::from_vec(py, out))
+float_pyfunction! {
+    /// Discounted returns, flat (B·T). rewards, mask (B, T).
+    fn discounted_returns<'py, T: dtype_of(rewards)>(
+        py: Python<'py>,
+        rewards: &Bound<'py, PyAny>,
+        mask: &Bound<'py, PyAny>,
+        gamma: f64,
+    ) -> Bound<'py, PyAny> {
+        let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
+        let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
+        let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
+        let mut out = output("discounted_returns", &[b, t], T::zero())?;
+        run(py, worth_sharing_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
+        Ok(PyArray1::from_vec(py, out).into_any())
+    }
 }
 
-/// Discounted returns, flat (B·T). rewards, mask (B, T).
-#[pyfunction]
-fn discounted_returns<'py>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    gamma: f64,
-) -> PyResult<Bound<'py, PyAny>> {
-    by_dtype!(rewards, "rewards", discounted_returns_impl(py, rewards, mask, gamma))
+float_pyfunction! {
+    /// PyMARL TD(lambda) targets, flat (B·(T-1)·A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
+    fn td_lambda_targets<'py, T: dtype_of(rewards)>(
+        py: Python<'py>,
+        rewards: &Bound<'py, PyAny>,
+        terminated: &Bound<'py, PyAny>,
+        mask: &Bound<'py, PyAny>,
+        target_qs: &Bound<'py, PyAny>,
+        gamma: f64,
+        td_lambda: f64,
+    ) -> Bound<'py, PyAny> {
+        let v = same_shape_views::<T>(&[(rewards, "rewards"), (terminated, "terminated"), (mask, "mask")])?;
+        let (b, steps) = (v[0].shape()[0], v[0].shape()[1]);
+        let q = view::<T>(target_qs, "target_qs", 3)?;
+        let width = q.shape()[2];
+        expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
+        let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
+        // allocated before B·(T-1)·A is formed below: the allocation checked that it fits
+        let mut out = output("td_lambda_targets", &[b, steps, width], T::zero())?;
+        run(py, worth_sharing_steps(b * steps * width), || {
+            kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
+        })?;
+        Ok(PyArray1::from_vec(py, out).into_any())
+    }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn td_lambda_targets_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    terminated: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    target_qs: &Bound<'py, PyAny>,
-    gamma: f64,
-    td_lambda: f64,
-) -> PyResult<Bound<'py, PyArray1<T>>> {
-    let v = same_shape_views::<T>(&[(rewards, "rewards"), (terminated, "terminated"), (mask, "mask")])?;
-    let (b, steps) = (v[0].shape()[0], v[0].shape()[1]);
-    let q = view::<T>(target_qs, "target_qs", 3)?;
-    let width = q.shape()[2];
-    expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
-    let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
-    let mut out = output("td_lambda_targets", &[b, steps, width], T::zero())?;
-    run(py, worth_sharing_steps(b * steps * width), || {
-        kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
-    })?;
-    Ok(PyArray1::from_vec(py, out))
-}
-
-/// PyMARL TD(lambda) targets, flat (B·(T-1)·A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
-#[pyfunction]
-fn td_lambda_targets<'py>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    terminated: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    target_qs: &Bound<'py, PyAny>,
-    gamma: f64,
-    td_lambda: f64,
-) -> PyResult<Bound<'py, PyAny>> {
-    by_dtype!(rewards, "rewards", td_lambda_targets_impl(py, rewards, terminated, mask, target_qs, gamma, td_lambda))
-}
-
-#[allow(clippy::too_many_arguments)]
-fn lambda_returns_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    next_values: &Bound<'py, PyAny>,
-    terminated: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    gamma: f64,
-    td_lambda: f64,
-) -> PyResult<Bound<'py, PyArray1<T>>> {
-    let v = same_shape_views::<T>(&[(rewards, "rewards"), (next_values, "next_values"), (terminated, "terminated"), (mask, "mask")])?;
-    let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
-    let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
-    let mut out = output("lambda_returns", &[b, t], T::zero())?;
-    run(py, worth_sharing_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
-    Ok(PyArray1::from_vec(py, out))
-}
-
-/// Truncation-aware lambda-returns, flat (B·T). All inputs (B, T).
-#[pyfunction]
-fn lambda_returns<'py>(
-    py: Python<'py>,
-    rewards: &Bound<'py, PyAny>,
-    next_values: &Bound<'py, PyAny>,
-    terminated: &Bound<'py, PyAny>,
-    mask: &Bound<'py, PyAny>,
-    gamma: f64,
-    td_lambda: f64,
-) -> PyResult<Bound<'py, PyAny>> {
-    by_dtype!(rewards, "rewards", lambda_returns_impl(py, rewards, next_values, terminated, mask, gamma, td_lambda))
+float_pyfunction! {
+    /// Truncation-aware lambda-returns, flat (B·T). All inputs (B, T).
+    fn lambda_returns<'py, T: dtype_of(rewards)>(
+        py: Python<'py>,
+        rewards: &Bound<'py, PyAny>,
+        next_values: &Bound<'py, PyAny>,
+        terminated: &Bound<'py, PyAny>,
+        mask: &Bound<'py, PyAny>,
+        gamma: f64,
+        td_lambda: f64,
+    ) -> Bound<'py, PyAny> {
+        let names = [(rewards, "rewards"), (next_values, "next_values"), (terminated, "terminated"), (mask, "mask")];
+        let v = same_shape_views::<T>(&names)?;
+        let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
+        let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
+        let mut out = output("lambda_returns", &[b, t], T::zero())?;
+        run(py, worth_sharing_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
+        Ok(PyArray1::from_vec(py, out).into_any())
+    }
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -1,44 +1,35 @@
 //! The softmax-weighted value over rows of precomputed logits and values.
 
-use numpy::{Element, PyArray1, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use res_core_kernels::{self as kernels, Real};
+use res_core_kernels as kernels;
 
-use crate::convert::{by_dtype, expect_shape, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
 use crate::pool::worth_sharing_states;
 
-fn softmax_value_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    logits: &Bound<'py, PyAny>,
-    values: &Bound<'py, PyAny>,
-    beta: f64,
-    mask: Option<&Bound<'py, PyAny>>,
-) -> PyResult<Bound<'py, PyArray1<T>>> {
-    let l = view::<T>(logits, "logits", 2)?;
-    let shape = l.shape().to_vec();
-    let v = view::<T>(values, "values", 2)?;
-    expect_shape(&v, "values", &shape)?;
-    let m = mask.map(|m| view::<u8>(m, "mask", 2)).transpose()?;
-    if let Some(m) = &m {
-        expect_shape(m, "mask", &shape)?;
+float_pyfunction! {
+    /// Softmax-weighted values, (R). logits, values (R, M) float; mask (R, M) uint8 or None.
+    #[pyo3(signature = (logits, values, beta, mask=None))]
+    fn softmax_value<'py, T: dtype_of(logits)>(
+        py: Python<'py>,
+        logits: &Bound<'py, PyAny>,
+        values: &Bound<'py, PyAny>,
+        beta: f64,
+        mask: Option<&Bound<'py, PyAny>>,
+    ) -> Bound<'py, PyAny> {
+        let l = view::<T>(logits, "logits", 2)?;
+        let shape = l.shape().to_vec();
+        let v = view::<T>(values, "values", 2)?;
+        expect_shape(&v, "values", &shape)?;
+        let m = mask.map(|m| view::<u8>(m, "mask", 2)).transpose()?;
+        if let Some(m) = &m {
+            expect_shape(m, "mask", &shape)?;
+        }
+        let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
+        let mut out = output("softmax_value", &[shape[0]], T::zero())?;
+        run(py, worth_sharing_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
+        Ok(PyArray1::from_vec(py, out).into_any())
     }
-    let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
-    let mut out = output("softmax_value", &[shape[0]], T::zero())?;
-    run(py, worth_sharing_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
-    Ok(PyArray1::from_vec(py, out))
-}
-
-/// Softmax-weighted values, (R). logits, values (R, M) float; mask (R, M) uint8 or None.
-#[pyfunction]
-#[pyo3(signature = (logits, values, beta, mask=None))]
-fn softmax_value<'py>(
-    py: Python<'py>,
-    logits: &Bound<'py, PyAny>,
-    values: &Bound<'py, PyAny>,
-    beta: f64,
-    mask: Option<&Bound<'py, PyAny>>,
-) -> PyResult<Bound<'py, PyAny>> {
-    by_dtype!(logits, "logits", softmax_value_impl(py, logits, values, beta, mask))
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

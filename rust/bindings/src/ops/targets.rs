@@ -6,7 +6,7 @@ use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Dims, Real};
 
 use super::{agent_view, avail_view};
-use crate::convert::{by_dtype, expect_shape, output, run, slice, view, AnyOut};
+use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
 use crate::pool::worth_sharing_states;
 
 /// The four QMIX weight arrays of `mix` (a tuple (w1, b1, w2, b2)), checked against `dims`.
@@ -44,127 +44,88 @@ impl<'py, T: Real + Element> MixViews<'py, T> {
     }
 }
 
-type Target<'py, T> = (Bound<'py, PyArray1<T>>, Bound<'py, PyArray1<i64>>);
+/// target_agent_qs, checked to have agent_qs' shape.
+fn target_view<'py, T: Real + Element>(obj: &Bound<'py, PyAny>, q: &PyReadonlyArrayDyn<'_, T>) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+    let tq = view::<T>(obj, "target_agent_qs", 3)?;
+    expect_shape(&tq, "target_agent_qs", q.shape())?;
+    Ok(tq)
+}
 
-impl<'py, T: Element> AnyOut<'py> for Target<'py, T> {
-    type Out = (Bound<'py, PyAny>, Bound<'py, PyAny>);
-    fn any(self) -> Self::Out {
-        (self.0.into_any(), self.1.into_any())
+float_pyfunction! {
+    /// Fused QMIX RES target: (values (S), greedy (S·n)). mix/target_mix are (w1, b1, w2, b2) tuples.
+    #[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions=None, dedup=false))]
+    fn qmix_subspace_target<'py, T: dtype_of(agent_qs)>(
+        py: Python<'py>,
+        agent_qs: &Bound<'py, PyAny>,
+        target_agent_qs: &Bound<'py, PyAny>,
+        mix: &Bound<'py, PyAny>,
+        target_mix: &Bound<'py, PyAny>,
+        beta: f64,
+        avail_actions: Option<&Bound<'py, PyAny>>,
+        dedup: bool,
+    ) -> (Bound<'py, PyAny>, Bound<'py, PyAny>) {
+        let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+        let tq = target_view::<T>(target_agent_qs, &qv)?;
+        let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+        let av = avail_view(avail_actions, dims)?;
+        let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+        let (mw, mtw) = (m.weights()?, mt.weights()?);
+        let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+        let mut out = output("qmix_subspace_target", &[dims.states], T::zero())?;
+        let mut greedy = output("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
+        run(py, worth_sharing_states(dims.states), || {
+            kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
+        })?;
+        Ok((PyArray1::from_vec(py, out).into_any(), PyArray1::from_vec(py, greedy).into_any()))
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn qmix_subspace_target_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    mix: &Bound<'py, PyAny>,
-    target_mix: &Bound<'py, PyAny>,
-    beta: f64,
-    avail: Option<&Bound<'py, PyAny>>,
-    dedup: bool,
-) -> PyResult<Target<'py, T>> {
-    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
-    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
-    expect_shape(&tq, "target_agent_qs", qv.shape())?;
-    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
-    let av = avail_view(avail, dims)?;
-    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
-    let (mw, mtw) = (m.weights()?, mt.weights()?);
-    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-    let mut out = output("qmix_subspace_target", &[dims.states], T::zero())?;
-    let mut greedy = output("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
-    run(py, worth_sharing_states(dims.states), || {
-        kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
-    })?;
-    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
+float_pyfunction! {
+    /// Fused VDN RES target: (values (S), greedy (S·n)).
+    #[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
+    fn vdn_subspace_target<'py, T: dtype_of(agent_qs)>(
+        py: Python<'py>,
+        agent_qs: &Bound<'py, PyAny>,
+        target_agent_qs: &Bound<'py, PyAny>,
+        beta: f64,
+        avail_actions: Option<&Bound<'py, PyAny>>,
+        dedup: bool,
+    ) -> (Bound<'py, PyAny>, Bound<'py, PyAny>) {
+        let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+        let tq = target_view::<T>(target_agent_qs, &qv)?;
+        let av = avail_view(avail_actions, dims)?;
+        let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+        let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
+        let mut out = output("vdn_subspace_target", &[dims.states], T::zero())?;
+        let mut greedy = output("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
+        run(py, worth_sharing_states(dims.states), || {
+            kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy)
+        })?;
+        Ok((PyArray1::from_vec(py, out).into_any(), PyArray1::from_vec(py, greedy).into_any()))
+    }
 }
 
-/// Fused QMIX RES target: (values (S), greedy (S·n)). mix/target_mix are (w1, b1, w2, b2) tuples.
-#[pyfunction]
-#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions=None, dedup=false))]
-#[allow(clippy::too_many_arguments)]
-fn qmix_subspace_target<'py>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    mix: &Bound<'py, PyAny>,
-    target_mix: &Bound<'py, PyAny>,
-    beta: f64,
-    avail_actions: Option<&Bound<'py, PyAny>>,
-    dedup: bool,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    by_dtype!(agent_qs, "agent_qs", qmix_subspace_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions, dedup))
-}
-
-fn vdn_subspace_target_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    beta: f64,
-    avail: Option<&Bound<'py, PyAny>>,
-    dedup: bool,
-) -> PyResult<Target<'py, T>> {
-    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
-    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
-    expect_shape(&tq, "target_agent_qs", qv.shape())?;
-    let av = avail_view(avail, dims)?;
-    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
-    let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-    let mut out = output("vdn_subspace_target", &[dims.states], T::zero())?;
-    let mut greedy = output("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
-    run(py, worth_sharing_states(dims.states), || kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy))?;
-    Ok((PyArray1::from_vec(py, out), PyArray1::from_vec(py, greedy)))
-}
-
-/// Fused VDN RES target: (values (S), greedy (S·n)).
-#[pyfunction]
-#[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
-fn vdn_subspace_target<'py>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    beta: f64,
-    avail_actions: Option<&Bound<'py, PyAny>>,
-    dedup: bool,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    by_dtype!(agent_qs, "agent_qs", vdn_subspace_target_impl(py, agent_qs, target_agent_qs, beta, avail_actions, dedup))
-}
-
-#[allow(clippy::too_many_arguments)]
-fn full_space_target_impl<'py, T: Real + Element>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    mix: &Bound<'py, PyAny>,
-    target_mix: &Bound<'py, PyAny>,
-    beta: f64,
-    max_joint_actions: usize,
-) -> PyResult<Bound<'py, PyArray1<T>>> {
-    let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
-    let tq = view::<T>(target_agent_qs, "target_agent_qs", 3)?;
-    expect_shape(&tq, "target_agent_qs", qv.shape())?;
-    let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
-    let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
-    let (mw, mtw) = (m.weights()?, mt.weights()?);
-    let mut out = output("full_space_target", &[dims.states], T::zero())?;
-    run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
-    Ok(PyArray1::from_vec(py, out))
-}
-
-/// Softmax over all K^n joint actions: values (S).
-#[pyfunction]
-#[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions=65536))]
-fn full_space_target<'py>(
-    py: Python<'py>,
-    agent_qs: &Bound<'py, PyAny>,
-    target_agent_qs: &Bound<'py, PyAny>,
-    mix: &Bound<'py, PyAny>,
-    target_mix: &Bound<'py, PyAny>,
-    beta: f64,
-    max_joint_actions: usize,
-) -> PyResult<Bound<'py, PyAny>> {
-    by_dtype!(agent_qs, "agent_qs", full_space_target_impl(py, agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions))
+float_pyfunction! {
+    /// Softmax over all K^n joint actions: values (S).
+    #[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, max_joint_actions=65536))]
+    fn full_space_target<'py, T: dtype_of(agent_qs)>(
+        py: Python<'py>,
+        agent_qs: &Bound<'py, PyAny>,
+        target_agent_qs: &Bound<'py, PyAny>,
+        mix: &Bound<'py, PyAny>,
+        target_mix: &Bound<'py, PyAny>,
+        beta: f64,
+        max_joint_actions: usize,
+    ) -> Bound<'py, PyAny> {
+        let (qv, dims) = agent_view::<T>(agent_qs, "agent_qs")?;
+        let tq = target_view::<T>(target_agent_qs, &qv)?;
+        let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
+        let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
+        let (mw, mtw) = (m.weights()?, mt.weights()?);
+        let mut out = output("full_space_target", &[dims.states], T::zero())?;
+        run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
+        Ok(PyArray1::from_vec(py, out).into_any())
+    }
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
