@@ -163,7 +163,7 @@ def test_the_native_functions_check_their_arrays():
     params = [p.numpy() for p in random_params(3, 4, 2, dtype=torch.float32)]
     x, h0 = np.zeros((5, 2, 3), np.float32), np.zeros((5, 4), np.float32)
     q, out, act, gates = _core.drqn_sequence_forward(x, h0, *params, save=True)
-    assert q.shape == (20,) and out.shape == (40,) and act.shape == (40,) and gates.shape == (160,)
+    assert q.shape == (5, 2, 2) and out.shape == (5, 2, 4) and act.shape == (5, 2, 4) and gates.shape == (5, 2, 16)
     assert _core.drqn_sequence_forward(x, h0, *params, save=False)[2:] == (None, None)
     with pytest.raises(ValueError, match="inputs: the array must be C-contiguous"):
         _core.drqn_sequence_forward(np.asfortranarray(x), h0, *params, save=False)
@@ -175,10 +175,10 @@ def test_the_native_functions_check_their_arrays():
         _core.drqn_sequence_forward(x, h0[:4], *params, save=False)
     with pytest.raises(ValueError, match="overflow the address space"):  # no rows, but W_hh (3H, H) cannot exist
         _core.drqn_sequence_forward(np.zeros((0, 2, 3), np.float32), np.zeros((0, 2**60), np.float32), *params, save=False)
-    saved = dict(activations=act.reshape(5, 2, 4), out=out.reshape(5, 2, 4), gates=gates.reshape(5, 2, 16))
+    saved = dict(activations=act, out=out, gates=gates)
     dq = np.zeros((5, 2, 2), np.float32)
     dx, dh0, grads = _core.drqn_sequence_backward(dq, h0, x, h0, *params, **saved, input_grad=True)
-    assert dx.shape == (30,) and dh0.shape == (20,) and grads.shape == (sum(p.size for p in params),)
+    assert dx.shape == (5, 2, 3) and dh0.shape == (5, 4) and [g.shape for g in grads] == [p.shape for p in params]
     with pytest.raises(ValueError, match="gates: expected shape"):
         _core.drqn_sequence_backward(dq, h0, x, h0, *params, **{**saved, "gates": saved["gates"][:, :, :15].copy()},
                                      input_grad=False)

@@ -125,7 +125,7 @@ def test_the_native_function_checks_its_arrays():
     params = [p.numpy() for p in random_params(3, 4, 2, dtype=torch.float32)]
     x, h = np.zeros((5, 3), np.float32), np.zeros((5, 4), np.float32)
     q, h_next = _core.drqn_step(x, h, *params)
-    assert q.shape == (10,) and h_next.shape == (20,)
+    assert q.shape == (5, 2) and h_next.shape == (5, 4)
     with pytest.raises(ValueError, match="weight_ih: the array must be C-contiguous"):
         _core.drqn_step(x, h, params[0], params[1], np.asfortranarray(params[2]), *params[3:])
     with pytest.raises(ValueError, match="bias_hh: expected 1 dimensions"):

@@ -232,7 +232,10 @@ def test_the_native_functions_check_their_arrays():
     gi, h0 = np.zeros((2, 3, 15), np.float32), np.zeros((2, 5), np.float32)
     w, b = np.zeros((15, 5), np.float32), np.zeros(15, np.float32)
     out, saved = _core.gru_forward(gi, h0, w, b, True)
-    assert out.shape == (2 * 3 * 5,) and saved.shape == (2 * 3 * 4 * 5,)
+    assert out.shape == (2, 3, 5) and saved.shape == (2, 3, 4 * 5)
+    dout = np.ones((2, 3, 5), np.float32)
+    dgi, dgh, dh0 = _core.gru_backward(dout, h0, h0, out, saved, w)
+    assert dgi.shape == (2, 3, 15) and dgh.shape == (2 * 3, 15) and dh0.shape == (2, 5)
     with pytest.raises(ValueError, match="gi: the array must be C-contiguous"):
         _core.gru_forward(np.asfortranarray(gi), h0, w, b, False)
     with pytest.raises(ValueError, match="weight_hh: expected shape"):

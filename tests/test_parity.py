@@ -684,3 +684,32 @@ def test_full_space_many_joint_actions(backend, dtype, n, K, E):
                                                           eps=EPS[dtype])
         ref, extra = _ORACLE_CACHE[key]
         assert_close(v, ref, dtype, extra, what=f"full n={n} K={K} E={E} beta={beta}")
+
+
+def test_the_native_results_come_back_shaped():
+    """`res_core._core` returns arrays of their shapes (S, n, ... in its own fixed dims), the
+    same numbers `res_core.ops` returns with the caller's leading shape."""
+    from res_core import _core
+    g = np.random.default_rng(3)
+    S, n, K, E = 6, 3, 4, 2
+    q, tq = g.standard_normal((S, n, K)), g.standard_normal((S, n, K))
+    mix = (g.standard_normal((S, n, E)), g.standard_normal((S, E)), g.standard_normal((S, E)), g.standard_normal(S))
+    greedy = _core.greedy_actions(q)
+    assert greedy.shape == (S, n) and greedy.dtype == np.int64
+    assert _core.subspace_mask(greedy, K).shape == (S, n, K)
+    assert _core.subspace_utilities(q, greedy).shape == (S, n, K, n)
+    assert _core.softmax_value(q.reshape(S, n * K), tq.reshape(S, n * K), 0.5).shape == (S,)
+    values, g_qmix = _core.qmix_subspace_target(q, tq, mix, mix, 0.5)
+    assert values.shape == (S,) and g_qmix.shape == (S, n)
+    assert [a.shape for a in _core.vdn_subspace_target(q, tq, 0.5)] == [(S,), (S, n)]
+    assert _core.full_space_target(q, tq, mix, mix, 0.5).shape == (S,)
+    r, ones = g.standard_normal((2, 5)), np.ones((2, 5))
+    assert _core.discounted_returns(r, ones, 0.9).shape == (2, 5)
+    assert _core.lambda_returns(r, r, ones * 0, ones, 0.9, 0.5).shape == (2, 5)
+    assert _core.td_lambda_targets(r, ones * 0, ones, g.standard_normal((2, 6, 3)), 0.9, 0.5).shape == (2, 5, 3)
+    # the same numbers as the operator over a leading (2, 3) batch
+    t = torch.from_numpy(q.reshape(2, 3, n, K))
+    np.testing.assert_array_equal(res_core.greedy_actions(t, backend="rust").numpy(), greedy.reshape(2, 3, n))
+    tm = res_core.QMixWeights(*(torch.from_numpy(a.reshape((2, 3) + a.shape[1:])) for a in mix))
+    v, gq = res_core.qmix_subspace_target(t, torch.from_numpy(tq.reshape(2, 3, n, K)), tm, tm, 0.5, backend="rust")
+    assert v.numpy().tobytes() == values.tobytes() and v.shape == (2, 3) and gq.shape == (2, 3, n)

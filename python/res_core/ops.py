@@ -64,7 +64,7 @@ def get_num_threads() -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# Conversion to the flat layouts of the kernels
+# Conversion to and from the native module's layouts
 
 
 def _np(t: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
@@ -92,8 +92,10 @@ def _mix_np(mix: QMixWeights, states: int, n: int) -> tuple[np.ndarray, ...]:
     return (_np(mix.w1, (states, n, e)), _np(mix.b1, (states, e)), _np(mix.w2, (states, e)), _np(mix.b2, (states,)))
 
 
-def _from_np(a: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
-    return torch.from_numpy(a.reshape(shape))
+def _unflatten(a: np.ndarray, lead: tuple[int, ...]) -> torch.Tensor:
+    """A native result (S, ...) over the S = prod(lead) states `_np` flattened, as a tensor
+    (*lead, ...) sharing its memory: the native module returns arrays of its own fixed dims."""
+    return torch.from_numpy(a.reshape(lead + a.shape[1:]))
 
 
 def _states(lead: tuple[int, ...]) -> int:
@@ -140,7 +142,7 @@ def greedy_actions(agent_qs: torch.Tensor, avail_actions: Optional[torch.Tensor]
     lead, s, n, k = _agent_dims(q)
     out = _kernel_call(lambda: _core.greedy_actions(_np(q, (s, n, k)), _np_flags(avail, (s, n, k))),
                        lambda: v.check_each_agent_has_action(avail))
-    return _from_np(out, lead + (n,))
+    return _unflatten(out, lead)  # (..., n)
 
 
 def subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
@@ -160,7 +162,7 @@ def subspace_utilities(agent_qs: torch.Tensor, greedy: torch.Tensor, *, backend:
         return ref._subspace_utilities(q, g)
     lead, s, n, k = _agent_dims(q)
     out = _core.subspace_utilities(_np(q, (s, n, k)), _np(g, (s, n)))
-    return _from_np(out, lead + (n, k, n))
+    return _unflatten(out, lead)  # (..., n, K, n)
 
 
 def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = None, dedup: bool = False, *,
@@ -189,7 +191,7 @@ def subspace_mask(greedy: torch.Tensor, avail_actions: Optional[torch.Tensor] = 
     lead, n = tuple(g.shape[:-1]), g.shape[-1]
     s = _states(lead)
     out = _core.subspace_mask(_np(g, (s, n)), k, _np_flags(avail, (s, n, k)), bool(dedup))
-    return _from_np(out, lead + (n, k))
+    return _unflatten(out, lead)  # (..., n, K)
 
 
 # --------------------------------------------------------------------------------------------
@@ -222,7 +224,7 @@ def softmax_value(logits: torch.Tensor, values: torch.Tensor, beta: float, mask:
     r = _states(lead)
     out = _kernel_call(lambda: _core.softmax_value(_np(lg, (r, m)), _np(vs, (r, m)), b, _np_flags(mk, (r, m))),
                        lambda: ref.check_mask_rows(mk))
-    return _from_np(out, lead)
+    return _unflatten(out, lead)  # (...)
 
 
 def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,
@@ -269,7 +271,7 @@ def qmix_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, 
     values, greedy = _kernel_call(lambda: _core.qmix_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, _np_flags(avail, (s, n, k)), bool(dedup)),
         lambda: v.check_each_agent_has_action(avail))
-    return ref.finish_values(_from_np(values, lead), real, bool(keepdim)), _from_np(greedy, lead + (n,))
+    return ref.finish_values(_unflatten(values, lead), real, bool(keepdim)), _unflatten(greedy, lead)
 
 
 def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, beta: float, *,
@@ -296,7 +298,7 @@ def vdn_subspace_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, b
     values, greedy = _kernel_call(lambda: _core.vdn_subspace_target(
         _np(q, (s, n, k)), _np(tq, (s, n, k)), b, _np_flags(avail, (s, n, k)), bool(dedup)),
         lambda: v.check_each_agent_has_action(avail))
-    return ref.finish_values(_from_np(values, lead), real, bool(keepdim)), _from_np(greedy, lead + (n,))
+    return ref.finish_values(_unflatten(values, lead), real, bool(keepdim)), _unflatten(greedy, lead)
 
 
 def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix: QMixWeights, target_mix: QMixWeights,
@@ -321,7 +323,7 @@ def full_space_target(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mix
         return ref._full_space_target(q, tq, m, tm, b)
     lead, s, n, k = _agent_dims(q)
     out = _core.full_space_target(_np(q, (s, n, k)), _np(tq, (s, n, k)), _mix_np(m, s, n), _mix_np(tm, s, n), b, joint)
-    return _from_np(out, lead)
+    return _unflatten(out, lead)  # (...)
 
 
 # --------------------------------------------------------------------------------------------
@@ -345,7 +347,8 @@ def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float, 
     g = v.check_unit(gamma, "gamma")
     if v.backend_for(backend, r, m) == "torch":
         return ref._discounted_returns(r, m, g).reshape(rewards.shape)
-    return _from_np(_core.discounted_returns(_np(r, tuple(r.shape)), _np(m, tuple(r.shape)), g), tuple(rewards.shape))
+    out = _core.discounted_returns(_np(r, tuple(r.shape)), _np(m, tuple(r.shape)), g)  # (B, T)
+    return torch.from_numpy(out.reshape(rewards.shape))  # PyMARL's (B, T, 1) kept
 
 
 def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor, target_qs: torch.Tensor,
@@ -369,7 +372,7 @@ def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: tor
     b, steps = r.shape[:2]
     width = q.shape[2] if q.dim() == 3 else 1
     out = _core.td_lambda_targets(_np(r, (b, steps)), _np(d, (b, steps)), _np(m, (b, steps)), _np(q, (b, steps + 1, width)), g, lam)
-    return _from_np(out, (b, steps, width) if q.dim() == 3 else (b, steps))
+    return torch.from_numpy(out if q.dim() == 3 else out.reshape(b, steps))  # (B, T-1, A), or A = 1 dropped
 
 
 def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor,
@@ -393,7 +396,7 @@ def lambda_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated:
         return ref._lambda_returns(r, nv, d, m, g, lam).reshape(rewards.shape)
     shape = tuple(r.shape)
     out = _core.lambda_returns(_np(r, shape), _np(nv, shape), _np(d, shape), _np(m, shape), g, lam)
-    return _from_np(out, tuple(rewards.shape))
+    return torch.from_numpy(out.reshape(rewards.shape))  # (B, T) or PyMARL's (B, T, 1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -446,8 +449,8 @@ def _gru_recurrence(gi: torch.Tensor, h0: torch.Tensor, weight_hh: torch.Tensor,
     n, steps, hid = gi.shape[0], gi.shape[1], h0.shape[1]
     out, saved = _core.gru_forward(_np(gi, (n, steps, 3 * hid)), _np(h0, (n, hid)), _np(weight_hh, (3 * hid, hid)),
                                    _np(bias_hh, (3 * hid,)), save)
-    out = _from_np(out, (n, steps, hid))  # (N, T, H)
-    return out, _last_hidden(out, h0), (_from_np(saved, (n, steps, 4 * hid)) if save else None)
+    out = torch.from_numpy(out)  # (N, T, H)
+    return out, _last_hidden(out, h0), (torch.from_numpy(saved) if save else None)  # saved (N, T, 4H)
 
 
 class _GRURecurrence(torch.autograd.Function):
@@ -472,11 +475,11 @@ class _GRURecurrence(torch.autograd.Function):
         dgi, dgh, dh0 = _core.gru_backward(_np(dout, (n, steps, hid)), _np(dh_last, (n, hid)), _np(h0, (n, hid)),
                                            _np(out, (n, steps, hid)), _np(saved, (n, steps, 4 * hid)),
                                            _np(weight_hh, (3 * hid, hid)))
-        dgi, dgh = _from_np(dgi, (n, steps, 3 * hid)), _from_np(dgh, (n * steps, 3 * hid))  # (N, T, 3H), (N·T, 3H)
+        dgi, dgh = torch.from_numpy(dgi), torch.from_numpy(dgh)  # (N, T, 3H), (N·T, 3H)
         h_prev = torch.cat([h0.unsqueeze(1), out[:, :-1]], dim=1)[:, :steps].reshape(n * steps, hid)  # (N·T, H): h_0..h_(T-1)
         d_weight_hh = dgh.t() @ h_prev  # (3H, H) = sum_t dgh_t^T h_(t-1)
         d_bias_hh = dgh.sum(dim=0)  # (3H,)
-        return dgi, _from_np(dh0, (n, hid)), d_weight_hh, d_bias_hh
+        return dgi, torch.from_numpy(dh0), d_weight_hh, d_bias_hh
 
 
 def drqn_sequence(inputs: torch.Tensor, h0: torch.Tensor, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
@@ -519,11 +522,11 @@ def _drqn_sequence_forward(args: list[torch.Tensor], save: bool):
     and gates (N, T, 4H) if ``save`` else None)."""
     x, h0, params = args[0], args[1], args[2:]
     n, steps, width = x.shape
-    hid, k = h0.shape[1], params[6].shape[0]
+    hid = h0.shape[1]
     arrays = [_np(x, (n, steps, width)), _np(h0, (n, hid))] + [_np(p, tuple(p.shape)) for p in params]
     q, out, act, gates = _core.drqn_sequence_forward(*arrays, save=save)
-    saved = (_from_np(act, (n, steps, hid)), _from_np(gates, (n, steps, 4 * hid))) if save else (None, None)
-    return _from_np(q, (n, steps, k)), _from_np(out, (n, steps, hid)), *saved
+    saved = (torch.from_numpy(act), torch.from_numpy(gates)) if save else (None, None)
+    return torch.from_numpy(q), torch.from_numpy(out), *saved
 
 
 class _DrqnSequence(torch.autograd.Function):
@@ -549,9 +552,8 @@ class _DrqnSequence(torch.autograd.Function):
             _np(dq, (n, steps, k)), _np(dh_last, (n, hid)), _np(x, (n, steps, width)), _np(h0, (n, hid)),
             *(_np(p, tuple(p.shape)) for p in params), activations=_np(act, (n, steps, hid)),
             out=_np(out, (n, steps, hid)), gates=_np(gates, (n, steps, 4 * hid)), input_grad=bool(ctx.needs_input_grad[0]))
-        grads = torch.from_numpy(grads).split([p.numel() for p in params])  # flat, in the parameters' order
-        return (None if dx is None else _from_np(dx, (n, steps, width)), _from_np(dh0, (n, hid)),
-                *(g.view(p.shape) for g, p in zip(grads, params)))
+        # grads: one array per parameter, of its shape, in the parameters' order
+        return (None if dx is None else torch.from_numpy(dx), torch.from_numpy(dh0), *map(torch.from_numpy, grads))
 
 
 def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarray,
@@ -584,8 +586,7 @@ def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarr
     if backend != "torch" and all(isinstance(t, np.ndarray) for t in tensors):
         # numpy in, numpy out (a rollout's arrays): straight to the native module, which checks
         # dtype, dimensions, shapes and C-contiguity of each array, naming the argument
-        q, h_next = _core.drqn_step(*tensors)
-        return q.reshape(inputs.shape[0], fc2_weight.shape[0]), h_next.reshape(hidden.shape)  # (M, K), (M, H)
+        return _core.drqn_step(*tensors)  # (M, K), (M, H)
     if backend == "torch" or not all(isinstance(t, torch.Tensor) and t.is_cpu for t in tensors):
         args = ref.check_drqn_args(*tensors)
         if v.backend_for(backend, *args) == "torch":
@@ -593,6 +594,6 @@ def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarr
                 return ref._drqn_step(*args)
     # The native module checks every array itself (dtype, dimensions, shapes, naming the argument):
     # at rollout size the ten Python-side checks would cost twice the kernel.
-    arrays = [_np(t.detach(), tuple(t.shape)) for t in tensors]
-    q, h_next = _core.drqn_step(*arrays)
-    return _from_np(q, (arrays[0].shape[0], arrays[8].shape[0])), _from_np(h_next, arrays[1].shape)  # (M, K), (M, H)
+    q, h_next = _core.drqn_step(*[_np(t.detach(), tuple(t.shape)) for t in tensors])
+    return torch.from_numpy(q), torch.from_numpy(h_next)  # (M, K), (M, H)
+

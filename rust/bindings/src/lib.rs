@@ -4,8 +4,8 @@
 //! shape agreement, C-contiguity) before a slice is taken, maps kernel errors to `ValueError`,
 //! and runs the kernels with the GIL released on the calling thread, joined by res_core's rayon
 //! pool for jobs large enough to be worth it (`convert::run`; the pool is rebuilt in a `fork()`ed
-//! child, see `pool`). Outputs are allocated fallibly (`convert::output`): a refused allocation
-//! is a `MemoryError`, never an abort. Python
+//! child, see `pool`). Outputs are allocated fallibly (`convert::Output`): a refused allocation
+//! is a `MemoryError`, never an abort, and they come back as arrays of their shapes. Python
 //! callers reach it through `res_core.ops`, which flattens leading batch dimensions first, so
 //! every array here has a fixed number of dimensions: agent_qs (S, n, K), w1 (S, n, E), b1 and
 //! w2 (S, E), b2 (S).

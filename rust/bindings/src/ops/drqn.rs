@@ -1,13 +1,13 @@
 //! PyMARL's DRQN agent (fc -> relu -> GRU cell -> fc): one acting step, and whole sequences
 //! forward and backward.
 
-use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{Element, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyTuple;
+use pyo3::types::{PySlice, PyTuple};
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, run, slice, view, Output};
 use crate::pool::worth_sharing_rows;
 
 /// The parameters of `drqn_step`, in argument order, with their numbers of dimensions.
@@ -60,7 +60,7 @@ fn drqn_param_slices<'a, T: Real + Element>(
 float_pyfunction! {
     /// One DRQN step (fc -> relu -> GRU cell -> fc): inputs (M, I), hidden (M, H), then the eight
     /// parameters fc1_weight (H, I), fc1_bias (H), weight_ih (3H, H), bias_ih (3H), weight_hh (3H, H),
-    /// bias_hh (3H), fc2_weight (K, H), fc2_bias (K) -> (q flat (M·K), next hidden flat (M·H)).
+    /// bias_hh (3H), fc2_weight (K, H), fc2_bias (K) -> (q (M, K), next hidden (M, H)).
     #[pyo3(signature = (inputs, hidden, *params))]
     fn drqn_step<'py, T: dtype_of(inputs)>(
         py: Python<'py>,
@@ -75,10 +75,10 @@ float_pyfunction! {
         expect_shape(&hv, "hidden", &[m, h])?;
         let p = drqn_param_slices(&pv, i, h, k)?;
         let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "hidden")?);
-        let mut q = output("drqn_step", &[m, k], T::zero())?;
-        let mut h_next = output("drqn_step", &[m, h], T::zero())?;
+        let mut q = Output::new("drqn_step", &[m, k], T::zero())?;
+        let mut h_next = Output::new("drqn_step", &[m, h], T::zero())?;
         run(py, false, || kernels::drqn_step(x, h0, &p, d, &mut q, &mut h_next))?;
-        Ok((PyArray1::from_vec(py, q).into_any(), PyArray1::from_vec(py, h_next).into_any()))
+        Ok((q.into_any(py)?, h_next.into_any(py)?))
     }
 }
 
@@ -99,8 +99,8 @@ type SequenceForward<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>, Option<Bound<
 
 float_pyfunction! {
     /// The DRQN over whole sequences: inputs (N, T, I), h0 (N, H), the eight parameters as for
-    /// `drqn_step`, keyword `save` -> (q flat (N·T·K), out flat (N·T·H) = h_1..h_T, and if `save`
-    /// the activations flat (N·T·H) and gates flat (N·T·4H) the backward needs, else None).
+    /// `drqn_step`, keyword `save` -> (q (N, T, K), out (N, T, H) = h_1..h_T, and if `save` the
+    /// activations (N, T, H) and gates (N, T, 4H) the backward needs, else None).
     #[pyo3(signature = (inputs, h0, *params, save))]
     fn drqn_sequence_forward<'py, T: dtype_of(inputs)>(
         py: Python<'py>,
@@ -116,10 +116,10 @@ float_pyfunction! {
         let p = drqn_param_slices(&pv, i, h, k)?;
         let (x, h0) = (slice(&xv, "inputs")?, slice(&hv, "h0")?);
         let what = "drqn_sequence_forward";
-        let mut q = output(what, &[n, t, k], T::zero())?;
-        let mut out = output(what, &[n, t, h], T::zero())?;
+        let mut q = Output::new(what, &[n, t, k], T::zero())?;
+        let mut out = Output::new(what, &[n, t, h], T::zero())?;
         let mut saved = if save {
-            Some((output(what, &[n, t, h], T::zero())?, output(what, &[n, t, kernels::gru::SAVED_PER_STEP * h], T::zero())?))
+            Some((Output::new(what, &[n, t, h], T::zero())?, Output::new(what, &[n, t, kernels::gru::SAVED_PER_STEP * h], T::zero())?))
         } else {
             None
         };
@@ -128,21 +128,37 @@ float_pyfunction! {
             kernels::drqn_sequence_forward(x, h0, &p, d, &mut q, &mut out, s)
         })?;
         let (a, g) = match saved {
-            Some((a, g)) => (Some(PyArray1::from_vec(py, a).into_any()), Some(PyArray1::from_vec(py, g).into_any())),
+            Some((a, g)) => (Some(a.into_any(py)?), Some(g.into_any(py)?)),
             None => (None, None),
         };
-        Ok((PyArray1::from_vec(py, q).into_any(), PyArray1::from_vec(py, out).into_any(), a, g))
+        Ok((q.into_any(py)?, out.into_any(py)?, a, g))
     }
 }
 
-/// (dx or None, dh0, the parameter gradients flat) of `drqn_sequence_backward`.
-type SequenceBackward<'py> = (Option<Bound<'py, PyAny>>, Bound<'py, PyAny>, Bound<'py, PyAny>);
+/// The eight parameter gradients, concatenated in `grads` as the kernel writes them, as a tuple of
+/// arrays shaped as the parameters `pv`: views of the one buffer, so nothing is copied.
+fn param_grads<'py, T: Element>(py: Python<'py>, grads: Output<T>, pv: &[PyReadonlyArrayDyn<'_, T>]) -> PyResult<Bound<'py, PyTuple>> {
+    let flat = grads.into_array(py)?;
+    let mut start = 0usize;
+    let mut parts = Vec::with_capacity(pv.len());
+    for p in pv {
+        // the buffer holds every parameter's elements, so the offsets fit in isize
+        let stop = start + p.len();
+        let part = flat.get_item(PySlice::new(py, start as isize, stop as isize, 1))?.cast_into::<PyArrayDyn<T>>()?;
+        parts.push(part.reshape(p.shape())?);
+        start = stop;
+    }
+    PyTuple::new(py, parts)
+}
+
+/// (dx or None, dh0, the eight parameter gradients) of `drqn_sequence_backward`.
+type SequenceBackward<'py> = (Option<Bound<'py, PyAny>>, Bound<'py, PyAny>, Bound<'py, PyTuple>);
 
 float_pyfunction! {
     /// The backward of `drqn_sequence_forward`: dq (N, T, K), dh_last (N, H), the forward's inputs,
     /// h0 and parameters, keywords `activations`, `out`, `gates` (what the forward saved) and
-    /// `input_grad` -> (dx flat (N·T·I) if `input_grad` else None, dh0 flat (N·H), the eight parameter
-    /// gradients concatenated flat, in the parameters' order).
+    /// `input_grad` -> (dx (N, T, I) if `input_grad` else None, dh0 (N, H), the eight parameter
+    /// gradients as a tuple in the parameters' order, each of its parameter's shape).
     #[pyo3(signature = (dq, dh_last, inputs, h0, *params, activations, out, gates, input_grad))]
     fn drqn_sequence_backward<'py, T: dtype_of(dq)>(
         py: Python<'py>,
@@ -175,14 +191,14 @@ float_pyfunction! {
         let (g_q, g_last) = (slice(&dqv, "dq")?, slice(&dlv, "dh_last")?);
         let (a, o, g) = (slice(&sv[0], names[0])?, slice(&sv[1], names[1])?, slice(&sv[2], names[2])?);
         let what = "drqn_sequence_backward";
-        let mut dx = if input_grad { Some(output(what, &[n, t, i], T::zero())?) } else { None };
-        let mut dh0 = output(what, &[n, h], T::zero())?;
-        let mut grads = output(what, &[d.param_sizes().iter().sum()], T::zero())?;
+        let mut dx = if input_grad { Some(Output::new(what, &[n, t, i], T::zero())?) } else { None };
+        let mut dh0 = Output::new(what, &[n, h], T::zero())?;
+        let mut grads = Output::new(what, &[d.param_sizes().iter().sum()], T::zero())?;
         run(py, worth_sharing_rows(n), || {
             kernels::drqn_sequence_backward(g_q, g_last, x, h0, &p, a, o, g, d, dx.as_deref_mut(), &mut dh0, &mut grads)
         })?;
-        let dx = dx.map(|v| PyArray1::from_vec(py, v).into_any());
-        Ok((dx, PyArray1::from_vec(py, dh0).into_any(), PyArray1::from_vec(py, grads).into_any()))
+        let dx = dx.map(|v| v.into_any(py)).transpose()?;
+        Ok((dx, dh0.into_any(py)?, param_grads(py, grads, &pv)?))
     }
 }
 

@@ -1,11 +1,11 @@
 //! The GRU recurrence over whole sequences (from the input projection gi) and its BPTT.
 
-use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{Element, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, run, slice, view, Output};
 use crate::pool::worth_sharing_rows;
 
 /// The dims of a GRU call from a sequence array `seq` (N, T, width·H), named `seq_name`, and `h0`
@@ -26,7 +26,7 @@ fn gru_dims<T: Real + Element>(
 
 float_pyfunction! {
     /// The GRU recurrence forward: gi (N, T, 3H), h0 (N, H), weight_hh (3H, H), bias_hh (3H) ->
-    /// (out flat (N·T·H), saved flat (N·T·4H) if `save` else None).
+    /// (out (N, T, H), saved (N, T, 4H) if `save` else None).
     fn gru_forward<'py, T: dtype_of(gi)>(
         py: Python<'py>,
         gi: &Bound<'py, PyAny>,
@@ -41,17 +41,18 @@ float_pyfunction! {
         expect_shape(&wv, "weight_hh", &[3 * d.hidden, d.hidden])?;
         expect_shape(&bv, "bias_hh", &[3 * d.hidden])?;
         let (g, h, w, b) = (slice(&giv, "gi")?, slice(&h0v, "h0")?, slice(&wv, "weight_hh")?, slice(&bv, "bias_hh")?);
-        let mut out = output("gru_forward", &[d.rows, d.steps, d.hidden], T::zero())?;
+        let mut out = Output::new("gru_forward", &[d.rows, d.steps, d.hidden], T::zero())?;
         let gates = [d.rows, d.steps, kernels::gru::SAVED_PER_STEP * d.hidden];
-        let mut saved = if save { Some(output("gru_forward", &gates, T::zero())?) } else { None };
+        let mut saved = if save { Some(Output::new("gru_forward", &gates, T::zero())?) } else { None };
         run(py, worth_sharing_rows(d.rows), || kernels::gru_forward(g, h, w, b, d, &mut out, saved.as_deref_mut()))?;
-        Ok((PyArray1::from_vec(py, out).into_any(), saved.map(|s| PyArray1::from_vec(py, s).into_any())))
+        Ok((out.into_any(py)?, saved.map(|s| s.into_any(py)).transpose()?))
     }
 }
 
 float_pyfunction! {
     /// The GRU recurrence backward (BPTT): dout (N, T, H), dh_last (N, H), h0 (N, H), out (N, T, H),
-    /// saved (N, T, 4H), weight_hh (3H, H) -> (dgi, dgh flat (N·T·3H), dh0 flat (N·H)).
+    /// saved (N, T, 4H), weight_hh (3H, H) -> (dgi (N, T, 3H), dgh (N·T, 3H), dh0 (N, H)); dgh has
+    /// one row per (sequence, step), the layout of the weight gradient's product dgh^T·h_prev.
     fn gru_backward<'py, T: dtype_of(dout)>(
         py: Python<'py>,
         dout: &Bound<'py, PyAny>,
@@ -80,11 +81,11 @@ float_pyfunction! {
             slice(&sv, "saved")?,
             slice(&wv, "weight_hh")?,
         );
-        let mut dgi = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
-        let mut dgh = output("gru_backward", &[n, t, 3 * hid], T::zero())?;
-        let mut dh0 = output("gru_backward", &[n, hid], T::zero())?;
+        let mut dgi = Output::new("gru_backward", &[n, t, 3 * hid], T::zero())?;
+        let mut dgh = Output::new("gru_backward", &[n, t, 3 * hid], T::zero())?;
+        let mut dh0 = Output::new("gru_backward", &[n, hid], T::zero())?;
         run(py, worth_sharing_rows(n), || kernels::gru_backward(go, gl, h, o, s, w, d, &mut dgi, &mut dgh, &mut dh0))?;
-        Ok((PyArray1::from_vec(py, dgi).into_any(), PyArray1::from_vec(py, dgh).into_any(), PyArray1::from_vec(py, dh0).into_any()))
+        Ok((dgi.into_any(py)?, dgh.reshaped(&[n * t, 3 * hid]).into_any(py)?, dh0.into_any(py)?))
     }
 }
 

@@ -24,6 +24,7 @@ fn agent_view<'py, T: Real + Element>(obj: &Bound<'py, PyAny>, name: &str) -> Py
     Ok((q, dims))
 }
 
+/// avail_actions (S, n, K) uint8, or None.
 fn avail_view<'py>(obj: Option<&Bound<'py, PyAny>>, dims: Dims) -> PyResult<Option<PyReadonlyArrayDyn<'py, u8>>> {
     obj.map(|o| {
         let a = view::<u8>(o, "avail_actions", 3)?;

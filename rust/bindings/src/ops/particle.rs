@@ -1,11 +1,11 @@
 //! The particle physics of the paper's tasks: one step of N worlds (float64 only).
 
-use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use res_core_kernels::{self as kernels};
+use res_core_kernels as kernels;
 
-use crate::convert::{expect_shape, output, run, slice, view};
+use crate::convert::{expect_shape, run, slice, view, Output};
 
 /// The task's tables, checked against `na` agents: force_table (Na, K, 2), contact_dist
 /// (Na, nC), max_speed (Na,) -> their views and (K, nC).
@@ -55,20 +55,15 @@ fn particle_step<'py>(
         max_speed: slice(&sv, "max_speed")?,
     };
     let (p, v, u) = (slice(&pv, "pos")?, slice(&vv, "vel")?, slice(&av, "actions")?);
-    let mut new_pos = output("particle_step", &[n, ne, 2], 0.0)?;
-    let mut new_vel = output("particle_step", &[n, na, 2], 0.0)?;
-    let mut rel = output("particle_step", &[n, na, ne, 2], 0.0)?;
-    let mut dist = output("particle_step", &[n, na, ne], 0.0)?;
+    let mut new_pos = Output::new("particle_step", &[n, ne, 2], 0.0)?;
+    let mut new_vel = Output::new("particle_step", &[n, na, 2], 0.0)?;
+    let mut rel = Output::new("particle_step", &[n, na, ne, 2], 0.0)?;
+    let mut dist = Output::new("particle_step", &[n, na, ne], 0.0)?;
     run(py, false, || {
         let out = kernels::ParticleOut { pos: &mut new_pos, vel: &mut new_vel, rel: &mut rel, dist: &mut dist };
         kernels::particle_step(d, tables, u, p, v, out)
     })?;
-    Ok((
-        PyArray1::from_vec(py, new_pos).reshape([n, ne, 2])?.into_any(),
-        PyArray1::from_vec(py, new_vel).reshape([n, na, 2])?.into_any(),
-        PyArray1::from_vec(py, rel).reshape([n, na, ne, 2])?.into_any(),
-        PyArray1::from_vec(py, dist).reshape([n, na, ne])?.into_any(),
-    ))
+    Ok((new_pos.into_any(py)?, new_vel.into_any(py)?, rel.into_any(py)?, dist.into_any(py)?))
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

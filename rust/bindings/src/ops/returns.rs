@@ -1,10 +1,10 @@
 //! Returns over episodes (B, T): discounted, PyMARL's TD(lambda), truncation-aware lambda.
 
-use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{Element, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Real};
 
-use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, run, slice, view, Output};
 use crate::pool::worth_sharing_steps;
 
 /// Views of equally shaped (B, T) arrays named by `names`.
@@ -21,7 +21,7 @@ fn same_shape_views<'py, T: Real + Element>(arrays: &[(&Bound<'py, PyAny>, &str)
 }
 
 float_pyfunction! {
-    /// Discounted returns, flat (B·T). rewards, mask (B, T).
+    /// Discounted returns, (B, T). rewards, mask (B, T).
     fn discounted_returns<'py, T: dtype_of(rewards)>(
         py: Python<'py>,
         rewards: &Bound<'py, PyAny>,
@@ -31,14 +31,14 @@ float_pyfunction! {
         let v = same_shape_views::<T>(&[(rewards, "rewards"), (mask, "mask")])?;
         let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
         let (r, m) = (slice(&v[0], "rewards")?, slice(&v[1], "mask")?);
-        let mut out = output("discounted_returns", &[b, t], T::zero())?;
+        let mut out = Output::new("discounted_returns", &[b, t], T::zero())?;
         run(py, worth_sharing_steps(b * t), || kernels::discounted_returns(r, m, b, t, gamma, &mut out))?;
-        Ok(PyArray1::from_vec(py, out).into_any())
+        out.into_any(py)
     }
 }
 
 float_pyfunction! {
-    /// PyMARL TD(lambda) targets, flat (B·(T-1)·A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
+    /// PyMARL TD(lambda) targets, (B, T-1, A). rewards, terminated, mask (B, T-1); target_qs (B, T, A).
     fn td_lambda_targets<'py, T: dtype_of(rewards)>(
         py: Python<'py>,
         rewards: &Bound<'py, PyAny>,
@@ -55,16 +55,16 @@ float_pyfunction! {
         expect_shape(&q, "target_qs", &[b, steps + 1, width])?;
         let (r, d, m, qs) = (slice(&v[0], "rewards")?, slice(&v[1], "terminated")?, slice(&v[2], "mask")?, slice(&q, "target_qs")?);
         // allocated before B·(T-1)·A is formed below: the allocation checked that it fits
-        let mut out = output("td_lambda_targets", &[b, steps, width], T::zero())?;
+        let mut out = Output::new("td_lambda_targets", &[b, steps, width], T::zero())?;
         run(py, worth_sharing_steps(b * steps * width), || {
             kernels::td_lambda_targets(r, d, m, qs, b, steps + 1, width, gamma, td_lambda, &mut out)
         })?;
-        Ok(PyArray1::from_vec(py, out).into_any())
+        out.into_any(py)
     }
 }
 
 float_pyfunction! {
-    /// Truncation-aware lambda-returns, flat (B·T). All inputs (B, T).
+    /// Truncation-aware lambda-returns, (B, T). All inputs (B, T).
     fn lambda_returns<'py, T: dtype_of(rewards)>(
         py: Python<'py>,
         rewards: &Bound<'py, PyAny>,
@@ -78,9 +78,9 @@ float_pyfunction! {
         let v = same_shape_views::<T>(&names)?;
         let (b, t) = (v[0].shape()[0], v[0].shape()[1]);
         let (r, nv, d, m) = (slice(&v[0], "rewards")?, slice(&v[1], "next_values")?, slice(&v[2], "terminated")?, slice(&v[3], "mask")?);
-        let mut out = output("lambda_returns", &[b, t], T::zero())?;
+        let mut out = Output::new("lambda_returns", &[b, t], T::zero())?;
         run(py, worth_sharing_steps(b * t), || kernels::lambda_returns(r, nv, d, m, b, t, gamma, td_lambda, &mut out))?;
-        Ok(PyArray1::from_vec(py, out).into_any())
+        out.into_any(py)
     }
 }
 

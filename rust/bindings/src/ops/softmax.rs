@@ -1,10 +1,10 @@
 //! The softmax-weighted value over rows of precomputed logits and values.
 
-use numpy::{PyArray1, PyUntypedArrayMethods};
+use numpy::PyUntypedArrayMethods;
 use pyo3::prelude::*;
 use res_core_kernels as kernels;
 
-use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, run, slice, view, Output};
 use crate::pool::worth_sharing_states;
 
 float_pyfunction! {
@@ -26,9 +26,9 @@ float_pyfunction! {
             expect_shape(m, "mask", &shape)?;
         }
         let (ls, vs, ms) = (slice(&l, "logits")?, slice(&v, "values")?, m.as_ref().map(|m| slice(m, "mask")).transpose()?);
-        let mut out = output("softmax_value", &[shape[0]], T::zero())?;
+        let mut out = Output::new("softmax_value", &[shape[0]], T::zero())?;
         run(py, worth_sharing_states(shape[0]), || kernels::softmax_value(ls, vs, ms, shape[0], shape[1], beta, &mut out))?;
-        Ok(PyArray1::from_vec(py, out).into_any())
+        out.into_any(py)
     }
 }
 

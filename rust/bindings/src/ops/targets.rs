@@ -1,12 +1,12 @@
 //! The fused RES targets: QMIX and VDN over the greedy subspace, and the full joint action space.
 
-use numpy::{Element, PyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{Element, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use res_core_kernels::{self as kernels, Dims, Real};
 
 use super::{agent_view, avail_view};
-use crate::convert::{expect_shape, float_pyfunction, output, run, slice, view};
+use crate::convert::{expect_shape, float_pyfunction, run, slice, view, Output};
 use crate::pool::worth_sharing_states;
 
 /// The four QMIX weight arrays of `mix` (a tuple (w1, b1, w2, b2)), checked against `dims`.
@@ -52,7 +52,7 @@ fn target_view<'py, T: Real + Element>(obj: &Bound<'py, PyAny>, q: &PyReadonlyAr
 }
 
 float_pyfunction! {
-    /// Fused QMIX RES target: (values (S), greedy (S·n)). mix/target_mix are (w1, b1, w2, b2) tuples.
+    /// Fused QMIX RES target: (values (S), greedy (S, n)). mix/target_mix are (w1, b1, w2, b2) tuples.
     #[pyo3(signature = (agent_qs, target_agent_qs, mix, target_mix, beta, avail_actions=None, dedup=false))]
     fn qmix_subspace_target<'py, T: dtype_of(agent_qs)>(
         py: Python<'py>,
@@ -71,17 +71,17 @@ float_pyfunction! {
         let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
         let (mw, mtw) = (m.weights()?, mt.weights()?);
         let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-        let mut out = output("qmix_subspace_target", &[dims.states], T::zero())?;
-        let mut greedy = output("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
+        let mut out = Output::new("qmix_subspace_target", &[dims.states], T::zero())?;
+        let mut greedy = Output::new("qmix_subspace_target", &[dims.states, dims.agents], 0i64)?;
         run(py, worth_sharing_states(dims.states), || {
             kernels::qmix_subspace_target(qs, tqs, mw, mtw, avs, dims, beta, dedup, &mut out, &mut greedy)
         })?;
-        Ok((PyArray1::from_vec(py, out).into_any(), PyArray1::from_vec(py, greedy).into_any()))
+        Ok((out.into_any(py)?, greedy.into_any(py)?))
     }
 }
 
 float_pyfunction! {
-    /// Fused VDN RES target: (values (S), greedy (S·n)).
+    /// Fused VDN RES target: (values (S), greedy (S, n)).
     #[pyo3(signature = (agent_qs, target_agent_qs, beta, avail_actions=None, dedup=false))]
     fn vdn_subspace_target<'py, T: dtype_of(agent_qs)>(
         py: Python<'py>,
@@ -96,12 +96,12 @@ float_pyfunction! {
         let av = avail_view(avail_actions, dims)?;
         let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
         let avs = av.as_ref().map(|a| slice(a, "avail_actions")).transpose()?;
-        let mut out = output("vdn_subspace_target", &[dims.states], T::zero())?;
-        let mut greedy = output("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
+        let mut out = Output::new("vdn_subspace_target", &[dims.states], T::zero())?;
+        let mut greedy = Output::new("vdn_subspace_target", &[dims.states, dims.agents], 0i64)?;
         run(py, worth_sharing_states(dims.states), || {
             kernels::vdn_subspace_target(qs, tqs, avs, dims, beta, dedup, &mut out, &mut greedy)
         })?;
-        Ok((PyArray1::from_vec(py, out).into_any(), PyArray1::from_vec(py, greedy).into_any()))
+        Ok((out.into_any(py)?, greedy.into_any(py)?))
     }
 }
 
@@ -122,9 +122,9 @@ float_pyfunction! {
         let (m, mt) = (MixViews::<T>::new(mix, "mix", dims)?, MixViews::<T>::new(target_mix, "target_mix", dims)?);
         let (qs, tqs) = (slice(&qv, "agent_qs")?, slice(&tq, "target_agent_qs")?);
         let (mw, mtw) = (m.weights()?, mt.weights()?);
-        let mut out = output("full_space_target", &[dims.states], T::zero())?;
+        let mut out = Output::new("full_space_target", &[dims.states], T::zero())?;
         run(py, dims.states > 1, || kernels::full_space_target(qs, tqs, mw, mtw, dims, beta, max_joint_actions, &mut out))?;
-        Ok(PyArray1::from_vec(py, out).into_any())
+        out.into_any(py)
     }
 }
 
