@@ -151,9 +151,37 @@ def test_numpy_arrays_in_numpy_arrays_out():
     np.testing.assert_array_equal(h_next, h_t.numpy())
     q_ref, h_ref = network_loop(x, h, params)
     np.testing.assert_allclose(q, q_ref.numpy(), rtol=1e-12, atol=1e-12)
-    with pytest.raises(ValueError, match="weight_hh: the array must be C-contiguous"):
-        res_core.drqn_step(x.numpy(), h.numpy(), *(p.numpy() for p in params[:4]),
-                           np.asfortranarray(params[4].numpy()), *(p.numpy() for p in params[5:]))
+
+
+def strided(a: np.ndarray) -> np.ndarray:
+    """The values of `a` in a non-contiguous array: every other element of a buffer twice as long."""
+    out = np.zeros(a.shape[:-1] + (2 * a.shape[-1],), a.dtype)[..., ::2] if a.ndim else a.copy()
+    out[...] = a
+    assert a.ndim == 0 or not out.flags.c_contiguous
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_non_contiguous_numpy_arrays_are_copied_as_tensors_are(dtype):
+    # a slice, a Fortran-ordered copy, a transposed view: the same bits as the contiguous arrays,
+    # on the numpy path as on the tensor path (which copies with np.ascontiguousarray)
+    torch.manual_seed(8)
+    x, h = (3 * torch.randn(6, 4, dtype=torch.float64)).numpy().astype(dtype), torch.randn(6, 5).numpy().astype(dtype)
+    params = [p.numpy().astype(dtype) for p in random_params(4, 5, 3, seed=8)]
+    q, h_next = res_core.drqn_step(x, h, *params)
+    layouts = [strided(x), np.asfortranarray(h), *(np.asfortranarray(p) for p in params[:4]),
+               np.ascontiguousarray(params[4].T).T, *(strided(p) for p in params[5:])]
+    assert not any(a.flags.c_contiguous for a in (layouts[0], layouts[1], layouts[2], layouts[6]))
+    q_nc, h_nc = res_core.drqn_step(*layouts)
+    assert isinstance(q_nc, np.ndarray) and q_nc.dtype == dtype and q_nc.shape == (6, 3) and h_nc.shape == (6, 5)
+    assert q_nc.tobytes() == q.tobytes() and h_nc.tobytes() == h_next.tobytes()
+    q_t, h_t = res_core.drqn_step(*(torch.from_numpy(a) for a in layouts))
+    assert q_t.numpy().tobytes() == q.tobytes() and h_t.numpy().tobytes() == h_next.tobytes()
+    # the copies change nothing else: a wrong shape or dtype is still named
+    with pytest.raises(ValueError, match="weight_hh: expected shape"):
+        res_core.drqn_step(*layouts[:6], np.asfortranarray(params[4][:, :4]), *layouts[7:])
+    with pytest.raises(TypeError, match="weight_hh: expected dtype"):
+        res_core.drqn_step(*layouts[:6], layouts[6].astype(np.float16), *layouts[7:])
 
 
 def rollout_inputs(seed: int, steps: int, N: int, n: int, obs_dim: int, K: int):

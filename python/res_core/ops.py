@@ -574,7 +574,8 @@ def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarr
     agree with the torch path to rounding (~1e-6), not bit for bit (another matmul order).
 
     Args (all torch tensors, or all numpy arrays: then the results are numpy arrays too, and
-    the call skips the tensor conversions, ~30 µs of a rollout step; see `nn.DrqnActor`):
+    the call skips the tensor conversions, ~30 µs of a rollout step; see `nn.DrqnActor`; a
+    non-contiguous array is copied, as a tensor is):
         inputs: (M, I) float32/float64, e.g. RNNAgent.build_inputs(...) reshaped to rows.
         hidden: (M, H) the recurrent state.
         fc1_weight (H, I), fc1_bias (H,), weight_ih (3H, H), bias_ih (3H,), weight_hh (3H, H),
@@ -584,9 +585,7 @@ def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarr
     """
     tensors = (inputs, hidden, fc1_weight, fc1_bias, weight_ih, bias_ih, weight_hh, bias_hh, fc2_weight, fc2_bias)
     if backend != "torch" and all(isinstance(t, np.ndarray) for t in tensors):
-        # numpy in, numpy out (a rollout's arrays): straight to the native module, which checks
-        # dtype, dimensions, shapes and C-contiguity of each array, naming the argument
-        return _core.drqn_step(*tensors)  # (M, K), (M, H)
+        return _drqn_step_numpy(tensors)
     if backend == "torch" or not all(isinstance(t, torch.Tensor) and t.is_cpu for t in tensors):
         args = ref.check_drqn_args(*tensors)
         if v.backend_for(backend, *args) == "torch":
@@ -597,3 +596,15 @@ def drqn_step(inputs: torch.Tensor | np.ndarray, hidden: torch.Tensor | np.ndarr
     q, h_next = _core.drqn_step(*[_np(t.detach(), tuple(t.shape)) for t in tensors])
     return torch.from_numpy(q), torch.from_numpy(h_next)  # (M, K), (M, H)
 
+
+def _drqn_step_numpy(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """numpy in, numpy out (a rollout's arrays): straight to the native module, which checks
+    dtype, dimensions and shapes of each array, naming the argument. A non-contiguous array (a
+    slice, a transpose) is copied, as a tensor is; the native module refuses one, so the copy
+    is made only then and costs a rollout's contiguous arrays nothing."""
+    try:
+        return _core.drqn_step(*arrays)  # (M, K), (M, H)
+    except ValueError:
+        if all(a.flags.c_contiguous for a in arrays):
+            raise
+    return _core.drqn_step(*(a if a.flags.c_contiguous else a.copy(order="C") for a in arrays))
