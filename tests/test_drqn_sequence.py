@@ -50,6 +50,27 @@ def test_gradcheck_of_all_ten_arguments():
     assert torch.autograd.gradcheck(lambda *a: res_core.drqn_sequence(*a), args)
 
 
+@pytest.mark.filterwarnings("ignore:Using backward\\(\\) with create_graph=True")  # torch's leak notice
+def test_a_second_derivative_raises_first_order_only():
+    # as gru_sequence: create_graph=True through the native backward is an error naming the function
+    args = leaves(5, 3, 4, 3, 2, seed=4)
+    first_order = r"drqn_sequence is first-order only: .*\(create_graph=True"
+    q, h = res_core.drqn_sequence(*args)
+    with pytest.raises(RuntimeError, match=first_order):
+        grads = torch.autograd.grad(q.square().sum() + h.sum(), args, create_graph=True)
+        torch.autograd.grad(sum(g.sum() for g in grads), args, allow_unused=True)
+    with pytest.raises(RuntimeError, match=first_order):
+        res_core.drqn_sequence(*args)[0].sum().backward(create_graph=True)
+    # first derivatives unchanged; the torch backend differentiates twice
+    _, _, grads = losses_and_grads(res_core.drqn_sequence, args)
+    _, _, grads_ref = losses_and_grads(ref.drqn_sequence, args)
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    q_t, h_t = res_core.drqn_sequence(*args, backend="torch")
+    g_x = torch.autograd.grad(q_t.square().sum() + h_t.sum(), args[0], create_graph=True)[0]
+    assert torch.autograd.grad(g_x.sum(), args[0])[0].abs().sum() > 0
+
+
 def losses_and_grads(fn, args, seed=2):
     """L = sum(c_q ⊙ q) + sum(c_h ⊙ h_T) and its gradients with respect to every argument."""
     q, h = fn(*args)

@@ -96,6 +96,32 @@ def test_gradcheck():
     assert torch.autograd.gradcheck(lambda *a: res_core.gru_sequence(*a), (x, h0, *params), eps=1e-6, atol=1e-8)
 
 
+@pytest.mark.filterwarnings("ignore:Using backward\\(\\) with create_graph=True")  # torch's leak notice
+def test_a_second_derivative_raises_first_order_only():
+    # the native backward builds no graph: differentiating its gradients again would silently
+    # leave out the recurrence, so asking for it (create_graph=True) is an error naming the function
+    torch.manual_seed(3)
+    x = torch.randn(4, 3, 2, dtype=torch.float64, requires_grad=True)
+    h0 = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
+    params = gru_params(2, 3, seed=3)
+    leaves = (x, h0, *params)
+    first_order = r"gru_sequence is first-order only: .*\(create_graph=True"
+    out, h_last = res_core.gru_sequence(*leaves)
+    with pytest.raises(RuntimeError, match=first_order):
+        grads = torch.autograd.grad(out.sin().sum() + (h_last ** 2).sum(), leaves, create_graph=True)
+        torch.autograd.grad(sum(g.sum() for g in grads), leaves, allow_unused=True)
+    with pytest.raises(RuntimeError, match=first_order):
+        res_core.gru_sequence(*leaves)[1].square().sum().backward(create_graph=True)
+    # first derivatives are unchanged, and the torch backend (the message's way out) has the second
+    out, h_last = res_core.gru_sequence(*leaves)
+    grads = torch.autograd.grad(out.sin().sum() + (h_last ** 2).sum(), leaves)
+    out_t, h_t = res_core.gru_sequence(*leaves, backend="torch")
+    grads_t = torch.autograd.grad(out_t.sin().sum() + (h_t ** 2).sum(), leaves, create_graph=True)
+    for a, b in zip(grads, grads_t):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
+    assert torch.autograd.grad(grads_t[0].sum(), x)[0].abs().sum() > 0
+
+
 def test_float32_matches_torch_nn_gru():
     """The DRQN's shapes (B·n = 96 rows, T = 26, H = 64) against nn.GRU(batch_first=True)."""
     torch.manual_seed(3)

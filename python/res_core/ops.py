@@ -413,9 +413,10 @@ def gru_sequence(inputs: torch.Tensor, h0: torch.Tensor, weight_ih: torch.Tensor
         n_t = tanh(gi_t[n] + r_t ⊙ gh_t[n]),   h_t = (1 - z_t) ⊙ n_t + z_t ⊙ h_(t-1)
 
     Unlike the other operators this one builds an autograd graph: gradients reach all six
-    arguments (first order only). The input projection and the weight gradients are one torch
-    matmul over all steps; the Rust kernel runs the T sequential steps, blocks of rows in
-    parallel, without torch's per-step operator and autograd overhead.
+    arguments, first order only (differentiating the gradients again, create_graph=True, raises
+    RuntimeError; backend="torch" has every order). The input projection and the weight
+    gradients are one torch matmul over all steps; the Rust kernel runs the T sequential steps,
+    blocks of rows in parallel, without torch's per-step operator and autograd overhead.
 
     Args:
         inputs: (N, T, I) float32/float64, N independent sequences (e.g. N = B·n agents).
@@ -435,6 +436,15 @@ def gru_sequence(inputs: torch.Tensor, h0: torch.Tensor, weight_ih: torch.Tensor
     # No graph to build (rollouts, target networks): the kernel without autograd.Function's
     # bookkeeping, which costs ~3x the kernel itself at rollout size (24 rows, one step).
     return _gru_recurrence(gi.detach(), h.detach(), w_hh.detach(), b_hh.detach(), save=False)[:2]
+
+
+def _first_order_only(name: str) -> None:
+    """Raises in the backward of `name`'s autograd.Function when autograd differentiates through
+    it (create_graph=True turns grad mode on inside backward). The native backward builds no
+    graph, so a second derivative would silently leave out the recurrence's terms."""
+    if torch.is_grad_enabled():
+        raise RuntimeError(f"{name} is first-order only: its native backward cannot be differentiated again "
+                           "(create_graph=True, e.g. for a second derivative); use backend='torch' for that")
 
 
 def _last_hidden(out: torch.Tensor, h0: torch.Tensor) -> torch.Tensor:
@@ -466,8 +476,8 @@ class _GRURecurrence(torch.autograd.Function):
         return out, h_last
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, dout, dh_last):
+        _first_order_only("gru_sequence")
         h0, weight_hh, out, saved = ctx.saved_tensors
         n, steps, hid = out.shape
         dout = torch.zeros_like(out) if dout is None else dout
@@ -493,11 +503,12 @@ def drqn_sequence(inputs: torch.Tensor, h0: torch.Tensor, fc1_weight: torch.Tens
         h_t = GRU cell(a_t·W_ih^T + b_ih, h_(t-1))    (N, T, H)   (the equations of `gru_sequence`)
         q_t = h_t·W_2^T + b_2                        (N, T, K)
 
-    Gradients reach all ten arguments (first order only). Through torch the backward of this
-    network is ~20 operators and autograd nodes around the recurrence, each a pass over an
-    (N·T, 3H) array in memory; the kernel runs it per block of 32 sequences on buffers of the
-    block's size, summing the weight gradients block by block in a fixed order (the same bits on
-    any thread count). Its float32 results agree with the torch layers to rounding (~1e-6).
+    Gradients reach all ten arguments, first order only (create_graph=True raises RuntimeError,
+    as for `gru_sequence`). Through torch the backward of this network is ~20 operators and
+    autograd nodes around the recurrence, each a pass over an (N·T, 3H) array in memory; the
+    kernel runs it per block of 32 sequences on buffers of the block's size, summing the weight
+    gradients block by block in a fixed order (the same bits on any thread count). Its float32
+    results agree with the torch layers to rounding (~1e-6).
 
     Args:
         inputs: (N, T, I) float32/float64, N independent sequences (e.g. B·n agents), T steps.
@@ -540,8 +551,8 @@ class _DrqnSequence(torch.autograd.Function):
         return q, _last_hidden(out, args[1])
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, dq, dh_last):
+        _first_order_only("drqn_sequence")
         *args, act, out, gates = ctx.saved_tensors
         x, h0, params = args[0], args[1], args[2:]
         n, steps, width = x.shape
