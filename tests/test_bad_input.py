@@ -552,3 +552,23 @@ def test_refused_allocation_is_a_memory_error_not_an_abort():
     assert "MemoryError" in rust and "n_actions" in rust, rust
     assert any(line.startswith("torch:") for line in lines), done.stdout
     assert "alive: torch.Size([4, 3, 3])" in lines, done.stdout
+
+
+def test_an_empty_result_numpy_cannot_shape_is_a_value_error_not_a_crash():
+    # no states, but (n, K, n) = 2**61 float64 entries per state: numpy refuses such an array
+    # even empty, so the native module must refuse it first (a crash otherwise: in a subprocess)
+    script = textwrap.dedent("""
+        import numpy as np
+        from res_core import _core
+        q, g = np.zeros((0, 2**20, 2**21)), np.zeros((0, 2**20), np.int64)
+        try:
+            _core.subspace_utilities(q, g)
+        except ValueError as e:
+            print("refused:", e)
+        print("empty:", _core.subspace_utilities(q[:, :2**10, :2**10].copy(), g[:, :2**10].copy()).shape)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "refused: subspace_utilities: an output of shape [0, 1048576, 2097152, 1048576] exceeds the address space" \
+        in done.stdout, done.stdout
+    assert "empty: (0, 1024, 1024, 1024)" in done.stdout, done.stdout

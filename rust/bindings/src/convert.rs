@@ -131,7 +131,14 @@ impl<T: Clone> Output<T> {
     pub(crate) fn new(what: &str, shape: &[usize], zero: T) -> PyResult<Self> {
         let too_big = || PyValueError::new_err(format!("{what}: an output of shape {shape:?} exceeds the address space"));
         let len = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(too_big)?;
-        let bytes = len.checked_mul(std::mem::size_of::<T>()).filter(|&b| b <= isize::MAX as usize).ok_or_else(too_big)?;
+        // bytes over the nonzero dims, as numpy counts them: numpy refuses an empty array whose
+        // other dims overflow, a failure the numpy crate's constructor does not check (a crash)
+        let bytes = shape
+            .iter()
+            .filter(|&&d| d != 0)
+            .try_fold(std::mem::size_of::<T>(), |acc, &d| acc.checked_mul(d))
+            .filter(|&b| b <= isize::MAX as usize)
+            .ok_or_else(too_big)?;
         let mut data = Vec::new();
         data.try_reserve_exact(len)
             .map_err(|_| PyMemoryError::new_err(format!("{what}: cannot allocate the output of shape {shape:?} ({bytes} bytes)")))?;
