@@ -50,6 +50,27 @@ def test_gradcheck_of_all_ten_arguments():
     assert torch.autograd.gradcheck(lambda *a: res_core.drqn_sequence(*a), args)
 
 
+@pytest.mark.filterwarnings("ignore:Using backward\\(\\) with create_graph=True")  # torch's leak notice
+def test_a_second_derivative_raises_first_order_only():
+    # as gru_sequence: create_graph=True through the native backward is an error naming the function
+    args = leaves(5, 3, 4, 3, 2, seed=4)
+    first_order = r"drqn_sequence is first-order only: .*\(create_graph=True"
+    q, h = res_core.drqn_sequence(*args)
+    with pytest.raises(RuntimeError, match=first_order):
+        grads = torch.autograd.grad(q.square().sum() + h.sum(), args, create_graph=True)
+        torch.autograd.grad(sum(g.sum() for g in grads), args, allow_unused=True)
+    with pytest.raises(RuntimeError, match=first_order):
+        res_core.drqn_sequence(*args)[0].sum().backward(create_graph=True)
+    # first derivatives unchanged; the torch backend differentiates twice
+    _, _, grads = losses_and_grads(res_core.drqn_sequence, args)
+    _, _, grads_ref = losses_and_grads(ref.drqn_sequence, args)
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    q_t, h_t = res_core.drqn_sequence(*args, backend="torch")
+    g_x = torch.autograd.grad(q_t.square().sum() + h_t.sum(), args[0], create_graph=True)[0]
+    assert torch.autograd.grad(g_x.sum(), args[0])[0].abs().sum() > 0
+
+
 def losses_and_grads(fn, args, seed=2):
     """L = sum(c_q ⊙ q) + sum(c_h ⊙ h_T) and its gradients with respect to every argument."""
     q, h = fn(*args)
@@ -163,7 +184,7 @@ def test_the_native_functions_check_their_arrays():
     params = [p.numpy() for p in random_params(3, 4, 2, dtype=torch.float32)]
     x, h0 = np.zeros((5, 2, 3), np.float32), np.zeros((5, 4), np.float32)
     q, out, act, gates = _core.drqn_sequence_forward(x, h0, *params, save=True)
-    assert q.shape == (20,) and out.shape == (40,) and act.shape == (40,) and gates.shape == (160,)
+    assert q.shape == (5, 2, 2) and out.shape == (5, 2, 4) and act.shape == (5, 2, 4) and gates.shape == (5, 2, 16)
     assert _core.drqn_sequence_forward(x, h0, *params, save=False)[2:] == (None, None)
     with pytest.raises(ValueError, match="inputs: the array must be C-contiguous"):
         _core.drqn_sequence_forward(np.asfortranarray(x), h0, *params, save=False)
@@ -175,10 +196,10 @@ def test_the_native_functions_check_their_arrays():
         _core.drqn_sequence_forward(x, h0[:4], *params, save=False)
     with pytest.raises(ValueError, match="overflow the address space"):  # no rows, but W_hh (3H, H) cannot exist
         _core.drqn_sequence_forward(np.zeros((0, 2, 3), np.float32), np.zeros((0, 2**60), np.float32), *params, save=False)
-    saved = dict(activations=act.reshape(5, 2, 4), out=out.reshape(5, 2, 4), gates=gates.reshape(5, 2, 16))
+    saved = dict(activations=act, out=out, gates=gates)
     dq = np.zeros((5, 2, 2), np.float32)
     dx, dh0, grads = _core.drqn_sequence_backward(dq, h0, x, h0, *params, **saved, input_grad=True)
-    assert dx.shape == (30,) and dh0.shape == (20,) and grads.shape == (sum(p.size for p in params),)
+    assert dx.shape == (5, 2, 3) and dh0.shape == (5, 4) and [g.shape for g in grads] == [p.shape for p in params]
     with pytest.raises(ValueError, match="gates: expected shape"):
         _core.drqn_sequence_backward(dq, h0, x, h0, *params, **{**saved, "gates": saved["gates"][:, :, :15].copy()},
                                      input_grad=False)
