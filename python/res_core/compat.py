@@ -72,11 +72,13 @@ def _is_family(mixer: nn.Module, names: tuple) -> bool:
 
 def _monotone_flag(mixer: nn.Module, abs_weights: Optional[bool]) -> bool:
     """Whether the mixer makes its weights non-negative: its own `abs` attribute (pymarl2's
-    mixers), else True (PyMARL's QMixer always takes |.|); an explicit `abs_weights` must agree."""
+    mixers), else True (PyMARL's QMixer always takes |.|); an explicit `abs_weights` must agree.
+    `abs` is read as the mixer's forward reads `self.abs`: instance, class attribute or property."""
     if abs_weights is not None and not isinstance(abs_weights, bool):
         raise TypeError(f"abs_weights: expected True, False or None, got {abs_weights!r}")
-    if "abs" in vars(mixer):
-        own = vars(mixer)["abs"]
+    missing = object()
+    own = getattr(mixer, "abs", missing)
+    if own is not missing:
         if not isinstance(own, bool):
             raise TypeError(f"mixer.abs: expected a bool, got {own!r}")
         if abs_weights is not None and abs_weights != own:
@@ -92,9 +94,10 @@ def pymarl_qmix_weights(mixer: nn.Module, states: torch.Tensor, *, abs_weights: 
       * PyMARL's `QMixer` and pymarl2's `qmix.QMixer`: `hyper_w_1` (state -> n·E, one or two
         layers), `hyper_b_1` (state -> E), `hyper_w_final` (state -> E), `V` (state -> 1).
       * pymarl2's `nmix.Mixer`: `hyper_w1`, `hyper_b1`, `hyper_w2`, `hyper_b2`, same roles.
-    Monotonicity is read from the mixer: its `abs` attribute if it has one (pymarl2's mixers;
-    PyMARL's QMixer always takes |.|), and the positive map is the mixer's own `pos_func`
-    (pymarl2's `qmix_pos_func`: abs, softplus or quadratic) if it defines one, else |.|.
+    Monotonicity is read from the mixer: its `abs` attribute if it has one (pymarl2's mixers; an
+    instance or class attribute, or a property; PyMARL's QMixer always takes |.|), and the
+    positive map is the mixer's own `pos_func` (pymarl2's `qmix_pos_func`: abs, softplus or
+    quadratic) if it defines one, else |.|.
 
     Args:
         mixer: the mixer (current or target network).
