@@ -7,7 +7,8 @@ from their published structure, not copied), for checking res_core.compat inside
 * `RNNAgent` / `BasicMAC`: PyMARL's recurrent agent and its controller (obs + last action +
   agent id as inputs), one `forward(batch, t)` per step.
 * `PyMARLQMixer` (hypernet_layers 1 or 2), `Pymarl2QMixer` (qmix.QMixer with `abs`) and
-  `NMixer` (pymarl2's nmix.Mixer: hyper_w1/b1/w2/b2, `abs`, `qmix_pos_func`).
+  `NMixer` (pymarl2's nmix.Mixer: hyper_w1/b1/w2/b2, `abs`, `qmix_pos_func`), registered with
+  `res_core.compat.register_fused_mixer` (they are not the upstream code the fused path knows).
 * `authors_res_target`: the RES authors' per-joint-action loop (the `if self.args.res:` branch
   of their QLearner): for each agent and each action a full mixer call of both mixers on the
   joint action "greedy for everyone, that action for that agent", then their max-shifted
@@ -30,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from res_core.compat import res_qmix_target, res_vdn_target
+from res_core.compat import register_fused_mixer, res_qmix_target, res_vdn_target
 from res_core.reference import td_lambda_targets
 
 UNAVAILABLE_Q = -9999999
@@ -274,6 +275,15 @@ class VDNMixer(nn.Module):
         return torch.sum(agent_qs, dim=2, keepdim=True)
 
 
+# These transcriptions are not the upstream code (whose forwards res_core.compat recognizes by
+# their code), so they are declared to the fused path as a user would declare their own QMIX:
+# PyMARLQMixer.forward (and Pymarl2QMixer, which inherits it) and NMixer.forward compute QMIX with
+# the weights pymarl_qmix_weights reads, VDNMixer.forward the sum.
+register_fused_mixer(PyMARLQMixer)
+register_fused_mixer(NMixer)
+register_fused_mixer(VDNMixer, kind="vdn")
+
+
 def make_mixer(args: LearnerArgs) -> nn.Module:
     if args.mixer == "vdn":
         return VDNMixer()
@@ -352,6 +362,7 @@ class _LearnerBase:
         self.params = list(self.mac.parameters()) + list(self.mixer.parameters())
         self.optimiser = torch.optim.RMSprop(self.params, lr=args.lr, alpha=0.99, eps=1e-5)
         self.last_target_max_qvals: Optional[torch.Tensor] = None
+        self.last_target_info = None  # res_core.compat.TargetInfo of the last res_qmix_target call
 
     def _unroll(self, mac: BasicMAC, batch: EpisodeBatch, steps: range) -> list:
         mac.init_hidden(batch.batch_size)
@@ -407,9 +418,9 @@ class QLearner(_LearnerBase):
                                               mask=mask if self.pass_mask else None, unavailable=self.unavailable,
                                               backend=self.backend)
         else:
-            target_max_qvals = res_qmix_target(mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"],
-                                               avail_actions, args.res_beta, mask=mask if self.pass_mask else None,
-                                               unavailable=self.unavailable, backend=self.backend)
+            target_max_qvals, self.last_target_info = res_qmix_target(
+                mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"], avail_actions, args.res_beta,
+                mask=mask if self.pass_mask else None, unavailable=self.unavailable, backend=self.backend, return_info=True)
         self.last_target_max_qvals = target_max_qvals
 
         targets = rewards + args.gamma * (1 - terminated) * target_max_qvals
@@ -449,10 +460,10 @@ class NQLearner(_LearnerBase):
                 if exclude is not None:
                     next_values = next_values.masked_fill(mask == 0, 0.0)
             else:
-                next_values = res_qmix_target(mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"],
-                                              avail_actions, args.res_beta, layout="pymarl2",
-                                              mask=mask if self.pass_mask else None, unavailable=self.unavailable,
-                                              backend=self.backend)  # (B, T-1, 1)
+                next_values, self.last_target_info = res_qmix_target(
+                    mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"], avail_actions, args.res_beta,
+                    layout="pymarl2", mask=mask if self.pass_mask else None, unavailable=self.unavailable,
+                    backend=self.backend, return_info=True)  # (B, T-1, 1)
             self.last_target_max_qvals = next_values
             # build_td_lambda_targets reads target_qs[:, 1:] only: step 0 is a placeholder
             target_max_qvals = torch.cat([next_values.new_zeros(batch.batch_size, 1, 1), next_values], dim=1)  # (B, T, 1)

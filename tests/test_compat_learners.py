@@ -40,6 +40,8 @@ def _compare(loop, fast, batch, dtype, steps=2):
         assert torch.isfinite(got).all(), "padding must give finite values"
         assert_close(got.squeeze(-1)[real], want.squeeze(-1)[real], dtype, what=f"target, update {step}")
         assert_close(torch.tensor(loss_fast), torch.tensor(loss_loop), dtype, what=f"loss, update {step}")
+        if fast.args.mixer == "qmix":  # these mixers are QMIX: the fused kernel, verified, computed it
+            assert fast.last_target_info.path == "fused", fast.last_target_info
     return got, real
 
 

@@ -3,8 +3,8 @@
 The RES authors' learner computes the softmax target with a Python loop over agents and
 actions, calling the whole mixer (hypernetworks included) for every joint action of the greedy
 subspace. `res_qmix_target` (and `res_vdn_target` for VDN) replaces that loop in one line: it
-takes what the learner holds, unsliced, runs the hypernetworks once per network and the subspace
-in the fused kernel, and returns `target_max_qvals` shaped as PyMARL's rewards, (B, T-1, 1).
+takes what the learner holds, unsliced, and returns `target_max_qvals` shaped as PyMARL's
+rewards, (B, T-1, 1).
 
 Inside the authors' `if self.args.res:` (PyMARL layout, `target_mac_out` already [:, 1:]):
 
@@ -14,8 +14,25 @@ Inside the authors' `if self.args.res:` (PyMARL layout, `target_mac_out` already
 
 In pymarl2's `nq_learner` (`target_mac_out` keeps all T steps) pass `layout="pymarl2"`.
 
-Time alignment (both layouts): entry t of the result is the RES value of the *next* state
-s_(t+1), computed from mac_out[:, t+1], target_mac_out at step t+1, states[:, t+1] and
+The function computed is always the user's mixer's. Two paths compute it (`fused=`):
+  * fused: the mixers' hypernetworks run once per state and the Rust kernel evaluates
+    Q_tot = elu(q·w1(s) + b1(s))·w2(s) + b2(s) on the n·K joint actions (or the sum, for VDN).
+    It runs only for mixers whose class's forward is code it reproduces: PyMARL's / EPyMARL's /
+    the RES authors' QMixer (any hypernetworks), pymarl2's qmix.QMixer and nmix.Mixer (their
+    `abs` flag and `pos_func` read as their forward reads them), PyMARL's VDNMixer, res_core.nn's
+    QMixer and VDNMixer, and classes registered with `register_fused_mixer`. "Is" means the
+    same function object or the same code (its syntax tree, comments and docstring aside): a
+    subclass that overrides forward is not that family. Before its result is used, the fused Q_tot
+    of the greedy joint action is compared with the mixer's own forward on it at up to 64 real
+    states spread over the batch (`_compat_mixers.CHECK_STATES`).
+  * generic: the mixers' own forward on all n·K joint actions of the greedy subspace, stacked
+    into a few calls of shape (c·B, T-1, n), then the same softmax with the same masks. Right
+    for any mixer that maps (agent_qs (B, T, n), states (B, T, S)) to one Q_tot per (batch,
+    step) and treats batch rows independently; slower (see `res_qmix_target`).
+`return_info=True` says which path ran and why (`TargetInfo`).
+
+Time alignment (both layouts): entry t of the (B, T-1, 1) result is the RES value of the *next*
+state s_(t+1), computed from mac_out[:, t+1], target_mac_out at step t+1, states[:, t+1] and
 avail_actions[:, t+1]; `mask[:, t]` (PyMARL's (B, T-1, 1) transition mask) says whether
 transition t is real.
 
@@ -38,22 +55,31 @@ ValueError naming the batch index.
 
 from __future__ import annotations
 
+import inspect
+import weakref
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from torch import nn
 
+from . import _compat_mixers as mx
 from . import _validate as v
 from . import ops
 from . import reference as ref
 from ._validate import QMixWeights
+from .nn import mixers as _nn_mixers
 
-__all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_vdn_target", "LAYOUTS", "UNAVAILABLE", "AUTHORS_UNAVAILABLE_Q"]
+__all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_vdn_target", "register_fused_mixer", "TargetInfo",
+           "LAYOUTS", "UNAVAILABLE", "FUSED", "AUTHORS_UNAVAILABLE_Q"]
 
 LAYOUTS = ("pymarl", "pymarl2")
 """`layout=`: "pymarl" (PyMARL, the RES authors): target_mac_out is (B, T-1, n, K), already
 [:, 1:]; "pymarl2" (pymarl2's nq_learner): target_mac_out is (B, T, n, K)."""
+
+FUSED = ("auto", True, False)
+"""`fused=`: "auto" (the fused kernel when the mixers are verified to be what it computes, else
+the mixers' own forward), True (the fused kernel or ValueError), False (always the own forward)."""
 
 UNAVAILABLE = ("exclude", "authors")
 """`unavailable=`: "exclude" (Algorithm 1) or "authors" (the released loop, see the module doc)."""
@@ -94,6 +120,8 @@ def pymarl_qmix_weights(mixer: nn.Module, states: torch.Tensor, *, abs_weights: 
       * PyMARL's `QMixer` and pymarl2's `qmix.QMixer`: `hyper_w_1` (state -> n·E, one or two
         layers), `hyper_b_1` (state -> E), `hyper_w_final` (state -> E), `V` (state -> 1).
       * pymarl2's `nmix.Mixer`: `hyper_w1`, `hyper_b1`, `hyper_w2`, `hyper_b2`, same roles.
+    It reads the submodules by name and never looks at the mixer's forward: `res_qmix_target`
+    uses it only for mixers whose forward is known to compute that (`register_fused_mixer`).
     Monotonicity is read from the mixer: its `abs` attribute if it has one (pymarl2's mixers; an
     instance or class attribute, or a property; PyMARL's QMixer always takes |.|), and the
     positive map is the mixer's own `pos_func` (pymarl2's `qmix_pos_func`: abs, softplus or
@@ -143,7 +171,60 @@ def pymarl_qmix_weights(mixer: nn.Module, states: torch.Tensor, *, abs_weights: 
 
 
 # --------------------------------------------------------------------------------------------
-# The one-line targets
+# Registration: which mixers the fused path reproduces
+
+
+def register_fused_mixer(cls: type, *, kind: str = "qmix",
+                         weights: Optional[Callable[[nn.Module, torch.Tensor], QMixWeights]] = None) -> None:
+    """Declares that `cls.forward` computes what a fused kernel computes, so that
+    `res_qmix_target` may use the kernel for mixers whose class's forward is this one (the same
+    function object, e.g. a subclass that does not override it, or the same code).
+
+    kind="qmix": forward(agent_qs (B, T, n), states (B, T, S)) is
+        Q_tot = elu(q·w1(s) + b1(s))·w2(s) + b2(s)
+    with `weights(mixer, states (M, S))` -> QMixWeights(w1 (M, n, E), b1 (M, E), w2 (M, E),
+    b2 (M,)), computed as forward computes them (default: `pymarl_qmix_weights`, which reads the
+    PyMARL/pymarl2 module names, `abs` and `pos_func`).
+    kind="vdn": forward is the sum of the utilities over agents (no weights).
+
+    Registration is a claim about the code; the run-time check (the fused Q_tot of the greedy
+    joint action against the mixer's own forward) still runs before every fused result is used.
+    Registering a class again replaces its entry.
+
+    Example:
+        register_fused_mixer(MyQMixer)                       # MyQMixer.forward is QMIX
+        register_fused_mixer(MySum, kind="vdn")
+    """
+    if not isinstance(cls, type) or not issubclass(cls, nn.Module):
+        raise TypeError(f"cls: expected an nn.Module subclass, got {cls!r}")
+    kind = _choice(kind, "kind", mx.KINDS)
+    if kind == "vdn" and weights is not None:
+        raise ValueError("weights: a kind='vdn' mixer has no weights; leave weights=None")
+    if weights is not None and not callable(weights):
+        raise TypeError(f"weights: expected a function (mixer, states) -> QMixWeights, got {type(weights).__name__}")
+    if kind == "qmix" and weights is None:
+        weights = pymarl_qmix_weights
+    mx.register(cls, mx.Family(f"registered {cls.__qualname__}", kind, weights))
+
+
+@dataclass(frozen=True)
+class TargetInfo:
+    """Which path computed a `res_qmix_target` result, returned with `return_info=True`.
+
+    path: "fused" (the Rust/PyTorch kernel on the hypernetworks' weights) or "generic" (the
+        mixers' own forward on every joint action of the greedy subspace).
+    family: what the mixers were recognized as, e.g. "PyMARL QMixer", or None when unrecognized
+        (or not looked at: fused=False).
+    reason: one line on why this path ran.
+    """
+
+    path: str
+    family: Optional[str]
+    reason: str
+
+
+# --------------------------------------------------------------------------------------------
+# Argument checks
 
 
 @dataclass(frozen=True)
@@ -158,9 +239,26 @@ class _NextStep:
 
 
 def _choice(value: object, name: str, allowed: tuple) -> str:
-    if value not in allowed:
+    if not isinstance(value, str) or value not in allowed:
         raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
-    return str(value)
+    return value
+
+
+def _fused_choice(fused: object):
+    if fused is True or fused is False or (isinstance(fused, str) and fused == "auto"):
+        return fused
+    raise ValueError(f"fused: expected 'auto', True or False, got {fused!r}")
+
+
+def _target_mac_out_error(tq, q, layout: str, want: tuple, sliced: tuple, full: tuple) -> ValueError:
+    if layout == "pymarl":
+        what = "(B, T-1, n, K), PyMARL's target_mac_out already [:, 1:]"
+        hint = "; that is the layout='pymarl2' shape" if tuple(tq.shape) == full else ""
+    else:
+        what = "(B, T, n, K), all T steps"
+        hint = "; that is the layout='pymarl' shape" if tuple(tq.shape) == sliced else ""
+    return ValueError(f"target_mac_out: expected {what} = {want} in layout={layout!r} (mac_out {v.shape_str(q)}), "
+                      f"got {v.shape_str(tq)}{hint}")
 
 
 def _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable) -> _NextStep:
@@ -172,15 +270,10 @@ def _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable
     b, t, n, k = q.shape
     tq = v.float_tensor(target_mac_out, "target_mac_out", q.dtype)
     full, sliced = (b, t, n, k), (b, t - 1, n, k)
-    want, other = (sliced, "pymarl2") if layout == "pymarl" else (full, "pymarl")
+    want = sliced if layout == "pymarl" else full
     if tuple(tq.shape) != want:
-        hint = ""
-        if tuple(tq.shape) == (sliced if layout == "pymarl2" else full):
-            hint = f"; that is the layout={other!r} shape"
-        what = "(B, T-1, n, K), PyMARL's target_mac_out already [:, 1:]" if layout == "pymarl" else "(B, T, n, K), all T steps"
-        raise ValueError(f"target_mac_out: expected {what} = {want} in layout={layout!r} (mac_out {v.shape_str(q)}), "
-                         f"got {v.shape_str(tq)}{hint}")
-    if layout == "pymarl2":
+        raise _target_mac_out_error(tq, q, layout, want, sliced, full)
+    if layout != "pymarl":
         tq = tq[:, 1:]  # (B, T-1, n, K)
     real = ref.check_state_mask(mask, (b, t - 1))  # (B, T-1)
     avail = None
@@ -192,6 +285,53 @@ def _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable
                              f"got {v.shape_str(avail_actions)}")
         avail = v.avail_tensor(avail_actions[:, 1:], q[:, 1:], each_agent=False)  # (B, T-1, n, K)
     return _NextStep(q[:, 1:], tq, avail, real, unavailable)
+
+
+_FORWARD_SIGNATURE_OK: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _forward_takes_two(cls: type) -> Optional[str]:
+    """None if cls.forward can be called as forward(agent_qs, states), else its signature;
+    cached per class (reading a signature costs ~40 µs, this runs twice an update)."""
+    try:
+        return _FORWARD_SIGNATURE_OK[cls]
+    except KeyError:
+        pass
+    result = None
+    try:
+        sig = inspect.signature(cls.forward)
+        sig.bind(None, None, None)  # self, agent_qs, states
+    except TypeError:
+        result = f"{cls.__name__}.forward{inspect.signature(cls.forward)}"
+    except ValueError:  # no signature to read (a C function): let the call show
+        pass
+    _FORWARD_SIGNATURE_OK[cls] = result
+    return result
+
+
+def _check_mixer_module(mixer: object, name: str) -> nn.Module:
+    """An nn.Module whose forward takes (agent_qs, states), as PyMARL's learners call it."""
+    if not isinstance(mixer, nn.Module):
+        raise TypeError(f"{name}: expected a PyMARL-style QMixer (nn.Module), got {type(mixer).__name__}")
+    wrong = _forward_takes_two(type(mixer))
+    if wrong is not None:
+        raise TypeError(f"{name}: expected a PyMARL-style QMixer or other mixer whose forward takes (agent_qs, states); "
+                        f"{wrong.replace('(self, ', '(', 1)} does not")
+    return mixer
+
+
+def _next_states(states: object, step: _NextStep) -> torch.Tensor:
+    b, t1 = step.agent_qs.shape[:2]
+    if not isinstance(states, torch.Tensor) or states.dim() != 3 or tuple(states.shape[:2]) != (b, t1 + 1):
+        got = v.shape_str(states) if isinstance(states, torch.Tensor) else type(states).__name__
+        raise ValueError(f"states: expected batch['state'] of shape (B, T, state_dim) = ({b}, {t1 + 1}, state_dim), got {got}")
+    if not states.is_floating_point():
+        raise TypeError(f"states: expected a float tensor (B, T, state_dim), got {states.dtype}")
+    return states.detach()[:, 1:]  # (B, T-1, state_dim)
+
+
+# --------------------------------------------------------------------------------------------
+# Masks and padding
 
 
 def _real_steps(step: _NextStep) -> Optional[torch.Tensor]:
@@ -226,44 +366,166 @@ def _authors_utilities(step: _NextStep) -> tuple[torch.Tensor, torch.Tensor]:
             step.target_agent_qs.masked_fill(unavailable, AUTHORS_UNAVAILABLE_Q))
 
 
-def _run(step: _NextStep, target) -> torch.Tensor:
-    """Calls `target(agent_qs, target_agent_qs, avail_actions, mask)` under `step.unavailable`."""
+def _run(step: _NextStep, target) -> tuple:
+    """`target(agent_qs, target_agent_qs, avail_actions, mask)` under `step.unavailable`: its
+    (values, extra) pair."""
     real = _real_steps(step)
     if step.unavailable == "authors":
         _raise_on_real_step_without_action(step, real)
         q, tq = _authors_utilities(step)
-        values, _ = target(q, tq, None, real)
-        return values
+        return target(q, tq, None, real)
     try:
-        values, _ = target(step.agent_qs, step.target_agent_qs, step.avail, real)
+        return target(step.agent_qs, step.target_agent_qs, step.avail, real)
     except ValueError as err:
         if str(err).startswith("avail_actions:"):
             _raise_on_real_step_without_action(step, real)
         raise
-    return values
+
+
+# --------------------------------------------------------------------------------------------
+# The two paths
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What recognition decided before any utility is read: the fused kernel (kind "qmix" or
+    "vdn", with both networks' weights) or the generic path (kind None)."""
+
+    kind: Optional[str]
+    families: tuple  # (mixer's, target_mixer's) Family, or () for the generic path
+    mix: Optional[QMixWeights] = None
+    target_mix: Optional[QMixWeights] = None
+    reason: str = ""
+
+    @property
+    def family(self) -> Optional[str]:
+        names = list(dict.fromkeys(f.name for f in self.families))
+        return " / ".join(names) if names else None
+
+
+def _refuse(reason: str) -> ValueError:
+    return ValueError(f"fused=True: {reason}. Pass fused='auto' to fall back to the mixers' own forward (slower, "
+                      "right for any mixer) or fused=False to always use it")
+
+
+def _recognize_both(mixer: nn.Module, target_mixer: nn.Module) -> tuple:
+    families = []
+    for name, module in (("mixer", mixer), ("target_mixer", target_mixer)):
+        try:
+            families.append(mx.recognize(module))
+        except mx.NotReproduced as err:
+            raise mx.NotReproduced(f"{name}: {err}") from None
+    if families[0].kind != families[1].kind:
+        raise mx.NotReproduced(f"mixer is {families[0].name} but target_mixer is {families[1].name}: one kernel "
+                               "needs both of one kind")
+    return tuple(families)
+
+
+def _plan(mixer: nn.Module, target_mixer: nn.Module, next_states: torch.Tensor, n: int, fused) -> _Plan:
+    """Recognition and the fused weights: a fused _Plan, or a generic one (fused "auto") saying
+    why, or ValueError (fused True)."""
+    if fused is False:
+        return _Plan(None, (), reason="fused=False: the mixers' own forward")
+    try:
+        families = _recognize_both(mixer, target_mixer)
+        if families[0].kind == "vdn":
+            return _Plan("vdn", families, reason="both mixers are VDN sums")
+        mix = mx.fused_weights(families[0], mixer, next_states, n, "mixer")
+        target_mix = mx.fused_weights(families[1], target_mixer, next_states, n, "target_mixer")
+        if mix.w1.shape[-1] != target_mix.w1.shape[-1]:
+            raise mx.NotReproduced(f"mixer's embedding size {mix.w1.shape[-1]} differs from target_mixer's "
+                                   f"{target_mix.w1.shape[-1]}")
+        return _Plan("qmix", families, mix, target_mix, reason="both mixers are QMIX mixers the kernel reproduces")
+    except mx.NotReproduced as err:
+        if fused is True:
+            raise _refuse(str(err)) from None
+        return _Plan(None, (), reason=str(err))
+
+
+def _fused_values(plan: _Plan, q, tq, avail, real, beta, backend) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fused kernel: (values (B, T-1, 1), greedy (B, T-1, n))."""
+    if plan.kind == "vdn":
+        return ops.vdn_subspace_target(q, tq, beta, avail_actions=avail, mask=real, keepdim=True, backend=backend)
+    return ops.qmix_subspace_target(q, tq, plan.mix, plan.target_mix, beta, avail_actions=avail, mask=real, keepdim=True,
+                                    backend=backend)
+
+
+def _generic_values(mixer, target_mixer, q, tq, greedy, avail, real, next_states, beta, backend) -> torch.Tensor:
+    """Eq. 19 over the greedy subspace with the mixers' own forward: logits from `mixer` on q's
+    subspace utilities, values from `target_mixer` on tq's, the softmax over the same entries as
+    the fused kernel (available ones under "exclude", all under "authors")."""
+    b, t1, n, k = q.shape
+    logits = mx.subspace_q_tot(mixer, ops.subspace_utilities(q, greedy, backend=backend), next_states, "mixer")
+    values = mx.subspace_q_tot(target_mixer, ops.subspace_utilities(tq, greedy, backend=backend), next_states, "target_mixer")
+    flat = (b, t1, n * k)
+    mask = None if avail is None else avail.reshape(flat)
+    out = ops.softmax_value(logits.reshape(flat), values.reshape(flat), beta, mask, backend=backend)  # (B, T-1)
+    return ref.finish_values(out, real, True)
+
+
+def _check_plan(plan: _Plan, mixer, target_mixer, q, tq, greedy, next_states, real) -> None:
+    """The run-time check of both networks (NotReproduced if either fails)."""
+    for family, module, mix, utilities, name in ((plan.families[0], mixer, plan.mix, q, "mixer"),
+                                                 (plan.families[1], target_mixer, plan.target_mix, tq, "target_mixer")):
+        mx.check_at_greedy(family, module, mix, utilities, greedy, next_states, real, name)
+
+
+def _mixer_target(plan: _Plan, mixer, target_mixer, next_states, beta, fused, backend):
+    """The `target` of `_run` for res_qmix_target: the fused kernel, whose result is kept once
+    the run-time check passes at the kernel's greedy actions, else (fused "auto") the generic
+    path; returns (values, TargetInfo)."""
+    def target(q, tq, avail, real):
+        avail = ref.unpad_avail(avail, real)  # padded states: any greedy action will do
+        reason = plan.reason
+        if plan.kind is not None:
+            values, greedy = _fused_values(plan, q, tq, avail, real, beta, backend)
+            try:
+                _check_plan(plan, mixer, target_mixer, q, tq, greedy, next_states, real)
+                return values, TargetInfo("fused", plan.family, plan.reason + "; checked at the greedy joint action")
+            except mx.NotReproduced as err:
+                if fused is True:
+                    raise _refuse(str(err)) from None
+                reason = str(err)
+        else:
+            greedy = ops.greedy_actions(q, avail, backend=backend)  # (B, T-1, n), as the kernel's
+        values = _generic_values(mixer, target_mixer, q, tq, greedy, avail, real, next_states, beta, backend)
+        return values, TargetInfo("generic", None, reason)
+    return target
+
+
+# --------------------------------------------------------------------------------------------
+# The one-line targets
 
 
 def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: nn.Module, target_mixer: nn.Module,
                     states: torch.Tensor, avail_actions: Optional[torch.Tensor], beta: float, *, layout: str = "pymarl",
-                    unavailable: str = "exclude", mask: Optional[torch.Tensor] = None, backend: str = "auto") -> torch.Tensor:
-    """The RES target of QMIX for a PyMARL-family learner, in place of the authors' loop.
+                    unavailable: str = "exclude", mask: Optional[torch.Tensor] = None, backend: str = "auto",
+                    fused="auto", return_info: bool = False):
+    """The RES target of a PyMARL-family mixer (QMIX or any other), in place of the authors' loop.
 
         target[b, t] = sum_{(a,k) counted} softmax_(a,k)(beta·Q_tot(mixer; u_ak | s_(t+1)))
                                              · Q_tot(target_mixer; u_ak | s_(t+1))
 
     Eq. 19 over the greedy subspace with double estimators: g = greedy actions of mac_out at
     s_(t+1), u_ak = (k for agent a, g for the others), logits from `mixer` on mac_out's
-    utilities, values from `target_mixer` on target_mac_out's. Which (a, k) count and how
-    unavailable actions enter: see `unavailable` and the module doc.
+    utilities, values from `target_mixer` on target_mac_out's; Q_tot is each mixer's own
+    function. Which (a, k) count and how unavailable actions enter: `unavailable`, module doc.
+
+    Two paths compute it (module doc): the fused kernel, for mixers whose forward it reproduces
+    (QMIX: Q_tot = elu(q·w1(s) + b1(s))·w2(s) + b2(s); VDN: the sum), checked at the greedy joint
+    action against the mixer's own forward; and the generic path, the mixers' own forward on all
+    n·K joint actions, about what the authors' loop costs. CPU time, float32, 1 thread, B=32,
+    T=25, S=62, PyMARL's QMixer with 2-layer hypernetworks (bench/compat_paths.py): 5.8 ms fused
+    vs 44 ms generic at n=3, K=5; 12 ms vs 0.67 s at n=10, K=16. The check costs ~2 ms of that.
 
     Args:
         mac_out: (B, T, n, K) float32/float64, the current network's utilities over the whole
             batch (detached or not; it is read without grad).
         target_mac_out: the target network's utilities, (B, T-1, n, K) for layout="pymarl"
             (PyMARL's target_mac_out, stacked from step 1), (B, T, n, K) for "pymarl2".
-        mixer, target_mixer: PyMARL's QMixer (hypernet_layers 1 or 2), pymarl2's qmix.QMixer or
-            nmix.Mixer; `abs`/`qmix_pos_func` are read from them (`pymarl_qmix_weights`).
-        states: batch["state"], (B, T, state_dim), the mixers' dtype.
+        mixer, target_mixer: the learner's mixers (nn.Module, forward(agent_qs (B, T, n),
+            states (B, T, S)) -> (B, T, 1) or (B, T)).
+        states: batch["state"], (B, T, state_dim), mac_out's dtype.
         avail_actions: batch["avail_actions"], (B, T, n, K) bool/integer (nonzero = available),
             or None (every action available).
         beta: inverse temperature (PyMARL: self.args.res_beta), finite and >= 0.
@@ -272,19 +534,31 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         mask: PyMARL's transition mask (B, T-1, 1) or (B, T-1), or None; 0 = padding (see the
             module doc: padding gives 0, a real step needs an action for every agent).
         backend: "auto" (Rust on CPU, PyTorch on CUDA), "rust" or "torch".
+        fused: "auto" (default), True (ValueError unless the fused kernel reproduces both
+            mixers) or False (the mixers' own forward, always), see `FUSED`.
+        return_info: also return a `TargetInfo` saying which path ran and why.
     Returns:
-        target_max_qvals (B, T-1, 1), mac_out's dtype: the RES value of s_(t+1) at entry t.
+        target_max_qvals (B, T-1, 1), mac_out's dtype: the RES value of s_(t+1) at entry t; with
+        return_info, the pair (target_max_qvals, TargetInfo).
+    Raises:
+        ValueError or TypeError naming a bad argument; ValueError for fused=True and a mixer the
+        fused kernel does not reproduce.
+
+    Example:
+        values, info = res_qmix_target(mac_out, target_mac_out, self.mixer, self.target_mixer,
+                                       batch["state"], batch["avail_actions"], 0.05, mask=mask,
+                                       return_info=True)
+        info.path  # "fused" for PyMARL's QMixer, "generic" for a mixer of your own
     """
+    fused = _fused_choice(fused)
+    _check_mixer_module(mixer, "mixer")
+    _check_mixer_module(target_mixer, "target_mixer")
     step = _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable)
-    b, t1 = step.agent_qs.shape[:2]
-    if not isinstance(states, torch.Tensor) or states.dim() != 3 or tuple(states.shape[:2]) != (b, t1 + 1):
-        got = v.shape_str(states) if isinstance(states, torch.Tensor) else type(states).__name__
-        raise ValueError(f"states: expected batch['state'] of shape (B, T, state_dim) = ({b}, {t1 + 1}, state_dim), got {got}")
-    next_states = states[:, 1:]  # (B, T-1, state_dim)
-    mix = pymarl_qmix_weights(mixer, next_states)  # leading (B, T-1)
-    target_mix = pymarl_qmix_weights(target_mixer, next_states)
-    return _run(step, lambda q, tq, avail, real: ops.qmix_subspace_target(
-        q, tq, mix, target_mix, beta, avail_actions=avail, mask=real, keepdim=True, backend=backend))
+    next_states = _next_states(states, step)
+    b = v.check_beta(beta, step.agent_qs.dtype)  # before any mixer runs
+    plan = _plan(mixer, target_mixer, next_states, step.agent_qs.shape[2], fused)
+    values, info = _run(step, _mixer_target(plan, mixer, target_mixer, next_states, b, fused, backend))
+    return (values, info) if return_info else values
 
 
 def res_vdn_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, avail_actions: Optional[torch.Tensor], beta: float, *,
@@ -298,5 +572,11 @@ def res_vdn_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, avail_ac
     (B, T-1, 1) as `res_qmix_target`, without mixers and states.
     """
     step = _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable)
-    return _run(step, lambda q, tq, avail, real: ops.vdn_subspace_target(
+    values, _ = _run(step, lambda q, tq, avail, real: ops.vdn_subspace_target(
         q, tq, beta, avail_actions=avail, mask=real, keepdim=True, backend=backend))
+    return values
+
+
+# The library's own mixers: QMixer.forward is mix(agent_qs, weights(states)), VDNMixer.forward a sum.
+mx.register(_nn_mixers.QMixer, mx.Family("res_core.nn QMixer", "qmix", lambda mixer, states: mixer.weights(states)))
+mx.register(_nn_mixers.VDNMixer, mx.Family("res_core.nn VDNMixer", "vdn"))
