@@ -428,3 +428,30 @@ def test_a_module_whose_forward_takes_other_arguments_is_refused():
     with pytest.raises(TypeError, match=r"target_mixer: expected a PyMARL-style QMixer or other mixer whose forward takes "
                                         r"\(agent_qs, states\); Linear.forward\(input"):
         _call(mac_out, target_mac_out, states, avail, mixer, nn.Linear(3, 1).double())
+
+
+# --------------------------------------------------------------------------------------------
+# Dtypes
+
+
+@pytest.mark.parametrize("fused", ["auto", False])
+def test_mixed_dtypes_name_the_arguments(fused):
+    mac_out, target_mac_out, states, avail, mixer, target_mixer = _std_case(torch.float32)
+    cases = [
+        # float64 utilities, float32 mixers
+        (dict(mac_out=mac_out.double(), target_mac_out=target_mac_out.double(), states=states.double()),
+         r"mixer: its parameters are torch.float32 but mac_out is torch.float64; convert one of them"),
+        # float32 utilities, float64 states
+        (dict(states=states.double()), r"states: batch\['state'\] is torch.float64 but mac_out is torch.float32"),
+        (dict(target_mixer=copy.deepcopy(target_mixer).double()),
+         r"target_mixer: its parameters are torch.float64 but target_mac_out is torch.float32"),
+        (dict(target_mac_out=target_mac_out.double()), r"target_mac_out: dtype torch.float64 differs from mac_out's torch.float32"),
+    ]
+    base = dict(mac_out=mac_out, target_mac_out=target_mac_out, states=states, avail=avail, mixer=mixer,
+                target_mixer=target_mixer)
+    for override, message in cases:
+        kw = {**base, **override}
+        with pytest.raises(ValueError, match=message) as err:
+            _call(kw["mac_out"], kw["target_mac_out"], kw["states"], kw["avail"], kw["mixer"], kw["target_mixer"], fused=fused)
+        assert isinstance(err.value, TypeError)  # dtype errors were TypeErrors: both hold
+        assert "mix.w1" not in str(err.value) and "mat1" not in str(err.value)

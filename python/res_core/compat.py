@@ -51,6 +51,10 @@ Padding: a step is padding where `mask` is 0, or, with `mask=None`, where some a
 available action (PyMARL zero-pads avail_actions after an episode ends). Padding steps return
 0 and are never an error. A real step (mask 1) with an agent that has no available action raises
 ValueError naming the batch index.
+
+Dtypes: mac_out, target_mac_out, states and both mixers' parameters must share one float dtype
+(float32 or float64), as the mixers' own forward needs; a mismatch is a `DtypeMismatchError`
+(a ValueError, and a TypeError as before) naming the arguments.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ from ._validate import QMixWeights
 from .nn import mixers as _nn_mixers
 
 __all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_vdn_target", "register_fused_mixer", "TargetInfo",
-           "LAYOUTS", "UNAVAILABLE", "FUSED", "AUTHORS_UNAVAILABLE_Q"]
+           "DtypeMismatchError", "LAYOUTS", "UNAVAILABLE", "FUSED", "AUTHORS_UNAVAILABLE_Q"]
 
 LAYOUTS = ("pymarl", "pymarl2")
 """`layout=`: "pymarl" (PyMARL, the RES authors): target_mac_out is (B, T-1, n, K), already
@@ -223,6 +227,11 @@ class TargetInfo:
     reason: str
 
 
+class DtypeMismatchError(TypeError, ValueError):
+    """The learner's tensors and mixers do not share one float dtype (a ValueError; a TypeError
+    too, as dtype errors of res_core always were)."""
+
+
 # --------------------------------------------------------------------------------------------
 # Argument checks
 
@@ -318,6 +327,35 @@ def _check_mixer_module(mixer: object, name: str) -> nn.Module:
         raise TypeError(f"{name}: expected a PyMARL-style QMixer or other mixer whose forward takes (agent_qs, states); "
                         f"{wrong.replace('(self, ', '(', 1)} does not")
     return mixer
+
+
+def _module_dtype(module: nn.Module) -> Optional[torch.dtype]:
+    """The dtype of a module's first float parameter (or buffer); None: it has none. The first
+    is enough: a module of mixed dtypes fails in its own forward already, with torch's message."""
+    for tensors in (module.parameters(), module.buffers()):
+        for t in tensors:
+            if t.is_floating_point():
+                return t.dtype
+    return None
+
+
+def _check_dtypes(mac_out, target_mac_out, states, mixers: tuple) -> None:
+    """Before anything runs: one float dtype for the utilities, the states and the mixers'
+    parameters, or a DtypeMismatchError naming the two arguments that disagree."""
+    q = v.check_float_tensor(mac_out, "mac_out")
+    tq = v.check_float_tensor(target_mac_out, "target_mac_out")
+    dtype = q.dtype
+    if tq.dtype != dtype:
+        raise DtypeMismatchError(f"target_mac_out: dtype {tq.dtype} differs from mac_out's {dtype}; both networks' "
+                                 "utilities (and the mixers) need one dtype")
+    if states is not None and isinstance(states, torch.Tensor) and states.dtype != dtype:
+        raise DtypeMismatchError(f"states: batch['state'] is {states.dtype} but mac_out is {dtype}; the mixers read both, "
+                                 f"so they need one dtype (e.g. batch['state'].to({dtype}))")
+    for (name, module), data in zip(mixers, ("mac_out", "target_mac_out")):
+        own = _module_dtype(module)
+        if own is not None and own != dtype:
+            raise DtypeMismatchError(f"{name}: its parameters are {own} but {data} is {dtype}; convert one of them "
+                                     f"({name}.to({dtype}) or {data}.to({own}))")
 
 
 def _next_states(states: object, step: _NextStep) -> torch.Tensor:
@@ -524,7 +562,7 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         target_mac_out: the target network's utilities, (B, T-1, n, K) for layout="pymarl"
             (PyMARL's target_mac_out, stacked from step 1), (B, T, n, K) for "pymarl2".
         mixer, target_mixer: the learner's mixers (nn.Module, forward(agent_qs (B, T, n),
-            states (B, T, S)) -> (B, T, 1) or (B, T)).
+            states (B, T, S)) -> (B, T, 1) or (B, T)), in mac_out's dtype.
         states: batch["state"], (B, T, state_dim), mac_out's dtype.
         avail_actions: batch["avail_actions"], (B, T, n, K) bool/integer (nonzero = available),
             or None (every action available).
@@ -541,7 +579,8 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         target_max_qvals (B, T-1, 1), mac_out's dtype: the RES value of s_(t+1) at entry t; with
         return_info, the pair (target_max_qvals, TargetInfo).
     Raises:
-        ValueError or TypeError naming a bad argument; ValueError for fused=True and a mixer the
+        DtypeMismatchError (a ValueError) naming the arguments whose dtypes differ; ValueError
+        or TypeError naming any other bad argument; ValueError for fused=True and a mixer the
         fused kernel does not reproduce.
 
     Example:
@@ -551,8 +590,8 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         info.path  # "fused" for PyMARL's QMixer, "generic" for a mixer of your own
     """
     fused = _fused_choice(fused)
-    _check_mixer_module(mixer, "mixer")
-    _check_mixer_module(target_mixer, "target_mixer")
+    mixers = (("mixer", _check_mixer_module(mixer, "mixer")), ("target_mixer", _check_mixer_module(target_mixer, "target_mixer")))
+    _check_dtypes(mac_out, target_mac_out, states, mixers)
     step = _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable)
     next_states = _next_states(states, step)
     b = v.check_beta(beta, step.agent_qs.dtype)  # before any mixer runs
