@@ -459,14 +459,16 @@ class NQLearner(_LearnerBase):
                                                  self.target_mixer, batch["state"][:, 1:], args.res_beta, exclude)
                 if exclude is not None:
                     next_values = next_values.masked_fill(mask == 0, 0.0)
-            else:
-                next_values, self.last_target_info = res_qmix_target(
+            if self.res_target == "res_core":  # in place of target_mixer(target_max_qvals, batch["state"]), (B, T, 1)
+                target_max_qvals, self.last_target_info = res_qmix_target(
                     mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"], avail_actions, args.res_beta,
-                    layout="pymarl2", mask=mask if self.pass_mask else None, unavailable=self.unavailable,
-                    backend=self.backend, return_info=True)  # (B, T-1, 1)
+                    layout="pymarl2_full", mask=mask if self.pass_mask else None, unavailable=self.unavailable,
+                    backend=self.backend, return_info=True)
+                next_values = target_max_qvals[:, 1:]  # (B, T-1, 1)
+            else:
+                # build_td_lambda_targets reads target_qs[:, 1:] only: step 0 is a placeholder
+                target_max_qvals = torch.cat([next_values.new_zeros(batch.batch_size, 1, 1), next_values], dim=1)  # (B, T, 1)
             self.last_target_max_qvals = next_values
-            # build_td_lambda_targets reads target_qs[:, 1:] only: step 0 is a placeholder
-            target_max_qvals = torch.cat([next_values.new_zeros(batch.batch_size, 1, 1), next_values], dim=1)  # (B, T, 1)
             targets = td_lambda_targets(rewards, terminated, mask, target_max_qvals, args.gamma, args.td_lambda)
 
         chosen_action_qvals = self.mixer(chosen_action_qvals, batch["state"][:, :-1])

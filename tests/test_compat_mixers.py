@@ -455,3 +455,43 @@ def test_mixed_dtypes_name_the_arguments(fused):
             _call(kw["mac_out"], kw["target_mac_out"], kw["states"], kw["avail"], kw["mixer"], kw["target_mixer"], fused=fused)
         assert isinstance(err.value, TypeError)  # dtype errors were TypeErrors: both hold
         assert "mix.w1" not in str(err.value) and "mat1" not in str(err.value)
+
+
+# --------------------------------------------------------------------------------------------
+# pymarl2's (B, T, 1) layout
+
+
+@pytest.mark.parametrize("fused", ["auto", False])
+def test_pymarl2_full_layout_is_pymarl2s_target_max_qvals(fused):
+    mac_out, _, states, avail, mixer, target_mixer = _std_case()
+    full_target = torch.randn(3, 5, N, K, dtype=torch.float64)  # pymarl2 keeps all T steps
+    mask = torch.ones(3, 4, 1, dtype=torch.float64)
+    nxt = res_qmix_target(mac_out, full_target, mixer, target_mixer, states, avail, 0.7, layout="pymarl2", mask=mask,
+                          fused=fused)
+    full = res_qmix_target(mac_out, full_target, mixer, target_mixer, states, avail, 0.7, layout="pymarl2_full", mask=mask,
+                           fused=fused)
+    assert nxt.shape == (3, 4, 1) and full.shape == (3, 5, 1)
+    assert (full[:, 0] == 0).all() and torch.equal(full[:, 1:], nxt)
+    want = reference_target(mac_out, full_target[:, 1:], mixer, target_mixer, states, avail, 0.7)
+    _assert_matches(nxt, want, torch.float64)
+    # what pymarl2's nq_learner does with it: TD(lambda) over target_max_qvals (B, T, 1)
+    rewards, terminated = torch.randn(3, 4, 1, dtype=torch.float64), torch.zeros(3, 4, 1, dtype=torch.float64)
+    targets = res_core.td_lambda_targets(rewards, terminated, mask, full, 0.99, 0.6)
+    prepended = torch.cat([torch.zeros_like(nxt[:, :1]), nxt], dim=1)
+    assert torch.equal(targets, res_core.td_lambda_targets(rewards, terminated, mask, prepended, 0.99, 0.6))
+    vdn = compat.res_vdn_target(mac_out, full_target, avail, 0.7, layout="pymarl2_full", mask=mask)
+    assert vdn.shape == (3, 5, 1) and (vdn[:, 0] == 0).all()
+
+
+def test_pymarl2_layout_shape_errors_say_what_to_do():
+    mac_out, target_mac_out, states, avail, mixer, target_mixer = _std_case()
+    with pytest.raises(ValueError, match=r"target_mac_out: expected \(B, T, n, K\), all T steps .* in layout='pymarl2_full'.*"
+                                         r"that is the layout='pymarl' shape"):
+        _call(mac_out, target_mac_out, states, avail, mixer, target_mixer, layout="pymarl2_full")
+    with pytest.raises(ValueError, match=r"that is the layout='pymarl2' shape \(or 'pymarl2_full', which returns all T steps\)"):
+        _call(mac_out, torch.randn(3, 5, N, K, dtype=torch.float64), states, avail, mixer, target_mixer)
+    # the (B, T-1, 1) next-state values where TD(lambda) wants all T steps: the error says how to get them
+    nxt = _call(mac_out, torch.randn(3, 5, N, K, dtype=torch.float64), states, avail, mixer, target_mixer, layout="pymarl2")
+    rewards = torch.randn(3, 4, 1, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"target_qs: .* has T-1 steps, as many as rewards.*layout='pymarl2_full'.*prepend"):
+        res_core.td_lambda_targets(rewards, torch.zeros_like(rewards), torch.ones_like(rewards), nxt, 0.99, 0.6)

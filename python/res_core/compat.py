@@ -12,7 +12,9 @@ Inside the authors' `if self.args.res:` (PyMARL layout, `target_mac_out` already
         mac_out, target_mac_out, self.mixer, self.target_mixer, batch["state"],
         batch["avail_actions"], self.args.res_beta, mask=mask, unavailable="authors")
 
-In pymarl2's `nq_learner` (`target_mac_out` keeps all T steps) pass `layout="pymarl2"`.
+In pymarl2's `nq_learner` (`target_mac_out` keeps all T steps) pass `layout="pymarl2_full"`: the
+result is then (B, T, 1), what `self.target_mixer(target_max_qvals, batch["state"])` gives there,
+ready for `build_td_lambda_targets`; `layout="pymarl2"` returns the (B, T-1, 1) next-state values.
 
 The function computed is always the user's mixer's. Two paths compute it (`fused=`):
   * fused: the mixers' hypernetworks run once per state and the Rust kernel evaluates
@@ -31,10 +33,12 @@ The function computed is always the user's mixer's. Two paths compute it (`fused
     step) and treats batch rows independently; slower (see `res_qmix_target`).
 `return_info=True` says which path ran and why (`TargetInfo`).
 
-Time alignment (both layouts): entry t of the (B, T-1, 1) result is the RES value of the *next*
+Time alignment (every layout): entry t of the (B, T-1, 1) result is the RES value of the *next*
 state s_(t+1), computed from mac_out[:, t+1], target_mac_out at step t+1, states[:, t+1] and
 avail_actions[:, t+1]; `mask[:, t]` (PyMARL's (B, T-1, 1) transition mask) says whether
-transition t is real.
+transition t is real. The (B, T, 1) result of "pymarl2_full" is the same with a 0 in front:
+entry t is the value of s_t, and entry 0 (no transition leads to s_0) is 0, which
+`build_td_lambda_targets` never reads.
 
 Unavailable actions (`unavailable=`):
   * "exclude" (default, Algorithm 1 of the paper): the greedy actions are taken over available
@@ -77,9 +81,13 @@ from .nn import mixers as _nn_mixers
 __all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_vdn_target", "register_fused_mixer", "TargetInfo",
            "DtypeMismatchError", "LAYOUTS", "UNAVAILABLE", "FUSED", "AUTHORS_UNAVAILABLE_Q"]
 
-LAYOUTS = ("pymarl", "pymarl2")
-"""`layout=`: "pymarl" (PyMARL, the RES authors): target_mac_out is (B, T-1, n, K), already
-[:, 1:]; "pymarl2" (pymarl2's nq_learner): target_mac_out is (B, T, n, K)."""
+LAYOUTS = ("pymarl", "pymarl2", "pymarl2_full")
+"""`layout=`, the shapes the learner hands in and gets back:
+  * "pymarl" (PyMARL, EPyMARL, the RES authors): target_mac_out (B, T-1, n, K), already
+    [:, 1:]; result (B, T-1, 1), entry t = value of s_(t+1) (PyMARL's target_max_qvals).
+  * "pymarl2": target_mac_out (B, T, n, K), all T steps; result (B, T-1, 1) as "pymarl".
+  * "pymarl2_full": target_mac_out (B, T, n, K); result (B, T, 1), entry t = value of s_t and
+    entry 0 = 0: pymarl2's target_max_qvals, what its build_td_lambda_targets reads ([:, 1:])."""
 
 FUSED = ("auto", True, False)
 """`fused=`: "auto" (the fused kernel when the mixers are verified to be what it computes, else
@@ -262,7 +270,8 @@ def _fused_choice(fused: object):
 def _target_mac_out_error(tq, q, layout: str, want: tuple, sliced: tuple, full: tuple) -> ValueError:
     if layout == "pymarl":
         what = "(B, T-1, n, K), PyMARL's target_mac_out already [:, 1:]"
-        hint = "; that is the layout='pymarl2' shape" if tuple(tq.shape) == full else ""
+        hint = ("; that is the layout='pymarl2' shape (or 'pymarl2_full', which returns all T steps)"
+                if tuple(tq.shape) == full else "")
     else:
         what = "(B, T, n, K), all T steps"
         hint = "; that is the layout='pymarl' shape" if tuple(tq.shape) == sliced else ""
@@ -366,6 +375,14 @@ def _next_states(states: object, step: _NextStep) -> torch.Tensor:
     if not states.is_floating_point():
         raise TypeError(f"states: expected a float tensor (B, T, state_dim), got {states.dtype}")
     return states.detach()[:, 1:]  # (B, T-1, state_dim)
+
+
+def _to_layout(values: torch.Tensor, layout: str) -> torch.Tensor:
+    """(B, T-1, 1) next-state values as the layout returns them: "pymarl2_full" puts the
+    placeholder 0 of s_0 in front, (B, T, 1)."""
+    if layout != "pymarl2_full":
+        return values
+    return torch.cat([values.new_zeros(values.shape[0], 1, 1), values], dim=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -560,14 +577,14 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         mac_out: (B, T, n, K) float32/float64, the current network's utilities over the whole
             batch (detached or not; it is read without grad).
         target_mac_out: the target network's utilities, (B, T-1, n, K) for layout="pymarl"
-            (PyMARL's target_mac_out, stacked from step 1), (B, T, n, K) for "pymarl2".
+            (PyMARL's target_mac_out, stacked from step 1), (B, T, n, K) for the pymarl2 layouts.
         mixer, target_mixer: the learner's mixers (nn.Module, forward(agent_qs (B, T, n),
             states (B, T, S)) -> (B, T, 1) or (B, T)), in mac_out's dtype.
         states: batch["state"], (B, T, state_dim), mac_out's dtype.
         avail_actions: batch["avail_actions"], (B, T, n, K) bool/integer (nonzero = available),
             or None (every action available).
         beta: inverse temperature (PyMARL: self.args.res_beta), finite and >= 0.
-        layout: "pymarl" or "pymarl2", see `LAYOUTS`.
+        layout: "pymarl", "pymarl2" or "pymarl2_full", see `LAYOUTS`.
         unavailable: "exclude" (Algorithm 1) or "authors" (the released loop), see `UNAVAILABLE`.
         mask: PyMARL's transition mask (B, T-1, 1) or (B, T-1), or None; 0 = padding (see the
             module doc: padding gives 0, a real step needs an action for every agent).
@@ -576,7 +593,8 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
             mixers) or False (the mixers' own forward, always), see `FUSED`.
         return_info: also return a `TargetInfo` saying which path ran and why.
     Returns:
-        target_max_qvals (B, T-1, 1), mac_out's dtype: the RES value of s_(t+1) at entry t; with
+        target_max_qvals, mac_out's dtype: (B, T-1, 1), the RES value of s_(t+1) at entry t, or
+        (B, T, 1) with layout="pymarl2_full" (value of s_t at entry t, 0 at t=0); with
         return_info, the pair (target_max_qvals, TargetInfo).
     Raises:
         DtypeMismatchError (a ValueError) naming the arguments whose dtypes differ; ValueError
@@ -597,6 +615,7 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
     b = v.check_beta(beta, step.agent_qs.dtype)  # before any mixer runs
     plan = _plan(mixer, target_mixer, next_states, step.agent_qs.shape[2], fused)
     values, info = _run(step, _mixer_target(plan, mixer, target_mixer, next_states, b, fused, backend))
+    values = _to_layout(values, layout)
     return (values, info) if return_info else values
 
 
@@ -608,12 +627,13 @@ def res_vdn_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, avail_ac
         target[b, t] = sum_{(a,k) counted} softmax_(a,k)(beta·sum_b q_b(u_ak)) · sum_b q'_b(u_ak)
 
     at s_(t+1), q from mac_out and q' from target_mac_out. Arguments, conventions and the result
-    (B, T-1, 1) as `res_qmix_target`, without mixers and states.
+    ((B, T-1, 1), or (B, T, 1) with layout="pymarl2_full") as `res_qmix_target`, without mixers
+    and states.
     """
     step = _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable)
     values, _ = _run(step, lambda q, tq, avail, real: ops.vdn_subspace_target(
         q, tq, beta, avail_actions=avail, mask=real, keepdim=True, backend=backend))
-    return values
+    return _to_layout(values, layout)
 
 
 # The library's own mixers: QMixer.forward is mix(agent_qs, weights(states)), VDNMixer.forward a sum.

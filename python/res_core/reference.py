@@ -341,7 +341,14 @@ def check_td_lambda_args(rewards, terminated, mask, target_qs, gamma, td_lambda)
     q = v.float_tensor(target_qs, "target_qs", r.dtype)
     b, steps = r.shape[:2]
     if q.dim() not in (2, 3) or q.shape[0] != b or q.shape[1] != steps + 1:
-        raise ValueError(f"target_qs: expected shape (B, T, A) = ({b}, {steps + 1}, A) to match rewards {v.shape_str(r)}, got {v.shape_str(q)}")
+        hint = ""
+        if q.dim() in (2, 3) and tuple(q.shape[:2]) == (b, steps):
+            # the usual slip: next-state values (B, T-1, 1) where PyMARL's target_max_qvals keep all T steps
+            hint = ("; it has T-1 steps, as many as rewards, but entry t must be the value of s_t for all T steps (entry 0 "
+                    "is never read): take res_core.compat.res_qmix_target(..., layout='pymarl2_full'), or prepend a zero "
+                    "step, torch.cat([torch.zeros_like(x[:, :1]), x], dim=1)")
+        raise ValueError(f"target_qs: expected shape (B, T, A) = ({b}, {steps + 1}, A) to match rewards {v.shape_str(r)}, "
+                         f"got {v.shape_str(q)}{hint}")
     return r, d, m, q, v.check_unit(gamma, "gamma"), v.check_unit(td_lambda, "td_lambda")
 
 
