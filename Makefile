@@ -12,9 +12,11 @@ UV := $(TOOLS)/bin/uv
 # Use this machine's Python; never download one.
 export UV_PYTHON_DOWNLOADS := never
 export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
+# mkdocs-material's end-of-life banner is not about this project's docs.
+export NO_MKDOCS_2_WARNING := 1
 SYNC := $(UV) sync --locked --all-extras --python $(PY)
 
-.PHONY: develop test test-fast mutants demo train bench wheel lock-upgrade clean nightly miri fuzz
+.PHONY: develop test docs test-fast mutants demo train bench wheel lock-upgrade clean nightly miri fuzz
 
 $(UV): requirements/uv.txt
 	$(PY) -m venv $(TOOLS)
@@ -29,6 +31,11 @@ develop: $(UV)
 test: develop
 	cargo test -q -p res_core_kernels
 	$(BIN)/python -m pytest -q
+	$(BIN)/mkdocs build --strict --quiet --site-dir site
+
+# The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference fails.
+docs: develop
+	$(BIN)/mkdocs build --strict --site-dir site
 
 # The developers' quick loop (about 2 minutes): the tests not marked slow.
 test-fast: develop

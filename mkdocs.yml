@@ -48,6 +48,12 @@ plugins:
           paths: [python]
           options:
             docstring_style: google
+            docstring_options:
+              # Our docstrings name several parameters on one line ("logits, values: ..."): render
+              # them as written instead of warning that they are not one name each.
+              warn_unknown_params: false
+              warn_missing_types: false
+              warnings: false
             show_source: false
             show_root_heading: true
             show_signature_annotations: true

@@ -141,7 +141,7 @@ def pymarl_qmix_weights(mixer: nn.Module, states: torch.Tensor, *, abs_weights: 
 
     Args:
         mixer: the mixer (current or target network).
-        states: (..., state_dim) float32/float64, e.g. PyMARL's batch["state"][:, 1:] (B, T, S).
+        states: (..., state_dim) float32/float64, e.g. PyMARL's `batch["state"][:, 1:]` (B, T, S).
         abs_weights: None (read from the mixer), or an explicit True/False for a mixer without an
             `abs` attribute; a value contradicting the mixer's own `abs` is refused.
     Returns:
