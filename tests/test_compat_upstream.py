@@ -1,8 +1,9 @@
 """The upstream mixers themselves take the fused path and give their own function.
 
 res_core.compat recognizes PyMARL's, EPyMARL's, the RES authors' and pymarl2's mixers by the
-code of their forward (fingerprints in res_core/_compat_mixers.py). That code is not part of
-this repository, so this test runs only when pointed at checkouts of it:
+code of their forward (fingerprints in res_core/_compat_mixers.py). Their mixer files are
+vendored unchanged under tests/upstream/ (Apache-2.0; tests/upstream/NOTICE names the commits),
+so every test run checks the fingerprints against the real code. Other checkouts can be added:
 
     RES_CORE_UPSTREAM_SRC=/path/to/pymarl/src:/path/to/pymarl2/src python -m pytest tests/test_compat_upstream.py
 
@@ -10,7 +11,6 @@ Each directory is a repository's `src` (the one holding modules/mixers/). Every 
 nmix.py / vdn.py found there is loaded as it is, and its mixers must take the fused path
 (`TargetInfo.path == "fused"`) and match the float64 loop over their own forward.
 """
-
 from __future__ import annotations
 
 import importlib.util
@@ -25,8 +25,9 @@ import torch
 from res_core.compat import res_qmix_target
 from test_compat_mixers import K, N, S, _assert_matches, _data, reference_target
 
-DIRS = [d for d in os.environ.get("RES_CORE_UPSTREAM_SRC", "").split(os.pathsep) if d]
-pytestmark = pytest.mark.skipif(not DIRS, reason="set RES_CORE_UPSTREAM_SRC to PyMARL-family src directories")
+VENDORED = os.path.join(os.path.dirname(os.path.abspath(__file__)), "upstream")
+VENDORED_DIRS = [os.path.join(VENDORED, name) for name in ("pymarl", "pymarl2", "epymarl", "res")]
+DIRS = VENDORED_DIRS + [d for d in os.environ.get("RES_CORE_UPSTREAM_SRC", "").split(os.pathsep) if d]
 
 
 def _load(path: str, name: str):
@@ -61,7 +62,7 @@ def _cases():
             path = os.path.join(mixers, file)
             if os.path.exists(path):
                 for cls, kw in builds:
-                    yield pytest.param(path, f"upstream_{i}_{file[:-3]}", cls, kw, id=f"{root}:{file}:{cls}:{kw}")
+                    yield pytest.param(path, f"upstream_{i}_{file[:-3]}", cls, kw, id=f"{os.path.basename(root)}:{file}:{cls}:{kw}")
 
 
 def _make(module, cls, kw):
