@@ -1,5 +1,5 @@
 """res-plot's figures on hand-made run directories: the value-estimate figure draws q_estimate against
-both baselines, true_return (cut at the 25-step limit) and the sparse true_value (the episode
+both baselines, true_return (cut at the episode limit) and the sparse true_value (the episode
 continued past the limit), at the steps written in the fixture's metrics.jsonl."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import matplotlib  # noqa: F401  (required: part of the train extra)
 from res_core.app import plots
 from res_core.app.cli import res_plot_main
 
-CUT = "true return (cut at the 25-step limit)"
+CUT = "true return (cut at the episode limit)"
 CONTINUED = "true value (episode continued past the limit)"
 PNG = b"\x89PNG\r\n\x1a\n"
 

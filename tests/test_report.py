@@ -482,12 +482,12 @@ def test_value_figures_draw_both_baselines(value_dir, monkeypatch, tmp_path):
     panels = {ax.get_title().split(" (")[0]: ax for ax in axes}
     ax = panels["QMIX, predator-prey"]
     lines = {ln.get_label(): ln for ln in ax.get_lines()}
-    assert set(lines) == {"estimate Q_tot", "true return (cut at the 25-step limit)",
+    assert set(lines) == {"estimate Q_tot", "true return (cut at the episode limit)",
                           "true value (episode continued past the limit)"}
     v = lines["true value (episode continued past the limit)"]
     assert list(v.get_xdata()) == list(VALUE_MEASURED) and v.get_marker() == "o"
     assert np.allclose(v.get_ydata(), [np.mean([tv(s, t) for s in (0, 1, 2)]) for t in VALUE_MEASURED])
-    assert np.allclose(lines["true return (cut at the 25-step limit)"].get_ydata(), 5.0)
+    assert np.allclose(lines["true return (cut at the episode limit)"].get_ydata(), 5.0)
     assert "true value (episode continued past the limit) (2 of 3 seeds)" in [ln.get_label() for ln in panels["RES-QMIX, predator-prey"].get_lines()]
     w = panels["QMIX, world"]
     assert "true value (episode continued past the limit)" not in [ln.get_label() for ln in w.get_lines()]

@@ -39,7 +39,7 @@ def normalized_bias(bias: Any, baseline: Any) -> Optional[float]:
 
 
 # Legend texts of the two baselines of q_estimate (res-plot and res-report).
-TRUE_RETURN_LABEL = "true return (cut at the 25-step limit)"
+TRUE_RETURN_LABEL = "true return (cut at the episode limit)"
 TRUE_VALUE_LABEL = "true value (episode continued past the limit)"
 
 # Display names of the presets and tasks (reports, figures, legends).
