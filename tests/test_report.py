@@ -482,14 +482,17 @@ def test_value_figures_draw_both_baselines(value_dir, monkeypatch, tmp_path):
     panels = {ax.get_title().split(" (")[0]: ax for ax in axes}
     ax = panels["QMIX, predator-prey"]
     lines = {ln.get_label(): ln for ln in ax.get_lines()}
-    assert set(lines) == {"estimate Q_tot", "true return (cut at the episode limit)",
-                          "true value (episode continued past the limit)"}
-    v = lines["true value (episode continued past the limit)"]
+    assert set(lines) == {"estimate Q_tot", "true return (cut at the episode limit)"}  # their own axis
+    continued = {ln.get_label(): ln for ln in panels["QMIX, predator-prey, continued past the limit"].get_lines()}
+    assert set(continued) == {"estimate Q_tot", "true value (episode continued past the limit)"}
+    assert np.allclose(continued["estimate Q_tot"].get_ydata(), lines["estimate Q_tot"].get_ydata())
+    v = continued["true value (episode continued past the limit)"]
     assert list(v.get_xdata()) == list(VALUE_MEASURED) and v.get_marker() == "o"
     assert np.allclose(v.get_ydata(), [np.mean([tv(s, t) for s in (0, 1, 2)]) for t in VALUE_MEASURED])
     assert np.allclose(lines["true return (cut at the episode limit)"].get_ydata(), 5.0)
-    assert "true value (episode continued past the limit) (2 of 3 seeds)" in [ln.get_label() for ln in panels["RES-QMIX, predator-prey"].get_lines()]
-    w = panels["QMIX, world"]
+    assert "true value (episode continued past the limit) (2 of 3 seeds)" in [
+        ln.get_label() for ln in panels["RES-QMIX, predator-prey, continued past the limit"].get_lines()]
+    w = panels["QMIX, world, continued past the limit"]
     assert "true value (episode continued past the limit)" not in [ln.get_label() for ln in w.get_lines()]
     assert any("n/a" in t.get_text() for t in w.texts)
     axes.clear()

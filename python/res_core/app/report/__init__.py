@@ -24,8 +24,9 @@ config.json) for groups whose runs have none.
 Figures (PNG, in ``OUT/figures``):
 - ``learning_curves.png``: greedy test return per task, one line per method, mean and confidence band;
 - ``value_estimates.png`` (the paper's figure 9): per task and method, the mixer's estimate
-  ``q_estimate`` (solid) against its two baselines: ``true_return`` (dashed; the discounted return cut
-  at the 25-step limit, the paper's section 4) and ``true_value`` (dotted with markers; the same greedy
+  ``q_estimate`` (solid) against its two baselines, each in its own panel (the second is often an
+  order of magnitude larger): ``true_return`` (dashed; the discounted return cut at the episode
+  limit, the paper's section 4) and below it ``true_value`` (dotted with markers; the same greedy
   episodes continued past the limit, what Q_tot estimates since the learner bootstraps through it;
   sparse: measured every ``true_value_interval``-th test round; absent on mpe2-suite and older runs);
   ``--log-scale`` also writes ``value_estimates_log.png`` (symmetric log axis);

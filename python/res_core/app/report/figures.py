@@ -104,49 +104,64 @@ def fig_learning_curves(col: Collection, path: Path, confidence: float, key: str
 
 
 def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
-    """The paper's figure 9, one panel per task and method: the estimate ``q_estimate`` (solid, method
-    colour) against the true return cut at the 25-step limit ``true_return`` (black dashed) and the
-    true value of the episode continued past the limit ``true_value`` (black dotted with a marker at
-    each step where it was measured: it is sparse). Mean and ``confidence`` band over seeds; a panel
-    whose runs have no true_value says so."""
+    """The paper's figure 9, two rows per task and a column per method. Top row: the estimate
+    ``q_estimate`` (solid, method colour) against the true return cut at the episode limit
+    ``true_return`` (black dashed), on their own axis. Bottom row: the true value of the episode
+    continued past the limit ``true_value`` (black dotted, a marker at each step where it was
+    measured: it is sparse), with the estimate faint for reference; it is often an order of
+    magnitude larger, so it would flatten the top row's curves. Mean and ``confidence`` band over
+    seeds; a bottom panel whose runs have no true_value says so. Each row shares its y range."""
     plt = _plt()
     g = groups(col.runs)
     algos = sorted({r.algo for r in col.runs}, key=method_key)
     colors = _colors(algos)
-    nrows, ncols = len(g), len(algos)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.3 * nrows), squeeze=False, sharex=True)
+    nrows, ncols = 2 * len(g), len(algos)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.0 * nrows), squeeze=False, sharex=True)
     for i, (env, methods) in enumerate(g.items()):
-        # shared y range per task so the methods compare at a glance
         for j, a in enumerate(algos):
-            ax = axes[i][j]
+            cut_ax, continued_ax = axes[2 * i][j], axes[2 * i + 1][j]
             rs = methods.get(a)
             if not rs:
-                ax.set_visible(False)
+                cut_ax.set_visible(False)
+                continued_ax.set_visible(False)
                 continue
             q = curve(rs, "q_estimate", confidence, smooth=smooth)
-            tr = curve(rs, "true_return", confidence, smooth=smooth)
-            tv = curve(rs, "true_value", confidence, smooth=smooth)
-            _band(ax, q, colors[a], "estimate Q_tot")
-            _band(ax, tr, "black", TRUE_RETURN_LABEL, ls="--", lw=1.3)
-            k = sum(r.has_true_value for r in rs)
-            tv_label = TRUE_VALUE_LABEL + (f" ({k} of {len(rs)} seeds)" if k < len(rs) else "")
-            if not _band(ax, tv, "black", tv_label, ls=":", lw=1.3, marker="o"):
-                _no_data_note(ax, "true value: n/a (not logged)")
-            ax.set_title(f"{label(a)}, {task_label(env)} (n={len(rs)}, {level_text(confidence)} CI)", fontsize=9)
-            ax.set_xlabel("environment steps")
-            if j == 0:
-                ax.set_ylabel("value (discounted)")
-            if log_scale:
-                ax.set_yscale("symlog", linthresh=1.0)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        row = [axes[i][j] for j in range(ncols) if axes[i][j].get_visible()]
-        if row:
-            lo = min(ax.get_ylim()[0] for ax in row)
-            hi = max(ax.get_ylim()[1] for ax in row)
-            for ax in row:
-                ax.set_ylim(lo, hi)
+            _band(cut_ax, q, colors[a], "estimate Q_tot")
+            _band(cut_ax, curve(rs, "true_return", confidence, smooth=smooth), "black", TRUE_RETURN_LABEL, ls="--", lw=1.3)
+            head = f"{label(a)}, {task_label(env)}"
+            seeds = f"(n={len(rs)}, {level_text(confidence)} CI)"
+            cut_ax.set_title(f"{head} {seeds}", fontsize=9)
+            _continued_panel(continued_ax, rs, q, colors[a], confidence, smooth)
+            continued_ax.set_title(f"{head}, continued past the limit", fontsize=9)
+            for ax in (cut_ax, continued_ax):
+                if j == 0:
+                    ax.set_ylabel("value (discounted)")
+                if log_scale:
+                    ax.set_yscale("symlog", linthresh=1.0)
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=7)
+            continued_ax.set_xlabel("environment steps")
+        for r in (2 * i, 2 * i + 1):
+            _share_ylim([axes[r][j] for j in range(ncols) if axes[r][j].get_visible()])
     return _save(plt, fig, path)
+
+
+def _continued_panel(ax, rs, q: Curve, color, confidence: float, smooth: int) -> None:
+    """The bottom panel of figure 9: the continued value (sparse) and, faint, the estimate."""
+    k = sum(r.has_true_value for r in rs)
+    tv_label = TRUE_VALUE_LABEL + (f" ({k} of {len(rs)} seeds)" if k < len(rs) else "")
+    if not _band(ax, curve(rs, "true_value", confidence, smooth=smooth), "black", tv_label, ls=":", lw=1.3, marker="o"):
+        _no_data_note(ax, "true value: n/a (not logged)")
+    _band(ax, q, color, "estimate Q_tot", lw=1.0)
+
+
+def _share_ylim(row: list) -> None:
+    """One y range for a row of panels, so the methods compare at a glance."""
+    if row:
+        lo = min(ax.get_ylim()[0] for ax in row)
+        hi = max(ax.get_ylim()[1] for ax in row)
+        for ax in row:
+            ax.set_ylim(lo, hi)
 
 
 def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scale: bool = False, smooth: int = 1) -> Path:
