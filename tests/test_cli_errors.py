@@ -279,7 +279,7 @@ def test_out_of_range_settings_are_one_line(args, message, tmp_path, capsys):
     proc = inproc(capsys, "--env", "predator_prey", *TINY, *args, "--out", str(tmp_path / "run"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert lines == ["res-train: invalid configuration:", f"  - {lines[-1][4:]}"] and message in lines[-1], lines
+    assert len(lines) == 1 and lines[0].startswith("res-train: invalid configuration: ") and message in lines[0], lines
     assert not (tmp_path / "run").exists()
 
 

@@ -43,6 +43,12 @@ class ConfigError(ValueError):
     """An invalid configuration; the message lists every problem found."""
 
 
+def invalid_configuration(errs: list[str]) -> ConfigError:
+    """The one message of an invalid configuration: every problem found, on one line (the CLI
+    prints it as its one error line)."""
+    return ConfigError("invalid configuration: " + "; ".join(errs))
+
+
 @dataclass(frozen=True)
 class Preset:
     name: str
@@ -305,7 +311,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     """
     errs = _check_names(cfg)
     if errs:
-        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+        raise invalid_configuration(errs)
     p = PRESETS[cfg.algo]
     task = TASK_DEFAULTS.get(cfg.env, _GENERIC_TASK_DEFAULTS)
     suite = SUITES[cfg.env_suite]
@@ -380,7 +386,7 @@ def validate(cfg: TrainConfig) -> None:
         except ConfigError as e:
             errs.append(str(e))
     if errs:
-        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+        raise invalid_configuration(errs)
 
     if cfg.mixer not in MIXERS:
         errs.append(f"unknown mixer {cfg.mixer!r}; valid mixers: {', '.join(MIXERS)}")
@@ -430,7 +436,7 @@ def validate(cfg: TrainConfig) -> None:
     if not cfg.out:
         errs.append("out must be a directory path")
     if errs:
-        raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(errs))
+        raise invalid_configuration(errs)
 
 
 def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
