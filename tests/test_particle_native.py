@@ -182,3 +182,15 @@ def test_no_worlds_and_no_contacts():
 def test_env_rejects_unknown_physics():
     with pytest.raises(ValueError, match="physics"):
         PaperVecEnv("predator_prey", 2, physics="torch")
+
+
+def test_colliders_at_the_same_position_are_refused():
+    """The numpy transcription turns a contact at distance 0 into 0/0 = NaN, which would reach every
+    observation; the native step refuses it, naming the env and the pair (found by fuzzing)."""
+    pos = good_args()["pos"].copy()
+    pos[1, 3] = pos[1, 0]  # predator_prey: agent 0 and agent 3 (the prey, a collider) coincide
+    with np.errstate(invalid="ignore"):
+        want = numpy_step("predator_prey", pos, np.zeros((2, 4, 2)), np.zeros((2, 4), dtype=np.int64))
+    assert np.isnan(want[1][1]).any() and np.isfinite(want[1][0]).all()  # the NaN is env 1's alone
+    with pytest.raises(ValueError, match=r"pos: agent 0 and collider 3 of env 1 are at the same position"):
+        call(pos=pos)

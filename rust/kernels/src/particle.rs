@@ -153,8 +153,26 @@ fn geometry(pos: &[f64], agents: usize, rel: &mut [f64], dist: &mut [f64]) {
     }
 }
 
+/// The first (env, agent, collider b != agent) whose distance r_ab, computed as the contact
+/// loop computes it, is 0: there the contact term (p_b − p_a)/r_ab·pen is 0/0.
+fn coincident_contact(pos: &[f64], agents: usize, entities: usize, colliders: usize) -> Option<(usize, usize, usize)> {
+    for (w, p) in pos.chunks_exact(entities * 2).enumerate() {
+        for a in 0..agents {
+            for b in (0..colliders).filter(|&b| b != a) {
+                let (dx, dy) = (p[2 * b] - p[2 * a], p[2 * b + 1] - p[2 * a + 1]);
+                if (dx * dx + dy * dy).sqrt() == 0.0 {
+                    return Some((w, a, b));
+                }
+            }
+        }
+    }
+    None
+}
+
 /// One step of every world (the module's equations): reads `pos`, `vel` and the world-order
-/// `actions` (each in [0, K), checked before anything is written), writes `out`.
+/// `actions`, writes `out`. Checked before anything is written: actions in [0, K), finite
+/// positions and velocities, and no two colliders at distance 0 (their contact direction is
+/// undefined; the authors' numpy gives NaN there, which would reach every observation).
 pub fn particle_step(
     d: ParticleDims,
     t: ParticleTables<'_>,
@@ -186,6 +204,12 @@ pub fn particle_step(
     }
     if n == 0 {
         return Ok(());
+    }
+    if let Some((w, a, b)) = coincident_contact(pos, na, ne, nc) {
+        return Err(KernelError::Value(format!(
+            "pos: agent {a} and collider {b} of env {w} are at the same position (|p_b - p_a| = 0): their contact \
+             force's direction (p_b - p_a)/|p_b - p_a| is 0/0, which the authors' physics turns into NaN"
+        )));
     }
     let mut force = vec![0.0f64; na * 2];
     let worlds = pos

@@ -5,7 +5,8 @@
 //! checked constructor: sizes of 0 or sizes whose products overflow reached the kernels, which
 //! then overflowed a multiplication (a panic with overflow checks, a wrong but accepted length
 //! without) or split a buffer into chunks of 0. And sizes passed as plain numbers (returns,
-//! softmax, the mixing embedding E) were multiplied unchecked.
+//! softmax, the mixing embedding E) were multiplied unchecked. A third kind gave a wrong value
+//! without a word: finite particle positions at distance 0 turned into NaN (`particle_step`).
 
 use crate::drqn::{drqn_step, DrqnDims, DrqnParams};
 use crate::drqn_sequence::{drqn_sequence_backward, drqn_sequence_forward, DrqnSequenceDims};
@@ -123,4 +124,29 @@ fn no_batch_with_sizes_whose_products_overflow() {
     let dims = Dims { states: 0, agents: HUGE, actions: 2 };
     refused(vdn_subspace_target::<f32>(&[], &[], None, dims, 1.0, false, &mut [], &mut []));
     assert!(ParticleDims::new(0, 1 << 31, 1 << 33, 1 << 33, 1).is_err());
+}
+
+#[test]
+fn particle_step_colliders_at_the_same_position() {
+    // fuzz: particle_step, an agent and a colliding landmark at exactly the same finite position:
+    // the contact direction was 0/0 and the step returned NaN velocities and positions (Ok)
+    let x = 48.1875;
+    let d = ParticleDims::new(1, 1, 2, 2, 2).unwrap();
+    let (force, contact_dist, max_speed) = ([x; 4], [x; 2], [x]);
+    let tables = ParticleTables { force: &force, contact_dist: &contact_dist, max_speed: &max_speed };
+    let (pos, vel) = ([x, x, x, x], [x, -144.578125]);
+    let (mut p, mut v, mut rel, mut dist) = ([0.0; 4], [0.0; 2], [0.0; 4], [0.0; 2]);
+    let out = ParticleOut { pos: &mut p, vel: &mut v, rel: &mut rel, dist: &mut dist };
+    let err = particle_step(d, tables, &[0], &pos, &vel, out).expect_err("a 0/0 contact was accepted");
+    assert!(err.to_string().contains("agent 0 and collider 1 of env 0 are at the same position"), "{err}");
+    assert_eq!(p, [0.0; 4], "written before the check");
+    // a landmark 1e-200 away: r = sqrt(dx^2) underflows to 0 too (dx/0 = inf, then inf/inf = NaN)
+    let pos = [0.0, 0.0, 1e-200, 0.0];
+    let out = ParticleOut { pos: &mut p, vel: &mut v, rel: &mut rel, dist: &mut dist };
+    refused(particle_step(d, tables, &[0], &pos, &vel, out));
+    // 1e-150 apart, r = 1e-150 > 0: a finite, very large push, accepted and capped
+    let pos = [0.0, 0.0, 1e-150, 0.0];
+    let out = ParticleOut { pos: &mut p, vel: &mut v, rel: &mut rel, dist: &mut dist };
+    particle_step(d, tables, &[0], &pos, &vel, out).unwrap();
+    assert!(v.iter().chain(&p).all(|e| e.is_finite()), "{v:?} {p:?}");
 }
