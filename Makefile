@@ -91,8 +91,10 @@ $(CARGO_FUZZ):
 
 # Tree Borrows: rayon's crossbeam-epoch is known to break the (stricter, experimental) Stacked
 # Borrows rules, though not Tree Borrows, so under Stacked Borrows Miri stops inside rayon.
+# Deterministic floats: Miri otherwise adds a few ulps of noise to exp, log1p and the like (which
+# IEEE leaves unspecified), and the tests that pin the kernels bit for bit to libm would fail.
 miri: nightly
-	MIRIFLAGS="-Zmiri-tree-borrows $(MIRIFLAGS)" cargo +nightly miri test -p res_core_kernels
+	MIRIFLAGS="-Zmiri-tree-borrows -Zmiri-deterministic-floats $(MIRIFLAGS)" cargo +nightly miri test -p res_core_kernels
 
 fuzz: nightly $(CARGO_FUZZ)
 	cd rust/kernels && export PATH="$(abspath $(TOOLS)/cargo/bin):$$PATH" && failed= && \
