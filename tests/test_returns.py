@@ -132,6 +132,20 @@ def test_td_lambda_targets_match_pymarl(backend, dtype, seed, B, T, A, gamma, la
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_td_lambda_targets_flags_whose_sum_overflows_are_pymarls_nan(backend):
+    # finite terminated flags whose sum overflows float32: PyMARL's (1 - sum_t terminated_t) is
+    # -inf and 0·(-inf) = NaN; found by fuzzing, where the kernel's own check expected zeros
+    big = th.finfo(th.float32).max
+    terminated = th.tensor([[big, big], [0.0, 1.0]])[..., None]  # (B, T-1, 1)
+    rewards, mask = th.zeros_like(terminated), th.ones_like(terminated)
+    target_qs = th.zeros(2, 3, 2)  # (B, T, A)
+    want = pymarl_build_td_lambda_targets(rewards, terminated, mask, target_qs, 2, 0.99, 0.6)
+    got = call("td_lambda_targets", backend, rewards, terminated, mask, target_qs, 0.99, 0.6)
+    assert th.isnan(want[0]).all() and th.equal(want[1], th.zeros(2, 2))  # the transcription's value
+    assert th.isnan(got[0]).all() and th.equal(got[1], want[1])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_td_lambda_targets_hand(backend):
     # B = 2, T = 3 (2 steps), A = 1, gamma = 0.5, lambda = 0.5
     # row 0: r = [1, 2], no termination, mask [1, 1], q = [10, 20, 40]

@@ -7,6 +7,8 @@
 //! without) or split a buffer into chunks of 0. And sizes passed as plain numbers (returns,
 //! softmax, the mixing embedding E) were multiplied unchecked. A third kind gave a wrong value
 //! without a word: finite particle positions at distance 0 turned into NaN (`particle_step`).
+//! And one found a fuzz target's own claim too strong (`td_lambda_targets`): finite terminated
+//! flags whose sum overflows give NaN, as PyMARL's formula does; that value is pinned here.
 
 use crate::drqn::{drqn_step, DrqnDims, DrqnParams};
 use crate::drqn_sequence::{drqn_sequence_backward, drqn_sequence_forward, DrqnSequenceDims};
@@ -149,4 +151,23 @@ fn particle_step_colliders_at_the_same_position() {
     let out = ParticleOut { pos: &mut p, vel: &mut v, rel: &mut rel, dist: &mut dist };
     particle_step(d, tables, &[0], &pos, &vel, out).unwrap();
     assert!(v.iter().chain(&p).all(|e| e.is_finite()), "{v:?} {p:?}");
+}
+
+#[test]
+fn td_lambda_targets_flags_whose_sum_overflows() {
+    // fuzz: td_lambda_targets with zero rewards and target values and finite terminated flags
+    // gave NaN, where the target claimed 0. PyMARL's build_td_lambda_targets starts from
+    // target_qs_(T-1)·(1 - sum_t terminated_t): two flags of f32::MAX sum to inf and 0·(-inf) is
+    // NaN, carried back through every step by lambda·gamma·ret_(t+1). The kernel computes that
+    // formula (tests/test_returns.py checks it against the transcription of PyMARL's code); the
+    // other episode, whose flags sum to 1, keeps its zeros.
+    let (batch, time, width) = (2, 3, 2);
+    let rewards = [0.0f32; 4];
+    let terminated = [f32::MAX, f32::MAX, 0.0, 1.0]; // (B, T-1)
+    let mask = [1.0f32; 4];
+    let target_qs = [0.0f32; 12]; // (B, T, A)
+    let mut out = [7.0f32; 8]; // (B, T-1, A)
+    td_lambda_targets(&rewards, &terminated, &mask, &target_qs, batch, time, width, 0.99, 0.6, &mut out).unwrap();
+    assert!(out[..4].iter().all(|x| x.is_nan()), "{out:?}");
+    assert_eq!(out[4..], [0.0; 4]);
 }

@@ -27,8 +27,12 @@ fn run<T: Real>(input: &mut Input) {
     if let Err(err) = result {
         return check_error(&err);
     }
-    // zero rewards and target values give 0 (non-finite flags may make it NaN)
-    if zero && all_finite(&[&terminated, &mask]) {
+    // zero rewards and target values give 0, unless a flag is non-finite or an episode's
+    // terminated flags sum to ±inf: PyMARL's target_qs_(T-1)·(1 - sum_t terminated_t) is then
+    // 0·inf = NaN, and the kernel computes PyMARL's formula (regressions.rs pins that case)
+    let steps_per_episode = time.saturating_sub(1).max(1);
+    let sums_finite = terminated.chunks(steps_per_episode).all(|d| d.iter().fold(T::zero(), |a, &x| a + x).is_finite());
+    if zero && all_finite(&[&terminated, &mask]) && sums_finite {
         assert!(out.iter().all(|&x| x == T::zero()), "zero rewards and target_qs gave {out:?}");
     }
 }
