@@ -93,8 +93,13 @@ $(CARGO_FUZZ):
 # Borrows rules, though not Tree Borrows, so under Stacked Borrows Miri stops inside rayon.
 # Deterministic floats: Miri otherwise adds a few ulps of noise to exp, log1p and the like (which
 # IEEE leaves unspecified), and the tests that pin the kernels bit for bit to libm would fail.
+# Ignore leaks: rayon never joins the workers of its global pool nor of a dropped ThreadPool, and
+# Miri reports such threads still running at exit as an error after every test has passed.
+# MIRI_TESTS: a libtest filter (e.g. qmix:: or returns::); empty runs every test.
+MIRI_TESTS ?=
 miri: nightly
-	MIRIFLAGS="-Zmiri-tree-borrows -Zmiri-deterministic-floats $(MIRIFLAGS)" cargo +nightly miri test -p res_core_kernels
+	MIRIFLAGS="-Zmiri-tree-borrows -Zmiri-deterministic-floats -Zmiri-ignore-leaks $(MIRIFLAGS)" \
+	  cargo +nightly miri test -p res_core_kernels --lib -- $(MIRI_TESTS)
 
 fuzz: nightly $(CARGO_FUZZ)
 	cd rust/kernels && export PATH="$(abspath $(TOOLS)/cargo/bin):$$PATH" && failed= && \
