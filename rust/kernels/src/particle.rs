@@ -153,14 +153,15 @@ fn geometry(pos: &[f64], agents: usize, rel: &mut [f64], dist: &mut [f64]) {
     }
 }
 
-/// The first (env, agent, collider b != agent) whose distance r_ab, computed as the contact
-/// loop computes it, is 0: there the contact term (p_b − p_a)/r_ab·pen is 0/0.
+/// The first (env, agent, collider b != agent) whose distance r_ab = sqrt(dx² + dy²), computed from
+/// the same differences as the contact loop, is 0: there the contact term (p_b − p_a)/r_ab·pen is
+/// 0/0. (sqrt(x) is 0 exactly when x is, so the square is compared.)
 fn coincident_contact(pos: &[f64], agents: usize, entities: usize, colliders: usize) -> Option<(usize, usize, usize)> {
     for (w, p) in pos.chunks_exact(entities * 2).enumerate() {
         for a in 0..agents {
             for b in (0..colliders).filter(|&b| b != a) {
                 let (dx, dy) = (p[2 * b] - p[2 * a], p[2 * b + 1] - p[2 * a + 1]);
-                if (dx * dx + dy * dy).sqrt() == 0.0 {
+                if dx * dx + dy * dy == 0.0 {
                     return Some((w, a, b));
                 }
             }

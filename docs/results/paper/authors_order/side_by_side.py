@@ -27,10 +27,24 @@ KEYS = {"test_return_mean": "greedy test return", "bias": "bias vs the cut retur
         "bias_value": "bias vs the continued value"}
 
 
-def seed_values(sweep: Path, task: str, method: str, key: str) -> list[float]:
-    """Per seed, the second-half mean of ``key`` in ``sweep``'s runs of (task, method)."""
-    runs = groups(collect([sweep]).runs)[task][method]
-    return second_half_values(runs, key)
+ORDERS = ["by_role", "authors"]
+
+
+def sweep_dir(task: str, order: str) -> Path:
+    """The committed sweep of ``task`` in ``order``."""
+    return RESULTS / task / "sweep" if order == "by_role" else RESULTS / "authors_order" / task / "sweep"
+
+
+def seed_values() -> dict[tuple[str, str, str, str], list[float]]:
+    """{(task, order, method, key): per-seed second-half means}, reading each sweep once."""
+    out = {}
+    for task in TASKS:
+        for order in ORDERS:
+            methods = groups(collect([sweep_dir(task, order)]).runs)[task]
+            for method in METHODS:
+                for key in KEYS:
+                    out[task, order, method, key] = second_half_values(methods[method], key)
+    return out
 
 
 def fmt(mean: float, half: float) -> str:
@@ -38,23 +52,23 @@ def fmt(mean: float, half: float) -> str:
 
 
 def main() -> None:
+    v = seed_values()
     print("| task | method | quantity | by role | authors' order | authors − by role |")
     print("|---|---|---|---|---|---|")
     for task in TASKS:
-        orders = {"by_role": RESULTS / task / "sweep", "authors": RESULTS / "authors_order" / task / "sweep"}
         for method in METHODS:
             for key, name in KEYS.items():
-                values = {order: seed_values(sweep, task, method, key) for order, sweep in orders.items()}
-                cells = [fmt(*mean_ci(values[o])[:2]) + f" (n={mean_ci(values[o])[2]})" for o in orders]
-                diff = fmt(*welch_diff_ci(values["authors"], values["by_role"]))
+                cells = []
+                for order in ORDERS:
+                    mean, half, n = mean_ci(v[task, order, method, key])
+                    cells.append(fmt(mean, half) + f" (n={n})")
+                diff = fmt(*welch_diff_ci(v[task, "authors", method, key], v[task, "by_role", method, key]))
                 print(f"| {task_label(task)} | {label(method)} | {name} | {cells[0]} | {cells[1]} | {diff} |")
     print("\n| task | quantity | RES-QMIX − QMIX, by role | RES-QMIX − QMIX, authors' order |")
     print("|---|---|---|---|")
     for task in TASKS:
-        orders = {"by_role": RESULTS / task / "sweep", "authors": RESULTS / "authors_order" / task / "sweep"}
         for key, name in KEYS.items():
-            cells = [fmt(*welch_diff_ci(seed_values(sweep, task, "res_qmix", key), seed_values(sweep, task, "qmix", key)))
-                     for sweep in orders.values()]
+            cells = [fmt(*welch_diff_ci(v[task, order, "res_qmix", key], v[task, order, "qmix", key])) for order in ORDERS]
             print(f"| {task_label(task)} | {name} | {cells[0]} | {cells[1]} |")
 
 
