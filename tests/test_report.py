@@ -578,3 +578,28 @@ def test_settings_are_listed_per_task_and_method(sweep_dir):
     assert "- predator-prey, RES-QMIX (`res_qmix`): `res_lambda=0.05`" in text
     assert "- world, RES-QMIX (`res_qmix`): `res_lambda=0.5`" in text
     assert "- predator-prey, QMIX (`qmix`): `res_lambda=0.0`" in text
+
+
+def test_seeds_run_with_different_settings_are_different_arms(sweep_dir):
+    """Seeds of one task and preset that differ in a setting (res_beta) are two arms with their own
+    intervals, never pooled; settings that do not change what a run computes (threads, t_max) do
+    not split a group."""
+    for seed in (0, 1, 2):
+        d = sweep_dir / f"predator_prey-res_qmix-s{seed}"
+        cfg = json.loads((d / "config.json").read_text())
+        (d / "config.json").write_text(json.dumps({**cfg, "res_beta": 5.0 if seed == 0 else 0.05, "threads": 1 + seed}))
+    col = collect([sweep_dir])
+    rows = {(r["env"], r["arm"]): r for r in final_table(col, 0.95)}
+    assert sorted(a for e, a in rows if e == "predator_prey") == ["qmix", "res_qmix[res_beta=0.05]",
+                                                                 "res_qmix[res_beta=5.0]"]
+    sharp, soft = rows[("predator_prey", "res_qmix[res_beta=5.0]")], rows[("predator_prey", "res_qmix[res_beta=0.05]")]
+    assert sharp["algo"] == soft["algo"] == "res_qmix"
+    assert (sharp["seeds"], soft["seeds"]) == ([0], [1, 2])
+    assert sharp["test_return_mean"][:2] == (pytest.approx(14.0), pytest.approx(float("nan"), nan_ok=True))
+    em, eh = ci([15.0, 16.0])  # the last test rounds of seeds 1 (logged at 4000) and 2
+    assert soft["test_return_mean"] == (pytest.approx(em), pytest.approx(eh), 2)
+    assert rows[("world", "res_qmix")]["seeds"] == [0, 1]  # the other task's runs are not split
+    assert res_report_main([str(sweep_dir)]) == 0
+    text = (sweep_dir / "REPORT.md").read_text()
+    assert "- predator-prey, RES-QMIX [res_beta=5.0] (`res_qmix[res_beta=5.0]`): " in text
+    assert "| predator-prey | RES-QMIX [res_beta=0.05] | 2 |" in text

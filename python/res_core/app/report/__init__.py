@@ -5,8 +5,10 @@
 
 Inputs: sweep directories written by ``res-sweep`` (their ``sweep.json`` lists the expected runs, so
 missing ones are reported) and/or run directories of ``res-train`` (``config.json`` +
-``metrics.jsonl``). Runs are grouped by (task, method) from their ``config.json``; the seeds of a
-group are the samples.
+``metrics.jsonl``). Runs are grouped by (task, arm) from their ``config.json``; the seeds of a
+group are the samples. An arm is a preset plus the settings in which that task's runs of the preset
+differ, so runs at two values of beta are two arms (``RES-QMIX [res_beta=0.5]``), never pooled; the
+measurement cadence, t_max and the thread count do not define arms (``ARM_NEUTRAL_SETTINGS``).
 
 Statistics. Curves are aligned on ``t_env``: the grid is the union of the logged steps of the
 group's runs, each run is linearly interpolated on it inside its own range and is missing (NaN)

@@ -1,6 +1,8 @@
 """Reading runs and aggregating them over seeds: curves aligned on t_env, final values, tables.
 
-Runs are grouped by (task, method) from their ``config.json``; the seeds of a group are the samples.
+Runs are grouped by (task, arm) from their ``config.json``; the seeds of a group are the samples. An
+arm is a preset plus the settings in which the runs of that task and preset differ (:func:`assign_arms`),
+so runs of one preset at two values of beta are two groups, never pooled.
 Curves are aligned on ``t_env``: the grid is the union of the logged steps of the group's runs, each
 run is linearly interpolated on it inside its own range and is missing (NaN) outside it (never
 extrapolated), so runs of unequal length are averaged over the seeds present at each step. Test-round
@@ -19,10 +21,10 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from res_core.app.config import upgrade_saved_config
-from res_core.app.report.labels import method_key
+from res_core.app.report.labels import arm_name, method_key
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
 from res_core.app.metrics import CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
-from res_core.app.rundir import CONFIG, read_metrics
+from res_core.app.rundir import CONFIG, RESUME_OVERRIDABLE, read_metrics
 from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 
 #: Test-round metrics, taken at their ``test_t_env`` (res_core.app.rundir owns the list).
@@ -44,6 +46,10 @@ class Run:
     t_max: Optional[int]
     config: dict
     rows: list[dict]
+    arm: str = ""  #: what the report pools seeds over (assign_arms); the preset's name until then
+
+    def __post_init__(self) -> None:
+        self.arm = self.arm or self.algo
 
     @property
     def t_env(self) -> int:
@@ -220,8 +226,46 @@ def collect(paths: Sequence[str | Path]) -> Collection:
                 col.missing.append({**{k: spec.get(k) for k in ("env", "algo", "seed")}, "dir": _rel(rd),
                                     "why": "no metrics yet"})
     col.runs = [r for r in col.runs if r.rows]
-    col.runs.sort(key=lambda r: (r.env, method_key(r.algo), r.seed))
+    assign_arms(col.runs)
+    col.runs.sort(key=lambda r: (r.env, method_key(r.arm), r.seed))
     return col
+
+
+#: Settings that do not define an arm: a run's identity, its thread count, the settings a resume may
+#: change (res_core.app.rundir.RESUME_OVERRIDABLE: t_max, progress, checkpoint and TensorBoard
+#: intervals), and how often and whether the same quantities are measured (a run that does not
+#: measure true_value is shown as "n of N seeds"). Runs of one task and preset that differ in any
+#: other setting (beta, lambda, the continuation's recurrent state...) are different arms.
+ARM_NEUTRAL_SETTINGS = frozenset({"env", "algo", "seed", "out", "_meta", "threads", *RESUME_OVERRIDABLE,
+                                  "log_interval", "test_interval", "test_nepisode", "true_value_horizon",
+                                  "true_value_interval"})
+
+
+def assign_arms(runs: Sequence[Run]) -> None:
+    """Set every run's ``arm``: its preset, plus each setting (outside ARM_NEUTRAL_SETTINGS) whose
+    value differs among the runs of its (task, preset), so that no group pools seeds run with
+    different settings. A setting a run does not record (written before it existed, and not filled
+    in by upgrade_saved_config) or that computes nothing in it does not split its group."""
+    by_preset: dict[tuple[str, str], list[Run]] = {}
+    for r in runs:
+        by_preset.setdefault((r.env, r.algo), []).append(r)
+    for rs in by_preset.values():
+        settings = [_arm_settings(r) for r in rs]
+        keys = sorted(set().union(*settings))
+        varying = [k for k in keys if len({json.dumps(s[k], sort_keys=True) for s in settings if k in s}) > 1]
+        for r, s in zip(rs, settings):
+            r.arm = arm_name(r.algo, {k: s[k] for k in varying if k in s})
+
+
+def _arm_settings(run: Run) -> dict[str, Any]:
+    """The settings of ``run`` that define its arm: its config (with the settings it predates filled
+    in as that run used them, upgrade_saved_config) outside ARM_NEUTRAL_SETTINGS, without the
+    continuation's settings when it does not measure true_value (they then compute nothing)."""
+    config = upgrade_saved_config(run.config)
+    settings = {k: v for k, v in config.items() if k not in ARM_NEUTRAL_SETTINGS}
+    if not config.get("true_value_horizon"):
+        settings.pop("true_value_recurrent", None)
+    return settings
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -349,10 +393,10 @@ def non_finite_seeds(runs: Sequence[Run], values: Sequence[float]) -> list[int]:
 
 
 def groups(runs: Sequence[Run]) -> dict[str, dict[str, list[Run]]]:
-    """{env: {algo: [runs]}} in a stable order."""
+    """{env: {arm: [runs]}} in a stable order (the arms of :func:`assign_arms`)."""
     g: dict[str, dict[str, list[Run]]] = {}
     for r in runs:
-        g.setdefault(r.env, {}).setdefault(r.algo, []).append(r)
+        g.setdefault(r.env, {}).setdefault(r.arm, []).append(r)
     return {e: dict(sorted(m.items(), key=lambda kv: method_key(kv[0]))) for e, m in sorted(g.items())}
 
 
@@ -411,7 +455,7 @@ def normalized_return_curves(runs: Sequence[Run], confidence: float = 0.95, key:
 
 
 def final_table(col: Collection, confidence: float, window: int = 1) -> list[dict[str, Any]]:
-    """One row per (task, method): for every key of :data:`TABLE_KEYS`, ``row[key]`` = (mean,
+    """One row per (task, arm), naming both (``arm``) and its preset (``algo``): for every key of :data:`TABLE_KEYS`, ``row[key]`` = (mean,
     half-width, n) of :func:`final_values` over the seeds and ``row[key + "_2nd_half"]`` the same of
     :func:`second_half_values` (``mean_ci`` at ``confidence``; runs without the key are left out, so
     n counts the seeds that have it: 0 when no run of the group logged ``true_value``; the seeds
@@ -420,7 +464,7 @@ def final_table(col: Collection, confidence: float, window: int = 1) -> list[dic
     rows = []
     for env, methods in groups(col.runs).items():
         for a, rs in methods.items():
-            row: dict[str, Any] = {"env": env, "algo": a, "n": len(rs), "t_env_min": min(r.t_env for r in rs),
+            row: dict[str, Any] = {"env": env, "arm": a, "algo": rs[0].algo, "n": len(rs), "t_env_min": min(r.t_env for r in rs),
                                    "t_env_max": max(r.t_env for r in rs), "seeds": [r.seed for r in rs]}
             no_value = {r.seed: r.true_value_missing_reason() for r in rs if not r.has_true_value}
             row["n_true_value"] = len(rs) - len(no_value)

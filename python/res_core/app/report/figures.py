@@ -80,7 +80,7 @@ def _per_task_curves(col: Collection, path: Path, key: str, confidence: float, s
     """One panel per task, one band (mean and CI of metric `key`) per method."""
     plt = _plt()
     g = groups(col.runs)
-    colors = _colors(sorted({r.algo for r in col.runs}, key=method_key))
+    colors = _colors(sorted({r.arm for r in col.runs}, key=method_key))
     fig, axes = _grid_axes(plt, len(g))
     for ax, (env, methods) in zip(axes, g.items()):
         for a, rs in methods.items():
@@ -113,7 +113,7 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
     seeds; a bottom panel whose runs have no true_value says so. Each row shares its y range."""
     plt = _plt()
     g = groups(col.runs)
-    algos = sorted({r.algo for r in col.runs}, key=method_key)
+    algos = sorted({r.arm for r in col.runs}, key=method_key)
     colors = _colors(algos)
     nrows, ncols = 2 * len(g), len(algos)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.0 * ncols, 3.0 * nrows), squeeze=False, sharex=True)
@@ -171,7 +171,7 @@ def fig_normalized_bias(col: Collection, path: Path, confidence: float, log_scal
     itself), with markers at the sparse rounds that measured it. Mean and ``confidence`` band."""
     plt = _plt()
     g = groups(col.runs)
-    colors = _colors(sorted({r.algo for r in col.runs}, key=method_key))
+    colors = _colors(sorted({r.arm for r in col.runs}, key=method_key))
     envs = list(g)
     fig, axes = plt.subplots(2, max(1, len(envs)), figsize=(5.2 * max(1, len(envs)), 7.0), squeeze=False)
     rows = (("normalized_bias", None, "vs the return cut at the limit", "(Q_tot - true return) / |true return|"),
@@ -213,7 +213,7 @@ def fig_normalized_returns(col: Collection, path: Path, confidence: float, smoot
 
 def fig_ablation(col: Collection, path: Path, confidence: float, smooth: int = 1) -> Optional[Path]:
     """The paper's figure 10: RES / RE / S / QMIX (and RES-VDN / VDN): test return and bias per task."""
-    present = {r.algo for r in col.runs}
+    present = {r.arm for r in col.runs}
     families = [[a for a in fam if a in present] for fam in ABLATION]
     families = [f for f in families if len(f) >= 2]
     if not families:

@@ -73,7 +73,7 @@ def _value_missing_lines(col: Collection) -> list[str]:
     by_reason: dict[str, dict[tuple[str, str], list[int]]] = {}
     for r in col.runs:
         if not r.has_true_value:
-            by_reason.setdefault(r.true_value_missing_reason() or "", {}).setdefault((r.env, r.algo), []).append(r.seed)
+            by_reason.setdefault(r.true_value_missing_reason() or "", {}).setdefault((r.env, r.arm), []).append(r.seed)
     return [f"- {why}: " + "; ".join(f"{env} / {algo} seed{'s' if len(seeds) > 1 else ''} {','.join(map(str, seeds))}"
                                      for (env, algo), seeds in runs.items())
             for why, runs in by_reason.items()]
@@ -91,7 +91,7 @@ def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[tuple[st
     common = {k: cfgs[0].get(k) for k in sorted(keys) if all(c.get(k) == cfgs[0].get(k) for c in cfgs)}
     per_group: dict[tuple[str, str], dict[str, list[Any]]] = {}
     for r, c in zip(runs, cfgs):
-        group = per_group.setdefault((r.env, r.algo), {})
+        group = per_group.setdefault((r.env, r.arm), {})
         for k, v in c.items():
             if k not in common and v not in group.setdefault(k, []):
                 group[k].append(v)
@@ -252,7 +252,7 @@ def _runs_section(col: Collection) -> list[str]:
         L.append(f"**Incomplete runs ({len(incomplete)})**, included up to the step they reached "
                  "(curves average the seeds present at each step):")
         for r in incomplete:
-            L.append(f"- {r.env} / {r.algo} / seed {r.seed}: t_env {r.t_env} of {r.t_max}")
+            L.append(f"- {r.env} / {r.arm} / seed {r.seed}: t_env {r.t_env} of {r.t_max}")
     if not col.missing and not incomplete and col.runs:
         L.append("")
         L.append("All expected runs are present and finished.")
@@ -315,7 +315,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     L.append("|---|---|---|---|" + "---|" * len(cols))
     for row in table:
         t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
-        L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | {row['n']} | {t_env} | "
+        L.append(f"| {task_label(row['env'])} | {label(row['arm'])} | {row['n']} | {t_env} | "
                  + " | ".join(_cell(row[k], row["n"], row[k + "_non_finite"]) for k in cols) + " |")
     L.append("")
     L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
@@ -327,7 +327,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     if stale:
         L.append("In these runs the latest round that measured `true_value` is before the last test round "
                  "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
-        L.extend(f"- {r.env} / {r.algo} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
+        L.extend(f"- {r.env} / {r.arm} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
                  f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
     missing_value = _value_missing_lines(col)
     if missing_value:
@@ -344,7 +344,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     L.append(f"| task | method | {head} |")
     L.append("|---|---|" + "---|" * len(cols))
     for row in table:
-        L.append(f"| {task_label(row['env'])} | {label(row['algo'])} | "
+        L.append(f"| {task_label(row['env'])} | {label(row['arm'])} | "
                  + " | ".join(_cell(row[k + "_2nd_half"], row["n"], row[k + "_2nd_half_non_finite"]) for k in cols) + " |")
     L.append("")
     L.append("## The paper's claims against these runs")
