@@ -603,3 +603,6 @@ def test_seeds_run_with_different_settings_are_different_arms(sweep_dir):
     text = (sweep_dir / "REPORT.md").read_text()
     assert "- predator-prey, RES-QMIX [res_beta=5.0] (`res_qmix[res_beta=5.0]`): " in text
     assert "| predator-prey | RES-QMIX [res_beta=0.05] | 2 |" in text
+    claims = text.split("## ", 1)[1]
+    assert "- RES-QMIX [res_beta=5.0] bias minus RES-QMIX [res_beta=0.05] bias, vs the cut return" in claims
+    assert "- RES-QMIX [res_beta=0.05] bias minus QMIX bias, vs the cut return" in claims

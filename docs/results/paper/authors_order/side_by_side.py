@@ -11,8 +11,9 @@ authors' order). Per seed, the second-half means of three quantities:
 - the bias against the continued value: the same greedy episodes continued 458 steps past the
   limit, measured every 5th test round.
 Printed as mean ± 95 % t-interval half-width over seeds, with authors − by role as a Welch
-interval, then RES-QMIX − QMIX in each order. Each sweep is read on its own, because res-report
-groups runs by (task, method) and would pool the two orders.
+interval, then RES-QMIX − QMIX in each order. Each sweep is read on its own, so that each
+order's runs keep their presets' names (read together, res-report names them as arms by
+action_order).
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from res_core.app.report.aggregate import (Collection, Run, collect, final_table
                                        second_half_values)
 from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
-from res_core.app.report.labels import ABLATION, label, method_key, task_label
+from res_core.app.report.labels import ABLATION, arm_preset, label, method_key, task_label
 from res_core.app.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
 
 REPORT = "REPORT.md"
@@ -100,37 +100,24 @@ def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[tuple[st
 
 
 def _claims(col: Collection, confidence: float, window: int) -> list[str]:
-    """Plain statements of the paper's claims against the data, per task: each method's bias against
-    both baselines, then RES-QMIX vs QMIX and the ablation pairs (ABLATION_PAIRS) present."""
+    """Plain statements of the paper's claims against the data, per task: each arm's bias against
+    both baselines, then RES-QMIX vs QMIX and the ablation pairs (ABLATION_PAIRS) present, then the
+    arms of one preset (e.g. two betas) each against its first."""
     out = []
     for env, methods in groups(col.runs).items():
-        q = methods.get("qmix")
         lines = [f"**{task_label(env)}**"]
-        if not q:
-            lines.append("- no QMIX runs: the claims cannot be checked.")
-            out.append("\n".join(lines))
-            continue
-        for a in [x for x in ("qmix", "res_qmix", "re_qmix", "s_qmix") if x in methods]:
-            rs = methods[a]
-            b_fin = mean_ci(final_values(rs, "bias", window), confidence)
-            b_half = mean_ci(second_half_values(rs, "bias"), confidence)
-            nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
-            lines.append(f"- {label(a)} ({len(rs)} seed{'s' if len(rs) != 1 else ''}): bias vs the cut return (estimate - true return) over the 2nd half of training "
-                         f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
-                         f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}.")
-            v_fin = mean_ci(final_values(rs, "bias_value", window), confidence)
-            v_half = mean_ci(second_half_values(rs, "bias_value"), confidence)
-            nv_half = mean_ci(second_half_values(rs, "normalized_bias_value"), confidence)
-            if v_fin[2] == 0:
-                lines.append("  Bias vs the continued value: n/a (no run logged true_value).")
-            else:
-                seeds = f" ({v_fin[2]} of {len(rs)} seeds)" if v_fin[2] < len(rs) else ""
-                lines.append(f"  Bias vs the continued value (estimate - true value){seeds} over the 2nd half "
-                             f"{_pm(*v_half[:2])}, {_sign_verdict(*v_half[:2])} (normalized {_pm(*nv_half[:2])}); "
-                             f"at the latest round that measured it {_pm(*v_fin[:2])}, {_sign_verdict(*v_fin[:2])}.")
-        for a, b in ABLATION_PAIRS:
-            if a in methods and b in methods:
-                lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window))
+        if not _arms_of(methods, "qmix"):
+            lines.append("- no QMIX runs: the claims against QMIX cannot be checked.")
+        for a in [x for p in ("qmix", "res_qmix", "re_qmix", "s_qmix") for x in _arms_of(methods, p)]:
+            lines.extend(_bias_lines(methods[a], label(a), confidence, window))
+        for pa, pb in ABLATION_PAIRS:
+            for a in _arms_of(methods, pa):
+                for b in _arms_of(methods, pb):
+                    lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window))
+        for preset in dict.fromkeys(arm_preset(a) for a in methods):
+            first, *others = _arms_of(methods, preset)
+            for a in others:
+                lines.extend(_pair_lines(methods[a], methods[first], label(a), label(first), confidence, window))
         returns = {a: mean_ci(second_half_values(methods[a], "test_return_mean"), confidence)
                    for a in ABLATION[0] if a in methods}  # the QMIX family, each (mean, half-width, n)
         if len(returns) >= 3:
@@ -140,6 +127,33 @@ def _claims(col: Collection, confidence: float, window: int) -> list[str]:
                 + " (the paper's figure 10: RES-QMIX best; the pairwise intervals above say which gaps are distinguishable).")
         out.append("\n".join(lines))
     return out
+
+
+def _arms_of(methods: dict[str, list[Run]], preset: str) -> list[str]:
+    """The arms of ``preset`` among ``methods`` (its name alone when its runs share every setting)."""
+    return [a for a in methods if arm_preset(a) == preset]
+
+
+def _bias_lines(rs: Sequence[Run], name: str, confidence: float, window: int) -> list[str]:
+    """One arm's bias against the cut return and against the continued value: the 2nd-half mean and
+    the last round's, each with its verdict."""
+    b_fin = mean_ci(final_values(rs, "bias", window), confidence)
+    b_half = mean_ci(second_half_values(rs, "bias"), confidence)
+    nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
+    lines = [f"- {name} ({len(rs)} seed{'s' if len(rs) != 1 else ''}): bias vs the cut return (estimate - true return) over the 2nd half of training "
+             f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
+             f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}."]
+    v_fin = mean_ci(final_values(rs, "bias_value", window), confidence)
+    v_half = mean_ci(second_half_values(rs, "bias_value"), confidence)
+    nv_half = mean_ci(second_half_values(rs, "normalized_bias_value"), confidence)
+    if v_fin[2] == 0:
+        lines.append("  Bias vs the continued value: n/a (no run logged true_value).")
+    else:
+        seeds = f" ({v_fin[2]} of {len(rs)} seeds)" if v_fin[2] < len(rs) else ""
+        lines.append(f"  Bias vs the continued value (estimate - true value){seeds} over the 2nd half "
+                     f"{_pm(*v_half[:2])}, {_sign_verdict(*v_half[:2])} (normalized {_pm(*nv_half[:2])}); "
+                     f"at the latest round that measured it {_pm(*v_fin[:2])}, {_sign_verdict(*v_fin[:2])}.")
+    return lines
 
 
 def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confidence: float, window: int) -> list[str]:
