@@ -606,3 +606,19 @@ def test_seeds_run_with_different_settings_are_different_arms(sweep_dir):
     claims = text.split("## ", 1)[1]
     assert "- RES-QMIX [res_beta=5.0] bias minus RES-QMIX [res_beta=0.05] bias, vs the cut return" in claims
     assert "- RES-QMIX [res_beta=0.05] bias minus QMIX bias, vs the cut return" in claims
+
+
+def test_window_values_average_the_rounds_inside_each_window(sweep_dir):
+    """A window's value is the mean of a run's rounds at start <= t_env < stop: the fifths of a run
+    and the second half by hand, including the off-grid and the short run."""
+    methods = report.groups(collect([sweep_dir]).runs)["predator_prey"]
+    q = methods["qmix"]  # seeds 0, 1 at 1000..4000; seed 2 stops at 3000; return = seed + t/1000
+    assert report.window_values(q, "test_return_mean", 1000, 3000) == [1.5, 2.5, 3.5]
+    last = report.window_values(q, "test_return_mean", 3000)
+    assert last[:2] == [3.5, 4.5] and last[2] == 5.0
+    assert math.isnan(report.window_values(q, "test_return_mean", 0, 1000)[0])  # no round before 1000
+    r = methods["res_qmix"]  # seed 1 logged at 1000, 2500, 4000: 10 + 1 + t/1000
+    assert report.window_values(r, "test_return_mean", 2000, 4000)[1] == 13.5
+    assert report.second_half_values(r, "test_return_mean")[1] == pytest.approx((13.5 + 15.0) / 2)
+    # normalized bias: the ratio of the window's means, (mean q - mean true) / |mean true|
+    assert report.window_values(q, "normalized_bias", 0)[1] == pytest.approx(7.0 / 5.0)

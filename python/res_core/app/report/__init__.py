@@ -55,7 +55,7 @@ from typing import Optional, Sequence
 
 from res_core.app.report.aggregate import (Collection, Curve, DirFiles, Run, align, collect, curve, final_table,
                                        final_values, groups, load_run, normalized_return_curves, read_dir_files,
-                                       second_half_values, smooth_series)
+                                       second_half_values, smooth_series, window_values)
 from res_core.app.report.labels import label, task_label
 from res_core.app.report.markdown import FIG_DIR, REPORT, write_report
 from res_core.app.report.stats import level_text, mean_ci, quantile_text, t_cdf, t_quantile, welch_diff_ci
@@ -63,7 +63,7 @@ from res_core.app.report.stats import level_text, mean_ci, quantile_text, t_cdf,
 __all__ = ["Collection", "Curve", "DirFiles", "Run", "align", "collect", "curve", "final_table", "final_values",
            "groups", "label", "level_text", "load_run", "mean_ci", "normalized_return_curves", "quantile_text",
            "read_dir_files", "res_report_main", "second_half_values", "smooth_series", "t_cdf", "t_quantile",
-           "task_label", "welch_diff_ci", "write_report", "FIG_DIR", "REPORT"]
+           "task_label", "welch_diff_ci", "window_values", "write_report", "FIG_DIR", "REPORT"]
 
 
 def res_report_main(argv: Optional[Sequence[str]] = None) -> int:

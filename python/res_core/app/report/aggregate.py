@@ -380,11 +380,15 @@ def second_half_values(runs: Sequence[Run], key: str) -> list[float]:
     both over the rounds that measured true_value, so the estimate and the value are averaged over
     the same rounds.
     """
-    out = []
-    for r in runs:
-        half = (r.t_max or r.t_env) / 2
-        out.append(_mean_of_rounds([row for x, row in _rounds(r, key) if x >= half], key))
-    return out
+    return [window_values([r], key, (r.t_max or r.t_env) / 2)[0] for r in runs]
+
+
+def window_values(runs: Sequence[Run], key: str, start: float, stop: float = math.inf) -> list[float]:
+    """Per run: the mean of ``key`` over its rounds at ``start`` <= t_env < ``stop`` (a test
+    metric's round at its ``test_t_env``; inf if one was non-finite, NaN if the window has none),
+    with the normalized biases as ratios of the means (see :func:`second_half_values`). The windows
+    [k T / 5, (k + 1) T / 5), the last one with ``stop`` = inf, give a run's fifths."""
+    return [_mean_of_rounds([row for x, row in _rounds(r, key) if start <= x < stop], key) for r in runs]
 
 
 def non_finite_seeds(runs: Sequence[Run], values: Sequence[float]) -> list[int]:
