@@ -70,6 +70,10 @@ def test_k_step_value_and_target_horizon_by_hand():
     want = np.mean([(e / 10) * (1 - 0.9 ** (e // 2)) / 0.1 for e in (6, 8, 10)])
     assert h["k_step"] == pytest.approx(want) and h["updates_by_t_max"] == 5
     assert h["q_tot"] == 5.0 and h["cut_return"] == 1.0 and math.isnan(h["continued_value"])
+    # a window of steps: t_env 20 and 40 -> episodes 2, 4 -> k = 1, 2
+    h = target_horizon(run, 20, 60)
+    assert h["k_step"] == pytest.approx(np.mean([(e / 10) * (1 - 0.9 ** (e // 2)) / 0.1 for e in (2, 4)]))
+    assert math.isnan(target_horizon(run, 200)["k_step"])  # no test round in the window
 
 
 def test_reward_blocks():

@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
-from res_core.app.report.aggregate import Run, second_half_values
+from res_core.app.report.aggregate import Run, window_values
 
 __all__ = ["k_step_value", "target_horizon"]
 
@@ -19,8 +19,9 @@ def k_step_value(mean_reward: np.ndarray, gamma: float, k: np.ndarray) -> np.nda
     return mean_reward * (1.0 - gamma ** k) / (1.0 - gamma)
 
 
-def target_horizon(run: Run) -> dict[str, Any]:
-    """For one run, over its test rounds in the second half of training (t_env >= t_max / 2).
+def target_horizon(run: Run, start: Optional[float] = None, stop: float = math.inf) -> dict[str, Any]:
+    """For one run, over its test rounds at ``start`` <= t_env < ``stop`` (default: the second half
+    of training, t_env >= t_max / 2).
 
     A frozen target network backs the value up by one Bellman step per target period: after k
     target updates a team earning r̄ per step is valued at most at about the k-step value, not the
@@ -35,8 +36,9 @@ def target_horizon(run: Run) -> dict[str, Any]:
     x, ret = run.series("test_return_mean")  # (rounds,)
     k = np.floor(x / steps_per_episode) // period  # target updates before each test round
     reach = k_step_value(ret / steps_per_episode, gamma, k)  # (rounds,)
-    half = (run.t_max or run.t_env) / 2
-    q, cut, value = (second_half_values([run], key)[0] for key in ("q_estimate", "true_return", "true_value"))
+    start = (run.t_max or run.t_env) / 2 if start is None else start
+    inside = (x >= start) & (x < stop)  # (rounds,)
+    q, cut, value = (window_values([run], key, start, stop)[0] for key in ("q_estimate", "true_return", "true_value"))
     return {"algo": run.algo, "seed": run.seed, "env": run.env, "updates_by_t_max": int(((run.t_max or run.t_env) / steps_per_episode) // period),
-            "q_tot": q, "k_step": float(np.mean(reach[x >= half])) if np.any(x >= half) else math.nan,
+            "q_tot": q, "k_step": float(np.mean(reach[inside])) if np.any(inside) else math.nan,
             "cut_return": cut, "continued_value": value}
