@@ -13,7 +13,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from res_core.app.report.aggregate import Collection, Curve, Run, curve, groups, normalized_return_curves
-from res_core.app.report.labels import ABLATION, label, method_key, task_label
+from res_core.app.report.labels import ABLATION, arm_preset, label, method_key, task_label
 from res_core.app.report.stats import level_text
 from res_core.app.metrics import TRUE_RETURN_LABEL, TRUE_VALUE_LABEL
 
@@ -128,7 +128,8 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
             q = curve(rs, "q_estimate", confidence, smooth=smooth)
             _band(cut_ax, q, colors[a], "estimate Q_tot")
             _band(cut_ax, curve(rs, "true_return", confidence, smooth=smooth), "black", TRUE_RETURN_LABEL, ls="--", lw=1.3)
-            head = f"{label(a)}, {task_label(env)}"
+            # an arm's settings make its label long: the task on a line of its own
+            head = f"{label(a)}{', ' if arm_preset(a) == a else chr(10)}{task_label(env)}"
             seeds = f"(n={len(rs)}, {level_text(confidence)} CI)"
             cut_ax.set_title(f"{head} {seeds}", fontsize=9)
             _continued_panel(continued_ax, rs, q, colors[a], confidence, smooth)
