@@ -1,0 +1,82 @@
+#!/usr/bin/env python
+"""Predator-prey at the paper's budget, by fifth of the run and at the three stages, from the
+committed metrics.
+
+    python docs/results/paper/budget/by_fifth.py [SWEEP_DIR]     # from the repository's root
+
+SWEEP_DIR defaults to docs/results/paper/budget/sweep (QMIX and RES-QMIX, 3 seeds x 5 M steps).
+Two tables, each cell the mean ± 95 % t-interval half-width over seeds (n seeds), the differences
+RES-QMIX − QMIX as Welch intervals:
+
+1. per fifth of the run, [k T/5, (k+1) T/5) with T = the runs' t_max, each seed's mean over the
+   test rounds (or, for the training return, the logged rows) inside it: the greedy test return,
+   the ε-greedy training return, the bias against the cut return (Q_tot minus the discounted
+   return cut at the 25-step limit) and against the continued value (the same greedy episodes
+   continued 458 steps past the limit, measured every 5th test round);
+2. at each stage S of 1 M, 2.5 M and 5 M steps, over the test rounds of (S − 200k, S]: Q_tot next
+   to the k-step value, the value k target updates can have backed up (r̄ (1 − γ^k)/(1 − γ),
+   res_core.app.analysis.horizon.target_horizon), the cut return and the continued value.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from res_core.app.analysis.horizon import target_horizon
+from res_core.app.report import collect, groups, label, mean_ci, welch_diff_ci, window_values
+
+SWEEP = Path("docs/results/paper/budget/sweep")
+METHODS = ["qmix", "res_qmix"]
+KEYS = {"test_return_mean": "greedy test return", "return_mean": "training return (ε-greedy)",
+        "bias": "bias vs the cut return", "bias_value": "bias vs the continued value"}
+STAGES = [1_000_000, 2_500_000, 5_000_000]
+STAGE_WINDOW = 200_000
+HORIZON_KEYS = {"q_tot": "Q_tot", "k_step": "k-step value", "cut_return": "cut return",
+                "continued_value": "continued value"}
+
+
+def cell(values: list[float]) -> str:
+    m, h, n = mean_ci(values, 0.95)
+    return f"{m:+.2f} ± {h:.2f} (n={n})" if n else "-"
+
+
+def diff(a: list[float], b: list[float]) -> str:
+    d, h = welch_diff_ci(a, b, 0.95)
+    verdict = "distinguishable" if abs(d) > h else "not distinguishable"
+    return f"{d:+.2f} ± {h:.2f}, {verdict}"
+
+
+def fifths_table(methods: dict) -> list[str]:
+    t_max = max(r.t_max or r.t_env for rs in methods.values() for r in rs)
+    bounds = [(k * t_max / 5, (k + 1) * t_max / 5 if k < 4 else float("inf")) for k in range(5)]
+    heads = [f"{int(lo / 1000)}k–{int(min(hi, t_max) / 1000)}k" for lo, hi in bounds]
+    out = ["| quantity | method | " + " | ".join(heads) + " |", "|---|---|" + "---|" * 5]
+    for key, name in KEYS.items():
+        per = {m: [window_values(methods[m], key, lo, hi) for lo, hi in bounds] for m in METHODS}
+        for m in METHODS:
+            out.append(f"| {name} | {label(m)} | " + " | ".join(cell(v) for v in per[m]) + " |")
+        out.append(f"| {name} | RES-QMIX − QMIX | "
+                   + " | ".join(diff(a, b) for a, b in zip(per["res_qmix"], per["qmix"])) + " |")
+    return out
+
+
+def stages_table(methods: dict) -> list[str]:
+    out = ["| stage | method | " + " | ".join(HORIZON_KEYS.values()) + " |", "|---|---|" + "---|" * len(HORIZON_KEYS)]
+    for stage in STAGES:
+        for m in METHODS:
+            rows = [target_horizon(r, stage - STAGE_WINDOW + 1, stage + 1) for r in methods[m]]
+            out.append(f"| {stage / 1e6:g} M | {label(m)} | "
+                       + " | ".join(cell([row[k] for row in rows]) for k in HORIZON_KEYS) + " |")
+    return out
+
+
+def main() -> None:
+    sweep = Path(sys.argv[1]) if len(sys.argv) > 1 else SWEEP
+    methods = groups(collect([sweep]).runs)["predator_prey"]
+    print("\n".join(fifths_table(methods)))
+    print()
+    print("\n".join(stages_table(methods)))
+
+
+if __name__ == "__main__":
+    main()
