@@ -459,9 +459,10 @@ def normalized_return_curves(runs: Sequence[Run], confidence: float = 0.95, key:
 
 
 def final_table(col: Collection, confidence: float, window: int = 1) -> list[dict[str, Any]]:
-    """One row per (task, arm), naming both (``arm``) and its preset (``algo``): for every key of :data:`TABLE_KEYS`, ``row[key]`` = (mean,
-    half-width, n) of :func:`final_values` over the seeds and ``row[key + "_2nd_half"]`` the same of
-    :func:`second_half_values` (``mean_ci`` at ``confidence``; runs without the key are left out, so
+    """One row per (task, arm), naming the arm (``arm``) and its preset (``algo``): for every key of
+    :data:`TABLE_KEYS`, ``row[key]`` = (mean, half-width, n) of :func:`final_values` over the seeds
+    and ``row[key + "_2nd_half"]`` the same of :func:`second_half_values` (``mean_ci`` at
+    ``confidence``; runs without the key are left out, so
     n counts the seeds that have it: 0 when no run of the group logged ``true_value``; the seeds
     whose value was non-finite are in ``row[key + "_non_finite"]``), plus
     ``n_true_value`` (seeds with a true_value) and ``no_true_value`` ({seed: why} for the others)."""
