@@ -89,6 +89,8 @@ def trained_runs(tmp_path_factory) -> Path:
                  target_update_interval=2, progress=False)
     train(resolve(TrainConfig(env="predator_prey", algo="res_qmix", batch_size_run=2, out=str(root / "pp"), **small)),
           plots=False)
+    train(resolve(TrainConfig(env="predator_prey", algo="res_qmix", res_beta=5.0, batch_size_run=2,
+                              out=str(root / "pp_sharp"), **small)), plots=False)
     small["true_value_horizon"] = 0
     train(resolve(TrainConfig(env_suite="mpe2", env="covert_communication", algo="qmix", out=str(root / "cc"), **small)),
           plots=False)
@@ -99,7 +101,11 @@ def test_res_analyze_on_a_sweep(trained_runs, capsys):
     assert res_analyze_main([str(trained_runs), "--episodes", "4", "--extra", "50"]) == 0
     out = capsys.readouterr().out
     assert "## Q_tot against the k-step value" in out and "## The softmax over the greedy subspace" in out
-    assert "| RES-QMIX s0 (predator-prey, t_env 100) | restart | team reward per step |" in out
+    # the two RES-QMIX runs differ in beta: each table names them by arm
+    assert "| RES-QMIX [res_beta=0.05] s0 (predator-prey, t_env 100) | restart | team reward per step |" in out
+    assert "| RES-QMIX [res_beta=5.0] s0 (predator-prey, t_env 100) | restart | team reward per step |" in out
+    assert "| RES-QMIX [res_beta=5.0] s0 (predator-prey, t_env 100) | 5 | 15 |" in out
+    assert "| RES-QMIX [res_beta=0.05] s0 (predator-prey, t_env 100) | 2 |" in out  # --horizon: 2 target updates by t_max
     assert "| QMIX s0 (covert communication, t_env 100) | 0.05 | 8 |" in out  # n·K = 2 x 4
     assert "Skipped: " in out and "mpe2 episodes cannot run past their limit" in out
 

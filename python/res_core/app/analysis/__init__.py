@@ -23,12 +23,24 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from res_core.app.metrics import preset_label, task_label
+from res_core.app.report.labels import label
 
 __all__ = ["res_analyze_main", "softmax_table", "continuation_table", "horizon_table"]
 
 
-def _run_name(row: dict) -> str:
-    return f"{preset_label(row['algo'])} s{row['seed']} ({task_label(row['env'])}, t_env {row.get('t_env', '?')})"
+def _run_name(row: dict, arm: Optional[str] = None) -> str:
+    """'RES-QMIX [res_beta=0.5] s0 (predator-prey, t_env 1000000)': the run's arm among the runs
+    analysed together (res-report's arms), else its preset."""
+    name = label(arm) if arm else preset_label(row["algo"])
+    return f"{name} s{row['seed']} ({task_label(row['env'])}, t_env {row.get('t_env', '?')})"
+
+
+def _arms(run_dirs: Sequence[Path]) -> dict[Path, str]:
+    """{resolved run directory: its arm} over the runs analysed together, so that runs of one preset
+    with different settings (two betas) are told apart; runs without metrics have none."""
+    from res_core.app.report.aggregate import collect
+
+    return {r.dir: r.arm for r in collect(list(run_dirs)).runs}
 
 
 def _f(v: float, nd: int = 2) -> str:
@@ -41,9 +53,10 @@ def softmax_table(run_dirs: Sequence[Path], n_episodes: int, beta: Optional[floa
 
     lines = ["| run | beta | joint actions n·K | Q_tot spread (max − min) | largest weight | effective joint actions "
              "| max Q_tot − softmax mean |", "|---|---|---|---|---|---|---|"]
+    arms = _arms(run_dirs)
     for d in run_dirs:
         s = softmax_weights(d, n_episodes, beta)
-        lines.append(f"| {_run_name(s)} | {s['beta']:g} | {s['joint']} | {_f(s['spread'])} | {s['w_max']:.3f} "
+        lines.append(f"| {_run_name(s, arms.get(Path(d).resolve()))} | {s['beta']:g} | {s['joint']} | {_f(s['spread'])} | {s['w_max']:.3f} "
                      f"| {_f(s['effective'])} | {_f(s['taken_off'])} |")
     return lines
 
@@ -53,9 +66,10 @@ def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: i
     from res_core.app.analysis.continuation import continuation_blocks
 
     rows, skipped = [], []
+    arms = _arms(run_dirs)
     for d in run_dirs:
         try:
-            rows.extend(continuation_blocks(d, n_episodes, extra_steps))
+            rows.extend({**row, "arm": arms.get(Path(d).resolve())} for row in continuation_blocks(d, n_episodes, extra_steps))
         except ValueError as e:  # a suite whose episodes stop at the limit
             skipped.append(str(e))
     if not rows:
@@ -64,7 +78,7 @@ def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: i
     lines = [f"| run | recurrent state | quantity | {' | '.join(f'block {k}' for k in range(n))} |",
              "|---|---|---|" + "---|" * n]
     for r in rows:
-        lines.append(f"| {_run_name(r)} | {r['recurrent']} | {r['quantity']} | " + " | ".join(_f(v) for v in r["blocks"]) + " |")
+        lines.append(f"| {_run_name(r, r['arm'])} | {r['recurrent']} | {r['quantity']} | " + " | ".join(_f(v) for v in r["blocks"]) + " |")
     return lines + [f"\nSkipped: {s}" for s in skipped]
 
 
@@ -75,9 +89,9 @@ def horizon_table(run_dirs: Sequence[Path]) -> list[str]:
 
     lines = ["| run | target updates by t_max | Q_tot | k-step value | cut return | continued value |",
              "|---|---|---|---|---|---|"]
-    for run in sorted(collect(list(run_dirs)).runs, key=lambda r: (r.env, r.algo, r.seed)):
+    for run in sorted(collect(list(run_dirs)).runs, key=lambda r: (r.env, r.arm, r.seed)):
         h = target_horizon(run)
-        lines.append(f"| {_run_name({**h, 't_env': run.t_env})} | {h['updates_by_t_max']} | {_f(h['q_tot'], 1)} "
+        lines.append(f"| {_run_name({**h, 't_env': run.t_env}, run.arm)} | {h['updates_by_t_max']} | {_f(h['q_tot'], 1)} "
                      f"| {_f(h['k_step'], 1)} | {_f(h['cut_return'], 1)} | {_f(h['continued_value'], 1)} |")
     return lines
 
