@@ -128,8 +128,8 @@ def fig_value_estimates(col: Collection, path: Path, confidence: float, log_scal
             q = curve(rs, "q_estimate", confidence, smooth=smooth)
             _band(cut_ax, q, colors[a], "estimate Q_tot")
             _band(cut_ax, curve(rs, "true_return", confidence, smooth=smooth), "black", TRUE_RETURN_LABEL, ls="--", lw=1.3)
-            # an arm's settings make its label long: the task on a line of its own
-            head = f"{label(a)}{', ' if arm_preset(a) == a else chr(10)}{task_label(env)}"
+            sep = ", " if arm_preset(a) == a else "\n"  # an arm's settings make its label long: the task below it
+            head = f"{label(a)}{sep}{task_label(env)}"
             seeds = f"(n={len(rs)}, {level_text(confidence)} CI)"
             cut_ax.set_title(f"{head} {seeds}", fontsize=9)
             _continued_panel(continued_ax, rs, q, colors[a], confidence, smooth)
