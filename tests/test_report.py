@@ -277,6 +277,21 @@ def test_mean_ci_and_welch_at_other_levels_hand_computed():
     assert h == pytest.approx(t_closed_form(0.95, 2) * math.sqrt(2), rel=1e-12)
 
 
+
+def test_interval_texts_hand_computed():
+    # [1, 2, 6]: mean 3, s^2 = 7: half = t(0.975, 2) sqrt(7 / 3) = 4.303 * 1.528 = 6.57
+    half = t_closed_form(0.975, 2) * math.sqrt(7 / 3)
+    assert report.mean_ci_text([1.0, 2.0, 6.0, float("nan")]) == f"+3.00 ± {half:.2f} (n=3)" == "+3.00 ± 6.57 (n=3)"
+    assert report.mean_ci_text([-4.0]) == "-4.00 (n=1)"
+    assert report.mean_ci_text([None, float("nan")]) == "-"
+    # Welch [0, 2] - [5, 7]: d = -5, half = t(0.975, 2) sqrt(2) = 6.09: the interval contains 0
+    half = t_closed_form(0.975, 2) * math.sqrt(2)
+    assert report.diff_ci_text([0.0, 2.0], [5.0, 7.0]) == f"-5.00 ± {half:.2f}, not distinguishable"
+    assert report.diff_ci_text([0.0, 2.0], [15.0, 17.0]) == f"-15.00 ± {half:.2f}, distinguishable"
+    assert report.diff_ci_text([0.0, 2.0], [15.0, 17.0], verdict=False) == f"-15.00 ± {half:.2f}"
+    assert report.diff_ci_text([0.0, 2.0], [15.0], nd=1) == "-14.0, no interval"
+    assert report.diff_ci_text([], [1.0, 2.0]) == "no data"
+
 @pytest.mark.slow
 def test_report_text_follows_the_confidence_level(sweep_dir):
     assert res_report_main([str(sweep_dir), "--confidence", "0.9"]) == 0

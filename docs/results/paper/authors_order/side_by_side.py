@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from res_core.app.report import collect, groups, label, mean_ci, second_half_values, task_label, welch_diff_ci
+from res_core.app.report import collect, diff_ci_text, groups, label, mean_ci_text, second_half_values, task_label
 
 RESULTS = Path("docs/results/paper")
 TASKS = ["physical_deception", "covert_communication"]
@@ -48,10 +48,6 @@ def seed_values() -> dict[tuple[str, str, str, str], list[float]]:
     return out
 
 
-def fmt(mean: float, half: float) -> str:
-    return f"{mean:+.2f} ± {half:.2f}"
-
-
 def main() -> None:
     v = seed_values()
     print("| task | method | quantity | by role | authors' order | authors − by role |")
@@ -59,17 +55,15 @@ def main() -> None:
     for task in TASKS:
         for method in METHODS:
             for key, name in KEYS.items():
-                cells = []
-                for order in ORDERS:
-                    mean, half, n = mean_ci(v[task, order, method, key])
-                    cells.append(fmt(mean, half) + f" (n={n})")
-                diff = fmt(*welch_diff_ci(v[task, "authors", method, key], v[task, "by_role", method, key]))
+                cells = [mean_ci_text(v[task, order, method, key]) for order in ORDERS]
+                diff = diff_ci_text(v[task, "authors", method, key], v[task, "by_role", method, key], verdict=False)
                 print(f"| {task_label(task)} | {label(method)} | {name} | {cells[0]} | {cells[1]} | {diff} |")
     print("\n| task | quantity | RES-QMIX − QMIX, by role | RES-QMIX − QMIX, authors' order |")
     print("|---|---|---|---|")
     for task in TASKS:
         for key, name in KEYS.items():
-            cells = [fmt(*welch_diff_ci(v[task, order, "res_qmix", key], v[task, order, "qmix", key])) for order in ORDERS]
+            cells = [diff_ci_text(v[task, order, "res_qmix", key], v[task, order, "qmix", key], verdict=False)
+                     for order in ORDERS]
             print(f"| {task_label(task)} | {name} | {cells[0]} | {cells[1]} |")
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from res_core.app.analysis.horizon import target_horizon
-from res_core.app.report import collect, groups, label, mean_ci, second_half_values, welch_diff_ci
+from res_core.app.report import collect, diff_ci_text, groups, label, mean_ci_text, second_half_values
 
 HERE = Path("docs/results/paper/beta")
 SWEEPS = [HERE / "beta0.5" / "sweep", HERE / "beta5" / "sweep", Path("docs/results/paper/budget/stage_1M/sweep")]
@@ -38,11 +38,6 @@ def seed_values(runs) -> dict[str, list[float]]:
     return out
 
 
-def cell(values: list[float]) -> str:
-    m, h, n = mean_ci(values, 0.95)
-    return f"{m:+.2f} ± {h:.2f} (n={n})"
-
-
 def main() -> None:
     arms = groups(collect(SWEEPS).runs)["predator_prey"]
     values = {arm: seed_values(runs) for arm, runs in arms.items()}
@@ -50,9 +45,8 @@ def main() -> None:
     print("|---|---|---|---|")
     for quantity in values[BASE]:
         for arm, v in values.items():
-            d, h = welch_diff_ci(v[quantity], values[BASE][quantity], 0.95)
-            diff = "" if arm == BASE else f"{d:+.2f} ± {h:.2f}, {'distinguishable' if abs(d) > h else 'not distinguishable'}"
-            print(f"| {quantity} | {label(arm)} | {cell(v[quantity])} | {diff} |")
+            diff = "" if arm == BASE else diff_ci_text(v[quantity], values[BASE][quantity])
+            print(f"| {quantity} | {label(arm)} | {mean_ci_text(v[quantity])} | {diff} |")
 
 
 if __name__ == "__main__":

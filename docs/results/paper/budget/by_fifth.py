@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 from res_core.app.analysis.horizon import target_horizon
-from res_core.app.report import collect, groups, label, mean_ci, welch_diff_ci, window_values
+from res_core.app.report import collect, diff_ci_text, groups, label, mean_ci_text, window_values
 
 SWEEP = Path("docs/results/paper/budget/sweep")
 METHODS = ["qmix", "res_qmix"]
@@ -35,17 +35,6 @@ HORIZON_KEYS = {"q_tot": "Q_tot", "k_step": "k-step value", "cut_return": "cut r
                 "continued_value": "continued value"}
 
 
-def cell(values: list[float]) -> str:
-    m, h, n = mean_ci(values, 0.95)
-    return f"{m:+.2f} ± {h:.2f} (n={n})" if n else "-"
-
-
-def diff(a: list[float], b: list[float]) -> str:
-    d, h = welch_diff_ci(a, b, 0.95)
-    verdict = "distinguishable" if abs(d) > h else "not distinguishable"
-    return f"{d:+.2f} ± {h:.2f}, {verdict}"
-
-
 def fifths_table(methods: dict) -> list[str]:
     t_max = max(r.t_max or r.t_env for rs in methods.values() for r in rs)
     bounds = [(k * t_max / 5, (k + 1) * t_max / 5 if k < 4 else float("inf")) for k in range(5)]
@@ -54,9 +43,9 @@ def fifths_table(methods: dict) -> list[str]:
     for key, name in KEYS.items():
         per = {m: [window_values(methods[m], key, lo, hi) for lo, hi in bounds] for m in METHODS}
         for m in METHODS:
-            out.append(f"| {name} | {label(m)} | " + " | ".join(cell(v) for v in per[m]) + " |")
+            out.append(f"| {name} | {label(m)} | " + " | ".join(mean_ci_text(v) for v in per[m]) + " |")
         out.append(f"| {name} | RES-QMIX − QMIX | "
-                   + " | ".join(diff(a, b) for a, b in zip(per["res_qmix"], per["qmix"])) + " |")
+                   + " | ".join(diff_ci_text(a, b) for a, b in zip(per["res_qmix"], per["qmix"])) + " |")
     return out
 
 
@@ -66,7 +55,7 @@ def stages_table(methods: dict) -> list[str]:
         for m in METHODS:
             rows = [target_horizon(r, stage - STAGE_WINDOW + 1, stage + 1) for r in methods[m]]
             out.append(f"| {stage / 1e6:g} M | {label(m)} | "
-                       + " | ".join(cell([row[k] for row in rows]) for k in HORIZON_KEYS) + " |")
+                       + " | ".join(mean_ci_text([row[k] for row in rows]) for k in HORIZON_KEYS) + " |")
     return out
 
 

@@ -58,10 +58,12 @@ from res_core.app.report.aggregate import (Collection, Curve, DirFiles, Run, ali
                                        second_half_values, smooth_series, window_values)
 from res_core.app.report.labels import label, task_label
 from res_core.app.report.markdown import FIG_DIR, REPORT, write_report
-from res_core.app.report.stats import level_text, mean_ci, quantile_text, t_cdf, t_quantile, welch_diff_ci
+from res_core.app.report.stats import (diff_ci_text, level_text, mean_ci, mean_ci_text, quantile_text, t_cdf,
+                                     t_quantile, welch_diff_ci)
 
-__all__ = ["Collection", "Curve", "DirFiles", "Run", "align", "collect", "curve", "final_table", "final_values",
-           "groups", "label", "level_text", "load_run", "mean_ci", "normalized_return_curves", "quantile_text",
+__all__ = ["Collection", "Curve", "DirFiles", "Run", "align", "collect", "curve", "diff_ci_text", "final_table",
+           "final_values", "groups", "label", "level_text", "load_run", "mean_ci", "mean_ci_text",
+           "normalized_return_curves", "quantile_text",
            "read_dir_files", "res_report_main", "second_half_values", "smooth_series", "t_cdf", "t_quantile",
            "task_label", "welch_diff_ci", "window_values", "write_report", "FIG_DIR", "REPORT"]
 

@@ -86,3 +86,32 @@ def welch_diff_ci(a: Sequence[float], b: Sequence[float], confidence: float = 0.
         return d, 0.0
     df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
     return d, t_quantile(two_sided_quantile(confidence), df) * se
+
+
+def mean_ci_text(values: Sequence[float], confidence: float = 0.95, nd: int = 2) -> str:
+    """The mean of the finite ``values`` and its t-interval (:func:`mean_ci`) as a table cell:
+    '+m ± h (n=N)' with ``nd`` decimals and the sign always written; '+m (n=1)' for one value;
+    '-' for none."""
+    m, h, n = mean_ci(values, confidence)
+    if n == 0:
+        return "-"
+    if not np.isfinite(h):
+        return f"{m:+.{nd}f} (n={n})"
+    return f"{m:+.{nd}f} ± {h:.{nd}f} (n={n})"
+
+
+def diff_ci_text(a: Sequence[float], b: Sequence[float], confidence: float = 0.95, nd: int = 2,
+                 verdict: bool = True) -> str:
+    """mean(a) - mean(b) and its Welch half-width (:func:`welch_diff_ci`) as '+d ± h', followed, when
+    ``verdict``, by ', distinguishable' where the interval excludes 0 (|d| > h) and
+    ', not distinguishable' where it contains 0. 'no data' when a side has no finite value;
+    '+d, no interval' when a side has one."""
+    d, h = welch_diff_ci(a, b, confidence)
+    if not np.isfinite(d):
+        return "no data"
+    if not np.isfinite(h):
+        return f"{d:+.{nd}f}, no interval"
+    text = f"{d:+.{nd}f} ± {h:.{nd}f}"
+    if not verdict:
+        return text
+    return text + (", distinguishable" if abs(d) > h else ", not distinguishable")
