@@ -5,7 +5,7 @@ committed metrics.
     python docs/results/paper/budget/by_fifth.py [SWEEP_DIR]     # from the repository's root
 
 SWEEP_DIR defaults to docs/results/paper/budget/sweep (QMIX and RES-QMIX, 3 seeds x 5 M steps).
-Two tables, each cell the mean ± 95 % t-interval half-width over seeds (n seeds), the differences
+Two tables and per-seed lines, each cell the mean ± 95 % t-interval half-width over seeds (n seeds), the differences
 RES-QMIX − QMIX as Welch intervals:
 
 1. per fifth of the run, [k T/5, (k+1) T/5) with T = the runs' t_max, each seed's mean over the
@@ -15,10 +15,14 @@ RES-QMIX − QMIX as Welch intervals:
    continued 458 steps past the limit, measured every 5th test round);
 2. at each stage S of 1 M, 2.5 M and 5 M steps, over the test rounds of (S − 200k, S]: Q_tot next
    to the k-step value, the value k target updates can have backed up (r̄ (1 − γ^k)/(1 − γ),
-   res_core.app.analysis.horizon.target_horizon), the cut return and the continued value.
+   res_core.app.analysis.horizon.target_horizon), the cut return and the continued value;
+3. per seed, the bias against the cut return by fifth and its growth from one fifth to the next,
+   the mean log growth of the last fifth over the fourth, and at 5 M Q_tot minus each baseline
+   (per-seed differences, so a one-sample interval).
 """
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -37,7 +41,7 @@ HORIZON_KEYS = {"q_tot": "Q_tot", "k_step": "k-step value", "cut_return": "cut r
 
 def fifths_table(methods: dict) -> list[str]:
     t_max = max(r.t_max or r.t_env for rs in methods.values() for r in rs)
-    bounds = [(k * t_max / 5, (k + 1) * t_max / 5 if k < 4 else float("inf")) for k in range(5)]
+    bounds = fifth_bounds(t_max)
     heads = [f"{int(lo / 1000)}k–{int(min(hi, t_max) / 1000)}k" for lo, hi in bounds]
     out = ["| quantity | method | " + " | ".join(heads) + " |", "|---|---|" + "---|" * 5]
     for key, name in KEYS.items():
@@ -59,12 +63,39 @@ def stages_table(methods: dict) -> list[str]:
     return out
 
 
+def fifth_bounds(t_max: float) -> list[tuple[float, float]]:
+    """[lo, hi) of the five fifths of a run of ``t_max`` steps (the last one open)."""
+    return [(k * t_max / 5, (k + 1) * t_max / 5 if k < 4 else float("inf")) for k in range(5)]
+
+
+def seed_lines(methods: dict) -> list[str]:
+    """Table 3 of the module docstring, as plain lines."""
+    out = []
+    for m in METHODS:
+        runs = sorted(methods[m], key=lambda r: r.seed)
+        per_seed = [[window_values([r], "bias", lo, hi)[0] for lo, hi in fifth_bounds(r.t_max or r.t_env)] for r in runs]
+        for r, b in zip(runs, per_seed):
+            growth = ", ".join(f"x{b2 / b1:.2f}" for b1, b2 in zip(b, b[1:])) if min(b) > 0 else "n/a (not all positive)"
+            out.append(f"{label(m)} s{r.seed}: bias by fifth {', '.join(f'{x:+.1f}' for x in b)}; growth {growth}")
+        if all(b[3] > 0 and b[4] > 0 for b in per_seed):
+            out.append(f"{label(m)}: log(last fifth / fourth) {mean_ci_text([math.log(b[4] / b[3]) for b in per_seed])}")
+        rows = [target_horizon(r, STAGES[-1] - STAGE_WINDOW + 1, STAGES[-1] + 1) for r in runs]
+        q_tot = ", ".join(f"{row['q_tot']:.1f}" for row in rows)
+        out.append(f"{label(m)} at 5 M: Q_tot per seed {q_tot}")
+        for key in ("k_step", "cut_return", "continued_value"):
+            out.append(f"{label(m)} at 5 M: Q_tot − {HORIZON_KEYS[key]} "
+                       f"{mean_ci_text([row['q_tot'] - row[key] for row in rows])}")
+    return out
+
+
 def main() -> None:
     sweep = Path(sys.argv[1]) if len(sys.argv) > 1 else SWEEP
     methods = groups(collect([sweep]).runs)["predator_prey"]
     print("\n".join(fifths_table(methods)))
     print()
     print("\n".join(stages_table(methods)))
+    print()
+    print("\n".join(seed_lines(methods)))
 
 
 if __name__ == "__main__":
