@@ -247,6 +247,77 @@ def overhead_rows(dtype: torch.dtype, quick: bool) -> list:
     return [dict(case=k, **t.as_dict()) for k, t in res.items()]
 
 
+def time_op(op: str, size_name: str, d: dict, t: int, a: argparse.Namespace, dtype: torch.dtype,
+            limits: tuple[float, float], timing: tuple[float, int, float]) -> tuple[list[dict], list[list]]:
+    """Time every variant of ``op`` at one size and thread count: (JSON rows, printed table lines).
+    ``limits``: the run's (wall, CPU-time) exp limit, used when the row's own probe failed;
+    ``timing``: (min_sample_s, rounds, budget_s) of time_row."""
+    lim, lim_cpu = limits
+    min_sample, rounds, budget = timing
+    size = SIZES[size_name]
+    rows, table = [], []
+    long_loop = op in RETURN_OPS and size["T"] > 25 and not a.compile_all
+    quick_skip = a.quick and op != "qmix_subspace_target"
+    variants = variants_for(op, d, not a.no_compile and not long_loop and not quick_skip)
+    skipped = {}
+    if quick_skip and not a.no_compile:
+        skipped["reference compiled"] = "not run with --quick"
+    elif long_loop and not a.no_compile:
+        skipped["reference compiled"] = (f"not run: compiling the {size['T']}-step unrolled loop takes 20-35 s "
+                                         "here (--compile-all runs it)")
+    if op == "qmix_subspace_target" and not d["authors"]:
+        skipped["authors loop (2nK mixer calls)"] = ("not run with --quick" if a.quick else
+                                                     "not run at this size by default (see --authors-large)")
+    if op == "qmix_subspace_target":
+        # the exp limit again, interleaved with this row's variants, so that the kernel's
+        # fraction of it holds even when the shared machine changes speed during the run
+        variants[EXP_PROBE] = exp_probe(dtype)
+    outputs = {}
+    res = time_row(variants, min_sample_s=min_sample, rounds=rounds, budget_s=budget, outputs=outputs)
+    outputs.pop(EXP_PROBE, None)
+    probe = res.pop(EXP_PROBE, None)
+    row_lim = EXP_PROBE_N / probe.median if probe is not None and probe.median else lim
+    row_lim_cpu = EXP_PROBE_N / probe.cpu_median if probe is not None and probe.cpu_median else lim_cpu
+    notes = check_agreement(outputs, dtype)
+    for name, why in skipped.items():
+        notes.setdefault(name, why)
+    base = res["rust"].median
+    pipe = res.get("pipeline (hypernets once + rust)")
+    for name in skipped:
+        res.setdefault(name, Timing())
+    for name, tm in res.items():
+        row = dict(threads=t, size=size_name, op=op, variant=name, **{k: size[k] for k in ("B", "T", "n", "K", "E")},
+                   dtype=a.dtype, ratio_to_rust=(tm.median / base) if tm.median and base else None, **tm.as_dict())
+        row["note"] = notes.get(name) or tm.error
+        if name.startswith("authors") and pipe is not None and pipe.median and tm.median:
+            row["ratio_to_pipeline"] = tm.median / pipe.median
+        if op == "qmix_subspace_target" and name == "rust" and tm.median:
+            evals = elu_evals(d, size["E"])
+            row["elu_evals"] = evals
+            row["elu_per_s_per_thread"] = evals / tm.median / t
+            row["exp_limit_in_row"] = row_lim
+            row["fraction_of_exp_limit"] = row["elu_per_s_per_thread"] / row_lim
+            if tm.cpu_median:
+                row["elu_per_cpu_s"] = evals / tm.cpu_median
+                row["cpu_fraction_of_exp_limit"] = row["elu_per_cpu_s"] / row_lim_cpu
+        rows.append(row)
+        extra = ""
+        if "fraction_of_exp_limit" in row:
+            extra = (f"{row['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread = {100 * row['fraction_of_exp_limit']:.0f}% of "
+                     f"the limit ({row_lim / 1e9:.2f} G exp/s in this row; CPU time: "
+                     f"{100 * row.get('cpu_fraction_of_exp_limit', 0):.0f}%)")
+        if "ratio_to_pipeline" in row:
+            extra = f"{fmt_ratio(row['ratio_to_pipeline'])} vs pipeline"
+        compile_t = fmt_time(tm.first_call) if "compiled" in name else ""
+        cbase = res["rust"].cpu_median
+        row["cpu_ratio_to_rust"] = (tm.cpu_median / cbase) if tm.cpu_median and cbase else None
+        table.append([op, size_name, name, fmt_time(tm.median),
+                      f"{fmt_time(tm.p25)}..{fmt_time(tm.p75)}" if tm.median else "-",
+                      fmt_ratio(row["ratio_to_rust"]), fmt_time(tm.cpu_median), fmt_ratio(row["cpu_ratio_to_rust"]),
+                      compile_t, extra or (row["note"] or "")])
+    return rows, table
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="MPE and SMAC-like sizes, fewer rounds (~30-60 s)")
@@ -291,65 +362,9 @@ def main(argv=None) -> int:
             d = make_data(size, dtype)
             d["authors"] = (size_name != "large" or a.authors_large) and not (a.quick and size_name == "smac")
             for op in ops:
-                long_loop = op in RETURN_OPS and size["T"] > 25 and not a.compile_all
-                quick_skip = a.quick and op != "qmix_subspace_target"
-                variants = variants_for(op, d, not a.no_compile and not long_loop and not quick_skip)
-                skipped = {}
-                if quick_skip and not a.no_compile:
-                    skipped["reference compiled"] = "not run with --quick"
-                elif long_loop and not a.no_compile:
-                    skipped["reference compiled"] = (f"not run: compiling the {size['T']}-step unrolled loop takes 20-35 s "
-                                                     "here (--compile-all runs it)")
-                if op == "qmix_subspace_target" and not d["authors"]:
-                    skipped["authors loop (2nK mixer calls)"] = ("not run with --quick" if a.quick else
-                                                                 "not run at this size by default (see --authors-large)")
-                if op == "qmix_subspace_target":
-                    # the exp limit again, interleaved with this row's variants, so that the kernel's
-                    # fraction of it holds even when the shared machine changes speed during the run
-                    variants[EXP_PROBE] = exp_probe(dtype)
-                outputs = {}
-                res = time_row(variants, min_sample_s=min_sample, rounds=rounds, budget_s=budget, outputs=outputs)
-                outputs.pop(EXP_PROBE, None)
-                probe = res.pop(EXP_PROBE, None)
-                row_lim = EXP_PROBE_N / probe.median if probe is not None and probe.median else lim
-                row_lim_cpu = EXP_PROBE_N / probe.cpu_median if probe is not None and probe.cpu_median else lim_cpu
-                notes = check_agreement(outputs, dtype)
-                for name, why in skipped.items():
-                    notes.setdefault(name, why)
-                base = res["rust"].median
-                pipe = res.get("pipeline (hypernets once + rust)")
-                for name in skipped:
-                    res.setdefault(name, Timing())
-                for name, tm in res.items():
-                    row = dict(threads=t, size=size_name, op=op, variant=name, **{k: size[k] for k in ("B", "T", "n", "K", "E")},
-                               dtype=a.dtype, ratio_to_rust=(tm.median / base) if tm.median and base else None, **tm.as_dict())
-                    row["note"] = notes.get(name) or tm.error
-                    if name.startswith("authors") and pipe is not None and pipe.median and tm.median:
-                        row["ratio_to_pipeline"] = tm.median / pipe.median
-                    if op == "qmix_subspace_target" and name == "rust" and tm.median:
-                        evals = elu_evals(d, size["E"])
-                        row["elu_evals"] = evals
-                        row["elu_per_s_per_thread"] = evals / tm.median / t
-                        row["exp_limit_in_row"] = row_lim
-                        row["fraction_of_exp_limit"] = row["elu_per_s_per_thread"] / row_lim
-                        if tm.cpu_median:
-                            row["elu_per_cpu_s"] = evals / tm.cpu_median
-                            row["cpu_fraction_of_exp_limit"] = row["elu_per_cpu_s"] / row_lim_cpu
-                    rows.append(row)
-                    extra = ""
-                    if "fraction_of_exp_limit" in row:
-                        extra = (f"{row['elu_per_s_per_thread'] / 1e9:.2f} G elu/s/thread = {100 * row['fraction_of_exp_limit']:.0f}% of "
-                                 f"the limit ({row_lim / 1e9:.2f} G exp/s in this row; CPU time: "
-                                 f"{100 * row.get('cpu_fraction_of_exp_limit', 0):.0f}%)")
-                    if "ratio_to_pipeline" in row:
-                        extra = f"{fmt_ratio(row['ratio_to_pipeline'])} vs pipeline"
-                    compile_t = fmt_time(tm.first_call) if "compiled" in name else ""
-                    cbase = res["rust"].cpu_median
-                    row["cpu_ratio_to_rust"] = (tm.cpu_median / cbase) if tm.cpu_median and cbase else None
-                    table.append([op, size_name, name, fmt_time(tm.median),
-                                  f"{fmt_time(tm.p25)}..{fmt_time(tm.p75)}" if tm.median else "-",
-                                  fmt_ratio(row["ratio_to_rust"]), fmt_time(tm.cpu_median), fmt_ratio(row["cpu_ratio_to_rust"]),
-                                  compile_t, extra or (row["note"] or "")])
+                op_rows, op_table = time_op(op, size_name, d, t, a, dtype, (lim, lim_cpu), (min_sample, rounds, budget))
+                rows += op_rows
+                table += op_table
         print(f"\n## threads = {t} (torch and res_core)\n")
         print_table(["op", "size", "variant", "median", "p25..p75", "x rust", "cpu", "cpu x rust", "compile", "note"], table)
         overhead += [dict(threads=t, **o) for o in overhead_rows(dtype, a.quick)]
