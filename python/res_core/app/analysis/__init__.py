@@ -47,13 +47,15 @@ def _f(v: float, nd: int = 2) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
 
 
-def softmax_table(run_dirs: Sequence[Path], n_episodes: int, beta: Optional[float]) -> list[str]:
-    """Markdown lines: one row per run of ``softmax.softmax_weights``."""
+def softmax_table(run_dirs: Sequence[Path], n_episodes: int, beta: Optional[float],
+                  arms: Optional[dict[Path, str]] = None) -> list[str]:
+    """Markdown lines: one row per run of ``softmax.softmax_weights``; ``arms`` as from ``_arms``
+    (default: the arms among ``run_dirs``)."""
     from res_core.app.analysis.softmax import softmax_weights
 
     lines = ["| run | beta | joint actions n·K | Q_tot spread (max − min) | largest weight | effective joint actions "
              "| max Q_tot − softmax mean |", "|---|---|---|---|---|---|---|"]
-    arms = _arms(run_dirs)
+    arms = _arms(run_dirs) if arms is None else arms
     for d in run_dirs:
         s = softmax_weights(d, n_episodes, beta)
         lines.append(f"| {_run_name(s, arms.get(Path(d).resolve()))} | {s['beta']:g} | {s['joint']} | {_f(s['spread'])} | {s['w_max']:.3f} "
@@ -61,12 +63,14 @@ def softmax_table(run_dirs: Sequence[Path], n_episodes: int, beta: Optional[floa
     return lines
 
 
-def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: int) -> list[str]:
-    """Markdown lines: the blocks of ``continuation.continuation_blocks`` for every run."""
+def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: int,
+                       arms: Optional[dict[Path, str]] = None) -> list[str]:
+    """Markdown lines: the blocks of ``continuation.continuation_blocks`` for every run; ``arms`` as
+    in ``softmax_table``."""
     from res_core.app.analysis.continuation import continuation_blocks
 
     rows, skipped = [], []
-    arms = _arms(run_dirs)
+    arms = _arms(run_dirs) if arms is None else arms
     for d in run_dirs:
         try:
             rows.extend({**row, "arm": arms.get(Path(d).resolve())} for row in continuation_blocks(d, n_episodes, extra_steps))
@@ -131,10 +135,13 @@ def res_analyze_main(argv: Optional[Sequence[str]] = None) -> int:
                 with_ckpt = run_dirs(a.paths, need_checkpoint=True)
             except RunDirError:
                 with_ckpt = []  # metrics only: the checkpoint analyses have nothing to read
+        # the arms among all the runs given, read once, so that every table names a run alike
+        arms = _arms(runs) if with_ckpt else {}
         if (a.softmax or every) and with_ckpt:
-            lines += ["## The softmax over the greedy subspace", "", *softmax_table(with_ckpt, a.episodes, a.beta), ""]
+            lines += ["## The softmax over the greedy subspace", "", *softmax_table(with_ckpt, a.episodes, a.beta, arms), ""]
         if (a.continuation or every) and with_ckpt:
-            lines += [f"## Rewards past the limit ({a.extra} steps)", "", *continuation_table(with_ckpt, a.episodes, a.extra), ""]
+            lines += [f"## Rewards past the limit ({a.extra} steps)", "",
+                      *continuation_table(with_ckpt, a.episodes, a.extra, arms), ""]
     except RunDirError as e:
         print(f"res-analyze: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
