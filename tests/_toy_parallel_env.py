@@ -109,3 +109,116 @@ def mixed_k_env():
 
 def no_box_env():
     return ToyLine(obs_space=spaces.Dict({"action_mask": spaces.MultiBinary(3), "cell": spaces.Discrete(9)}))
+
+
+# ----------------------------------------------------------------------------- episode ends and odd envs
+class _SameStepEnd(ToyLine):
+    """Every agent reports terminated and truncated on its max_cycles-th step (Gymnasium: terminal)."""
+
+    def step(self, actions):
+        obs, rewards, term, trunc, infos = super().step(actions)
+        if self.t >= self.max_cycles:
+            term = {a: True for a in term}
+        return obs, rewards, term, trunc, infos
+
+
+def same_step_end_env(**kwargs):
+    return _SameStepEnd(**kwargs)
+
+
+class _LateJoiner(ToyLine):
+    """agent_2 joins after the first step: absent from reset's observations, present in the first
+    step's, and expected to act (the env asserts it) from the second step on."""
+
+    def reset(self, seed=None, options=None):
+        obs, infos = super().reset(seed, options)
+        self.agents = ["agent_0", "agent_1"]
+        return {a: obs[a] for a in self.agents}, {a: infos[a] for a in self.agents}
+
+    def step(self, actions):
+        obs, rewards, term, trunc, infos = super().step(actions)
+        if self.t == 1:
+            self.agents.append("agent_2")
+            obs["agent_2"], infos["agent_2"] = self._obs("agent_2"), {}
+        return obs, rewards, term, trunc, infos
+
+
+def late_joiner_env(**kwargs):
+    return _LateJoiner(**kwargs)
+
+
+class _AlternatingMask(ToyLine):
+    """Action 0 always; action 1 only on even steps, action 2 only on odd ones (the env asserts
+    that every action it receives was allowed by the mask it showed)."""
+
+    def reset(self, seed=None, options=None):
+        self._shown_t = 0  # the step whose mask the last observation showed
+        return super().reset(seed, options)
+
+    def _mask(self, a: str) -> np.ndarray:
+        return np.array([1, self._shown_t % 2 == 0, self._shown_t % 2 == 1], np.int8)
+
+    def step(self, actions):
+        obs, rewards, term, trunc, infos = super().step(actions)  # checks the actions against the shown mask
+        self._shown_t = self.t
+        return {a: self._obs(a) for a in obs}, rewards, term, trunc, infos
+
+
+def alternating_mask_env(**kwargs):
+    return _AlternatingMask(**kwargs)
+
+
+class _StateFails(ToyLine):
+    def __init__(self, error: str = "RuntimeError", **kwargs):
+        super().__init__(**kwargs)
+        self._error = {"RuntimeError": RuntimeError, "ValueError": ValueError}[error]
+
+    def state(self):
+        raise self._error("no state in this build")
+
+
+def state_fails_env(**kwargs):
+    return _StateFails(**kwargs)
+
+
+class _Values(ToyLine):
+    """Observations of ``obs_size`` values for a (``declared``,) space, or a non-finite value / huge
+    reward at step 2. Masks in the info dict."""
+
+    def __init__(self, obs_size: int = 2, bad_obs: float = 0.0, bad_reward: float = 0.0, declared: int = 2, **kwargs):
+        super().__init__(dict_obs=False, obs_space=spaces.Box(-100.0, 100.0, (declared,), np.float32), **kwargs)
+        self.obs_size, self.bad_obs, self.bad_reward = obs_size, bad_obs, bad_reward
+
+    def _obs(self, a):
+        o = np.zeros(self.obs_size, np.float32)
+        o[: min(2, self.obs_size)] = np.array([self.cells[a], self.t], np.float32)[: self.obs_size]
+        if self.t == 2 and self.bad_obs and a == "agent_1":
+            o[0] = self.bad_obs
+        return o
+
+    def step(self, actions):
+        obs, rewards, term, trunc, infos = super().step(actions)
+        if self.t == 2 and self.bad_reward:
+            rewards["agent_0"] = self.bad_reward
+        return obs, rewards, term, trunc, infos
+
+
+def values_env(**kwargs):
+    return _Values(**kwargs)
+
+
+def empty_obs_env():
+    return ToyLine(obs_space=spaces.Box(-1.0, 1.0, (0,), np.float32), dict_obs=False)
+
+
+def returns_none():
+    return None
+
+
+def returns_str():
+    return "toy_line_v0"
+
+
+def aec_env():
+    from pettingzoo.sisl import pursuit_v6
+    return pursuit_v6.env(max_cycles=5)

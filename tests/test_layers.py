@@ -37,3 +37,18 @@ def test_the_library_does_not_import_the_app_in_its_source():
     library = [p for p in root.rglob("*.py") if "app" not in p.relative_to(root).parts]
     offenders = [str(p.relative_to(root)) for p in library if "res_core.app" in p.read_text() or "from .app" in p.read_text()]
     assert library and offenders == []
+
+
+def test_the_env_layer_imports_nothing_of_the_app_above_it():
+    """res_core.app.envs may import itself, the library and the error types below every layer
+    (res_core.app.errors), never the config, loop or any other part of the app above it."""
+    import re
+    from pathlib import Path
+
+    import res_core.app.envs
+
+    root = Path(res_core.app.envs.__file__).parent
+    named = {(str(p.relative_to(root)), m) for p in root.rglob("*.py")
+             for m in re.findall(r"res_core\.app\.(\w+)", p.read_text())}
+    assert named and {m for _, m in named} >= {"envs", "errors"}
+    assert sorted((f, m) for f, m in named if m not in ("envs", "errors")) == []

@@ -63,3 +63,20 @@ def test_tensorboard_flag_names_and_resume_override(tmp_path):
     train(resumed, resume=True, make_env=fake_make_env, plots=False)
     steps = [s for s, _ in scalars(Path(run.out))[scalar_tag("return_mean")]]
     assert steps == [150]  # the rows from the resume on
+
+
+def test_resume_from_a_checkpoint_written_before_any_row_purges_what_followed(tmp_path):
+    """The stopped process logged rows after a checkpoint that kept none of them: the resumed run
+    purges from the checkpoint's t_env, so no step appears twice."""
+    cfg = tiny_cfg(tmp_path, "early", t_max=150, use_tensorboard=True)
+    out = Path(cfg.out)
+    train(cfg, make_env=fake_make_env, plots=False, stop_after_episodes=3)  # 15 steps: before the first row at 50
+    early = (out / "checkpoint.pt").read_bytes()
+    assert [r["final"] for r in rows(out)] == [True]  # only the final row, which a resume drops
+    train(resolve(from_dict({"t_max": 150}, cfg)), resume=True, make_env=fake_make_env, plots=False,
+          stop_after_episodes=14)  # on to 85: rows at 50 and a final one at 85 reach the event file
+    assert {50, 85} <= {s for s, _ in scalars(out)[scalar_tag("return_mean")]}
+    (out / "checkpoint.pt").write_bytes(early)  # as if the process had died right after them, its checkpoint at 15
+    train(resolve(from_dict({"t_max": 150}, cfg)), resume=True, make_env=fake_make_env, plots=False)
+    check_matches(out)  # every step once, equal to the rows kept and rewritten
+    assert [s for s, _ in scalars(out)[scalar_tag("return_mean")]] == [r["t_env"] for r in rows(out)]

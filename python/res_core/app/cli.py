@@ -26,6 +26,7 @@ from res_core.app.config import (
 )
 from res_core.app.envs.paper.opponent_policies import OpponentFileError
 from res_core.app.envs.registry import SUITES
+from res_core.app.errors import EnvWarning
 from res_core.app.rundir import RESUME_OVERRIDABLE, RunDirError
 
 
@@ -64,17 +65,18 @@ def _float_arg(text: str) -> float:
 
 @contextlib.contextmanager
 def one_line_warnings(prog: str) -> Iterator[None]:
-    """Show RunDirWarnings (a torn metrics line, ...) as one line 'prog: warning: ...' on stderr."""
+    """Show RunDirWarnings (a torn metrics line, ...) and EnvWarnings as one line 'prog: warning: ...' on stderr."""
     old = warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
-        if issubclass(category, rundir.RunDirWarning):
+        if issubclass(category, (rundir.RunDirWarning, EnvWarning)):
             print(f"{prog}: warning: {message}", file=sys.stderr)
         else:
             old(message, category, filename, lineno, file, line)
 
     with warnings.catch_warnings():  # restores showwarning and the filters on exit
         warnings.simplefilter("always", rundir.RunDirWarning)
+        warnings.simplefilter("default", EnvWarning)  # once per message: the train and test envs warn alike
         warnings.showwarning = show
         yield
 

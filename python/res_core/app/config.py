@@ -24,6 +24,7 @@ from typing import Any, Optional
 
 from res_core._validate import BACKENDS
 from res_core.app import rundir
+from res_core.app.errors import ConfigError
 from res_core.app.envs.registry import SUITES, EnvOptions, check_env_names, env_label
 from res_core.ops import MAX_THREADS
 
@@ -37,10 +38,6 @@ RUNNERS = ("episode", "parallel")
 TEAM_REWARDS = ("sum", "mean")
 #: true_value: the neglected tail weight gamma^(H+1) of the last step's continued return is below this.
 TRUE_VALUE_TAIL = 0.01
-
-
-class ConfigError(ValueError):
-    """An invalid configuration; the message lists every problem found."""
 
 
 def invalid_configuration(errs: list[str]) -> ConfigError:
@@ -117,6 +114,8 @@ class TrainConfig:
     """env_suite pettingzoo: the team reward is the sum or the mean of the agents' rewards."""
     episode_limit: Optional[int] = None
     """env_suite pettingzoo: the most steps of an episode, reaching it is truncation (bootstrapped); default: the env's max_cycles. The particle suites fix it at 25."""
+    strict_env: bool = False
+    """env_suite pettingzoo, on --resume: refuse to continue when the env module's file changed since the run started (by default a warning names both SHA-256 hashes)."""
     seed: int = 0
     """Run seed: network init, exploration, sampling and every episode's environment seed derive from it."""
     t_max: int = 200_000
@@ -346,6 +345,9 @@ def _check_suite_settings(cfg: TrainConfig, errs: list[str]) -> None:
         return
     if not suite.can_continue and isinstance(cfg.true_value_horizon, int) and cfg.true_value_horizon != 0:
         errs.append(f"true_value_horizon needs the paper suite ({cfg.env_suite} episodes cannot run past their limit)")
+    if suite.masks_actions and cfg.target == "full":
+        errs.append(f"target 'full' (preset {cfg.algo!r}) does not support unavailable actions, which {cfg.env_suite} envs "
+                    "have (agents that left, action masks); use target 'subspace' (res_qmix)")
     if cfg.env_suite != "pettingzoo":
         for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None)):
             if getattr(cfg, name) != default:
@@ -449,7 +451,8 @@ def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
              "true_value_horizon": 0}
     if "true_value_recurrent" not in d:
         d = {**d, "true_value_recurrent": "carry"}
-    for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None), ("use_tensorboard", False)):
+    for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None), ("use_tensorboard", False),
+                          ("strict_env", False)):
         if name not in d:
             d = {**d, name: default}
     return d

@@ -31,6 +31,7 @@ import platform
 import signal
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -42,9 +43,10 @@ import res_core
 from res_core.app import provenance, rundir
 from res_core.app.buffer import ReplayBuffer
 from res_core.app.collect import collect
-from res_core.app.config import ConfigError, TrainConfig, check_env_sizes, env_options, validate
+from res_core.app.config import TrainConfig, check_env_sizes, env_options, validate
 from res_core.app.controller import Controller
 from res_core.app.envs.registry import make_team_env
+from res_core.app.errors import ConfigError, EnvWarning
 from res_core.app.evaluate import evaluate
 from res_core.app.learner import Learner, NonFiniteLossError
 from res_core.app.metrics import TIMING_KEYS  # noqa: F401 - re-exported
@@ -197,11 +199,11 @@ def learner_updates(run: Run, first_episode: int) -> None:
             stats = run.learner.train(batch, update_episode)
         except NonFiniteLossError as e:
             ckpt = run.out / CHECKPOINT
-            good = f"{ckpt} ({rundir.describe_checkpoint(ckpt)})" if ckpt.exists() else "none was written yet"
+            good = (f"the last good checkpoint is {ckpt} ({rundir.describe_checkpoint(ckpt)})" if ckpt.exists()
+                    else "no checkpoint was written yet")
             raise StopTraining(
-                f"stopping: {e} at t_env={st.t_env}, episode={st.episode}. Nothing was saved after it; the last "
-                f"good checkpoint is {good}. Try a smaller --lr, --grad-norm-clip or --res-beta, then --resume "
-                "(or start anew).") from None
+                f"stopping: {e} at t_env={st.t_env}, episode={st.episode}. Nothing was saved after it; {good}. "
+                "Try a smaller --lr, --grad-norm-clip or --res-beta, then --resume (or start anew).") from None
         run.timers.ms["update"].append(1000 * (time.perf_counter() - t0))
         st.train_stats.append(stats)
 
@@ -286,16 +288,16 @@ def start_run(cfg: TrainConfig, resume: bool, make_env: Callable, learner_cls: t
         buffer = ReplayBuffer(cfg.buffer_size, info.n_agents, info.n_actions, info.obs_dim, info.state_dim, T)
         state, keep_rows = TrainState(), None
         if resume:
+            check_env_unchanged(out, cfg, train_env)
             state, keep_rows = restore(out / CHECKPOINT, cfg, learner, buffer, rng_sample)
             if cfg.t_max < state.t_env:  # a run cannot be shortened: its record stays as it is
                 raise ConfigError(f"cannot resume {out} with --t-max {cfg.t_max}: it has already trained {state.t_env} "
                                   f"steps (a run cannot be shortened); pass --t-max {state.t_env} or more")
         metrics = MetricsWriter(out / METRICS, keep_rows=keep_rows)
         tensorboard = None
-        if cfg.use_tensorboard:  # purge what a stopped process logged after the rows this run kept
-            kept = rundir.last_metrics(out) if resume else None
-            tensorboard = TensorBoardWriter(out, purge_step=int(kept["t_env"]) + 1 if kept else None)
-        write_config(out, cfg, state.t_env)
+        if cfg.use_tensorboard:
+            tensorboard = TensorBoardWriter(out, purge_step=tensorboard_purge_step(out, state.t_env) if resume else None)
+        write_config(out, cfg, state.t_env, train_env)
         run = Run(cfg, out, train_env, test_env, learner, buffer, Controller(learner.agent, train_env.n_envs, cfg.backend),
                   rng_sample, state, metrics, tensorboard)
         run.timers.start_interval(state.t_env)
@@ -397,9 +399,49 @@ def versions() -> dict[str, str]:
     return {**provenance.dependency_versions(), "res_core": getattr(res_core, "__version__", "unknown")}
 
 
-def write_config(out: Path, cfg: TrainConfig, t_env: int = 0) -> None:
-    """RUN_DIR/config.json: the resolved config, the versions it ran with and where its code came
-    from (``code``: this start or resume at ``t_env``; ``code_history``: every start and resume)."""
+def tensorboard_purge_step(out: Path, checkpoint_t_env: int) -> int:
+    """The first TensorBoard step a resumed run rewrites: one past the last metrics row it kept, or,
+    with no row kept, the checkpoint's t_env (what the stopped process logged from there on is
+    purged, so no step appears twice)."""
+    kept = rundir.last_metrics(out)
+    return int(kept["t_env"]) + 1 if kept else int(checkpoint_t_env)
+
+
+def env_record(env) -> dict[str, Any]:
+    """What config.json records of the run's env: its sizes (``EnvInfo``) and, where the env has
+    one, the provenance of its code (the pettingzoo suite: the module's file and SHA-256)."""
+    record: dict[str, Any] = {"info": dataclasses.asdict(env.info)}
+    provenance_ = getattr(env, "provenance", None)
+    if provenance_ is not None:
+        record["module"] = dict(provenance_)
+    return record
+
+
+def check_env_unchanged(out: Path, cfg: TrainConfig, env) -> None:
+    """Resume: the env must have the sizes the run was trained on (ConfigError naming each size that
+    changed), and its module's file the same hash (a warning with both hashes; ConfigError with
+    cfg.strict_env). Runs whose config.json predates the record are not checked."""
+    recorded = rundir.read_config_meta(out).get("env")
+    if not isinstance(recorded, dict):
+        return
+    now = env_record(env)
+    old_info = recorded.get("info", {})
+    changed = [f"{k} went from {old_info[k]} to {v}" for k, v in now["info"].items() if k in old_info and old_info[k] != v]
+    if changed:
+        raise ConfigError(f"cannot resume {out}: env {cfg.env} changed since the run started: {', '.join(changed)}")
+    old_module, new_module = recorded.get("module"), now.get("module")
+    if isinstance(old_module, dict) and new_module is not None and old_module.get("sha256") != new_module.get("sha256"):
+        what = (f"env module {new_module['module']} ({new_module['file']}) changed since the run started: sha256 "
+                f"{old_module.get('sha256')} then, {new_module.get('sha256')} now")
+        if cfg.strict_env:
+            raise ConfigError(f"cannot resume {out} with --strict-env: {what}")
+        warnings.warn(EnvWarning(f"{what}; the run continues on the changed env (--strict-env refuses)"), stacklevel=2)
+
+
+def write_config(out: Path, cfg: TrainConfig, t_env: int = 0, env=None) -> None:
+    """RUN_DIR/config.json: the resolved config, the versions it ran with, where its code came
+    from (``code``: this start or resume at ``t_env``; ``code_history``: every start and resume)
+    and what its env is (``env``: ``env_record``)."""
     code = {**provenance.code_provenance(), "t_env": int(t_env), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     history: list = []
     if t_env > 0 and (out / CONFIG).exists():
@@ -410,7 +452,7 @@ def write_config(out: Path, cfg: TrainConfig, t_env: int = 0) -> None:
             history = []
     rundir.write_config(out, dataclasses.asdict(cfg), {
         "versions": versions(), "seed": cfg.seed, "platform": platform.platform(), "torch_threads": torch.get_num_threads(),
-        "code": code, "code_history": [*history, code]})
+        "code": code, "code_history": [*history, code], **({"env": env_record(env)} if env is not None else {})})
 
 
 # glibc's mallopt parameters (malloc.h).

@@ -54,7 +54,7 @@ _MARKERS = (CHECKPOINT, METRICS, CONFIG, DONE, LOCK, TRAIN_LOG, ATTEMPT)
 
 # Settings that --resume may change: they do not change what the run computes (t_max: an extended
 # run equals a fresh run to the new budget, because no setting is derived from t_max).
-RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval", "use_tensorboard")
+RESUME_OVERRIDABLE = ("t_max", "progress", "save_interval", "use_tensorboard", "strict_env")
 # Settings that may differ between a run's config.json and its checkpoint without making them two
 # different runs: the resume overrides, and the directory itself (it may have been moved).
 NOT_COMPARED = (*RESUME_OVERRIDABLE, "out")
@@ -119,6 +119,12 @@ def read_config(run_dir: Path) -> dict[str, Any]:
     cfg = read_json_object(Path(run_dir) / CONFIG, "run config")
     cfg.pop("_meta", None)
     return cfg
+
+
+def read_config_meta(run_dir: Path) -> dict[str, Any]:
+    """RUN_DIR/config.json's "_meta" object ({} where it has none); RunDirError if the file is malformed."""
+    meta = read_json_object(Path(run_dir) / CONFIG, "run config").get("_meta", {})
+    return meta if isinstance(meta, dict) else {}
 
 
 def write_config(run_dir: Path, settings: Mapping[str, Any], meta: Mapping[str, Any]) -> None:

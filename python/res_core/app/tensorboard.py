@@ -4,8 +4,8 @@ RUN_DIR/tensorboard/ holds the events, written through ``torch.utils.tensorboard
 ``tensorboard`` extra). Each numeric entry of a metrics row becomes the scalar ``GROUP/KEY`` at
 global step ``t_env``: ``test/`` for the test-round metrics, ``time/`` for the timings, ``learner/``
 for the update statistics, ``train/`` for the rest. A resumed run opens the writer with
-``purge_step`` one past the last row it kept, so what the stopped process logged after its
-checkpoint is purged and no step appears twice.
+``purge_step`` one past the last row it kept (the checkpoint's t_env if it kept none), so what the
+stopped process logged after its checkpoint is purged and no step appears twice.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
-from res_core.app.config import ConfigError
+from res_core.app.errors import ConfigError
 from res_core.app.metrics import NON_FINITE_KEY, TEST_ROUND_KEYS, TIMING_KEYS
 
 __all__ = ["TENSORBOARD_DIR", "TensorBoardWriter", "scalar_tag"]

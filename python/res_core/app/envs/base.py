@@ -130,7 +130,9 @@ def draw_per_episode(stream_seeds: np.ndarray, n_steps: int, shape: tuple[int, .
 
 class StickyActions:
     """Sticky actions (appendix E.3): each agent executes its previous *executed* action with
-    probability p instead of the chosen one; the first step of an episode executes the choice.
+    probability p instead of the chosen one; the first step of an episode executes the choice,
+    and so does a step where the previous action is no longer available (a sticky action never
+    breaks the action mask).
 
     The coins of episode e are ``default_rng([seeds.sticky[e], 0]).random((horizon, n))``, drawn at
     ``reset``. p = 0 draws nothing and executes every choice.
@@ -149,12 +151,15 @@ class StickyActions:
                                            lambda g, s: g.random(s)) < self.prob  # (N, horizon, n)
         self._executed = None
 
-    def apply(self, chosen: np.ndarray, t: int) -> np.ndarray:
-        """chosen (N, n) int64 at step t -> the executed (N, n) int64."""
+    def apply(self, chosen: np.ndarray, t: int, avail: np.ndarray) -> np.ndarray:
+        """chosen (N, n) int64 at step t, avail (N, n, K) bool the step's masks -> the executed (N, n)
+        int64: ``executed[e, i] = previous[e, i]`` if the coin sticks and ``avail[e, i, previous[e, i]]``,
+        else ``chosen[e, i]``."""
         if self.prob > 0.0 and t > 0 and self._executed is not None:
             if t >= self.horizon:
                 raise RuntimeError(f"sticky actions were drawn for {self.horizon} steps, asked for step {t}")
-            executed = np.where(self._stick[:, t], self._executed, chosen)
+            still_available = np.take_along_axis(avail, self._executed[..., None], axis=-1)[..., 0]  # (N, n)
+            executed = np.where(self._stick[:, t] & still_available, self._executed, chosen)
         else:
             executed = chosen
         self._executed = executed

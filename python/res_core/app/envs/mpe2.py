@@ -200,7 +200,7 @@ class Mpe2TeamEnv:
             raise RuntimeError("episode is over: call reset(seeds) before step()")
         if not np.all(self._avail[np.arange(self.info.n_agents), chosen]):
             raise ValueError(f"actions: an unavailable action in {chosen.tolist()}")
-        executed = self.sticky.apply(chosen, self.t)  # (N, n)
+        executed = self.sticky.apply(chosen, self.t, np.broadcast_to(self._avail, (self.n_envs, *self._avail.shape)))  # (N, n)
         opp_actions = None
         if self._opponent is not None:
             opp_obs = np.stack([np.stack([raw[a] for a in self.opponents]) for raw in self._obs])  # (N, nO, dO)

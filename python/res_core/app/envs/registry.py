@@ -39,6 +39,7 @@ class Suite:
     default_batch_size_run: int  #: episodes collected in lockstep unless batch_size_run says otherwise
     can_continue: bool  #: its episodes run past the limit (true_value's continuation)
     factory: str  #: "module:function" building its envs (imported on first use)
+    masks_actions: bool = False  #: its envs may make actions unavailable (agents that leave, action masks)
 
     def opponent_names(self, task: str) -> tuple[str, ...]:
         return self.opponents.get(task, self.opponents.get("*", (NO_OPPONENT,)))
@@ -51,7 +52,7 @@ SUITES: dict[str, Suite] = {s.name: s for s in (
           {"*": ("scripted", "random"), "cooperative_navigation": (NO_OPPONENT,)}, ("by_role",), 1, False,
           "res_core.app.envs.mpe2:make_mpe2_team_env"),
     Suite("pettingzoo", None, {"*": (NO_OPPONENT,)}, ("by_role",), 1, False,
-          "res_core.app.envs.pettingzoo:make_pettingzoo_team_env"),
+          "res_core.app.envs.pettingzoo:make_pettingzoo_team_env", masks_actions=True),
 )}
 
 

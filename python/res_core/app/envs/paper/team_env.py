@@ -73,7 +73,7 @@ class PaperTeamEnv:
         chosen = check_team_actions(actions, self.n_envs, self.info)  # (N, n)
         if self.t >= self.horizon:
             raise RuntimeError(f"episode is over (horizon={self.horizon} steps): call reset(seeds)")
-        executed = self.sticky.apply(chosen, self.t)  # (N, n)
+        executed = self.sticky.apply(chosen, self.t, self.world.get_avail_actions())  # (N, n)
         world_obs = self.world.world_obs()
         opp_obs = np.stack([world_obs[j] for j in self._opponent_idx], axis=1).astype(np.float32)  # (N, nO, dO)
         opp_actions = self.opponent.act(opp_obs, self.t)  # (N, nO)
