@@ -64,6 +64,11 @@ def _loop_target(s, utilities, mixer, target_utilities, target_mixer, exclude: b
 
 
 def _run(name: str, **names) -> dict:
+    """Exec block ``name`` with the learner's own ``names``; res_core's names the block must import."""
+    import res_core
+    import res_core.compat
+    given = set(names) & (set(res_core.__all__) | set(res_core.compat.__all__))
+    assert not given, f"block {name}: {given} must come from the block's own import, as a reader copies it"
     scope = dict(names)
     exec(compile(_blocks()[name], f"docs/drop-in.md:{name}", "exec"), scope)
     return scope
@@ -135,7 +140,7 @@ def test_regularizer_block_is_the_masked_mean_against_the_monte_carlo_return(exp
 def test_single_estimator_block_uses_the_target_network_alone():
     s = _learner_state("pymarl", seed=35)
     scope = _run("single", self=s.self, target_mac_out_full=s.target_full, target_mac_out=s.target_full[:, 1:],
-                 batch=s.batch, mask=s.mask, res_qmix_target=_compat().res_qmix_target)
+                 batch=s.batch, mask=s.mask)
     got = scope["target_max_qvals"]
     want = _loop_target(s, s.target_full, s.self.target_mixer, s.target_full, s.self.target_mixer, exclude=True)
     assert_close(got.squeeze(-1)[_real(s)], want.squeeze(-1)[_real(s)], DTYPE, what="single estimator")
@@ -143,7 +148,3 @@ def test_single_estimator_block_uses_the_target_network_alone():
                   mask=s.mask)["target_max_qvals"]
     assert not torch.allclose(got, double), "the single and the double estimator must differ here"
 
-
-def _compat():
-    import res_core.compat
-    return res_core.compat
