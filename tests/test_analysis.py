@@ -122,3 +122,34 @@ def test_res_analyze_bad_input_is_one_line(tmp_path, capsys):
     assert "holds no run directories with a checkpoint" in capsys.readouterr().err
     assert res_analyze_main([str(tmp_path), "--episodes", "0"]) == 2
     assert "--episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_res_analyze_skips_a_run_it_cannot_serve_with_a_line(tmp_path, monkeypatch, capsys):
+    """A pettingzoo run whose env module was deleted after training, beside a run directory with
+    no metrics: every table names each run it skips, and why; none raises."""
+    import sys
+
+    module_dir = tmp_path / "modules"
+    module_dir.mkdir()
+    (module_dir / "gone_toy_env.py").write_text("from _toy_parallel_env import parallel_env  # noqa: F401\n")
+    monkeypatch.syspath_prepend(str(module_dir))
+    small = dict(t_max=40, batch_size=2, buffer_size=8, test_interval=20, log_interval=20, test_nepisode=2,
+                 save_interval=40, rnn_hidden_dim=8, mixing_embed_dim=4, hypernet_embed=8, target_update_interval=2,
+                 progress=False)
+    gone = tmp_path / "runs" / "gone"
+    train(resolve(TrainConfig(env_suite="pettingzoo", env="gone_toy_env", algo="res_qmix", out=str(gone), **small)),
+          plots=False)
+    (module_dir / "gone_toy_env.py").unlink()
+    monkeypatch.delitem(sys.modules, "gone_toy_env")
+    quiet = tmp_path / "runs" / "quiet"
+    quiet.mkdir()
+    (quiet / "config.json").write_text('{"env": "world", "algo": "qmix", "seed": 1, "t_max": 10}')
+    assert res_analyze_main([str(gone), "--softmax", "--continuation", "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "No run here could be analysed (1 skipped)." in out
+    assert f"Skipped: {gone}: env gone_toy_env: cannot import gone_toy_env (No module named 'gone_toy_env')" in out
+    assert out.count("Skipped: ") == 2  # the softmax and the continuation tables
+    assert res_analyze_main([str(tmp_path / "runs"), "--horizon"]) == 0
+    out = capsys.readouterr().out
+    assert "| RES-QMIX s0 (gone_toy_env, t_env 40) |" in out  # metrics only: the horizon table still serves it
+    assert f"Skipped: {quiet}: no metrics yet (config.json but no metrics row)" in out

@@ -12,7 +12,9 @@
 
 Without a selection, every analysis whose inputs the runs have. Each path is a run directory, or a
 directory of them (a sweep, a directory of snapshots). Probe episodes use seeds 5000.. (world),
-7000.. (opponents), other than any run's test seeds. Exit codes: 0 written, 2 bad input (one line).
+7000.. (opponents), other than any run's test seeds. A table skips a run it cannot serve (an
+unreadable checkpoint, an env that no longer builds, no metrics) with a line saying why. Exit
+codes: 0 written, 2 bad input (one line).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from typing import Optional, Sequence
 
 from res_core.app.metrics import preset_label, task_label
 from res_core.app.report.labels import label
+from res_core.app.rundir import RunDirError
 
 __all__ = ["res_analyze_main", "softmax_table", "continuation_table", "horizon_table"]
 
@@ -43,6 +46,12 @@ def _arms(run_dirs: Sequence[Path]) -> dict[Path, str]:
     return {r.dir: r.arm for r in collect(list(run_dirs)).runs}
 
 
+def _skip_line(run_dir: Path, e: BaseException) -> str:
+    """'Skipped: RUN_DIR: why' (the first line of the error, the run directory named once)."""
+    why = (str(e).splitlines() or [type(e).__name__])[0]
+    return f"Skipped: {why}" if why.startswith(str(run_dir)) else f"Skipped: {run_dir}: {why}"
+
+
 def _f(v: float, nd: int = 2) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
 
@@ -56,11 +65,18 @@ def softmax_table(run_dirs: Sequence[Path], n_episodes: int, beta: Optional[floa
     lines = ["| run | beta | joint actions n·K | Q_tot spread (max − min) | largest weight | effective joint actions "
              "| max Q_tot − softmax mean |", "|---|---|---|---|---|---|---|"]
     arms = _arms(run_dirs) if arms is None else arms
+    skipped = []
     for d in run_dirs:
-        s = softmax_weights(d, n_episodes, beta)
+        try:
+            s = softmax_weights(d, n_episodes, beta)
+        except (RunDirError, ValueError) as e:  # its checkpoint or its env (ConfigError is a ValueError)
+            skipped.append(_skip_line(d, e))
+            continue
         lines.append(f"| {_run_name(s, arms.get(Path(d).resolve()))} | {s['beta']:g} | {s['joint']} | {_f(s['spread'])} | {s['w_max']:.3f} "
                      f"| {_f(s['effective'])} | {_f(s['taken_off'])} |")
-    return lines
+    if len(lines) == 2:
+        lines = [f"No run here could be analysed ({len(skipped)} skipped)."]
+    return lines + [f"\n{s}" for s in skipped]
 
 
 def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: int,
@@ -74,30 +90,51 @@ def continuation_table(run_dirs: Sequence[Path], n_episodes: int, extra_steps: i
     for d in run_dirs:
         try:
             rows.extend({**row, "arm": arms.get(Path(d).resolve())} for row in continuation_blocks(d, n_episodes, extra_steps))
-        except ValueError as e:  # a suite whose episodes stop at the limit
-            skipped.append(str(e))
+        except (RunDirError, ValueError) as e:  # a suite whose episodes stop at the limit, a checkpoint or env unusable
+            skipped.append(_skip_line(d, e))
     if not rows:
-        return [f"No run here continues past its limit ({len(skipped)} skipped)."]
+        return [f"No run here continues past its limit ({len(skipped)} skipped)."] + [f"\n{s}" for s in skipped]
     n = max(len(r["blocks"]) for r in rows)
     lines = [f"| run | recurrent state | quantity | {' | '.join(f'block {k}' for k in range(n))} |",
              "|---|---|---|" + "---|" * n]
     for r in rows:
         lines.append(f"| {_run_name(r, r['arm'])} | {r['recurrent']} | {r['quantity']} | " + " | ".join(_f(v) for v in r["blocks"]) + " |")
-    return lines + [f"\nSkipped: {s}" for s in skipped]
+    return lines + [f"\n{s}" for s in skipped]
+
+
+def _horizon_unservable(run) -> str:
+    """Why ``target_horizon`` cannot measure ``run`` ('' when it can): the settings and the episode
+    count it reads."""
+    bad = [k for k in ("gamma", "target_update_interval")
+           if not isinstance(run.config.get(k), (int, float)) or isinstance(run.config.get(k), bool)]
+    if bad:
+        return f"config.json has no numeric {' or '.join(bad)}"
+    if not isinstance(run.rows[-1].get("episode"), (int, float)):
+        return "its last metrics row has no episode count"
+    return ""
 
 
 def horizon_table(run_dirs: Sequence[Path]) -> list[str]:
-    """Markdown lines: ``horizon.target_horizon`` of every run directory."""
+    """Markdown lines: ``horizon.target_horizon`` of every run directory; a run without metrics, or
+    whose config.json lacks what it needs (gamma, target_update_interval), is skipped with a line."""
     from res_core.app.analysis.horizon import target_horizon
     from res_core.app.report.aggregate import collect
 
     lines = ["| run | target updates by t_max | Q_tot | k-step value | cut return | continued value |",
              "|---|---|---|---|---|---|"]
-    for run in sorted(collect(list(run_dirs)).runs, key=lambda r: (r.env, r.arm, r.seed)):
+    col = collect(list(run_dirs))
+    skipped = [f"Skipped: {m['dir']}: {m['why']}" for m in col.missing]
+    for run in sorted(col.runs, key=lambda r: (r.env, r.arm, r.seed)):
+        why = _horizon_unservable(run)
+        if why:
+            skipped.append(f"Skipped: {run.dir}: {why}")
+            continue
         h = target_horizon(run)
         lines.append(f"| {_run_name({**h, 't_env': run.t_env}, run.arm)} | {h['updates_by_t_max']} | {_f(h['q_tot'], 1)} "
                      f"| {_f(h['k_step'], 1)} | {_f(h['cut_return'], 1)} | {_f(h['continued_value'], 1)} |")
-    return lines
+    if len(lines) == 2:
+        lines = [f"No run here has metrics to analyse ({len(skipped)} skipped)."]
+    return lines + [f"\n{s}" for s in skipped]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -116,7 +153,6 @@ def _parser() -> argparse.ArgumentParser:
 def res_analyze_main(argv: Optional[Sequence[str]] = None) -> int:
     """res-analyze (module docstring). Exit 0, or 2 with one line for bad input."""
     from res_core.app.analysis.runs import run_dirs
-    from res_core.app.rundir import RunDirError
 
     p = _parser()
     a = p.parse_args(argv)
