@@ -5,10 +5,15 @@
 
 Inputs: sweep directories written by ``res-sweep`` (their ``sweep.json`` lists the expected runs, so
 missing ones are reported) and/or run directories of ``res-train`` (``config.json`` +
-``metrics.jsonl``). Runs are grouped by (task, arm) from their ``config.json``; the seeds of a
-group are the samples. An arm is a preset plus the settings in which that task's runs of the preset
+``metrics.jsonl``); a run directory without a metrics row is listed as missing, and when no run
+has one, res-report exits 2 with one line and writes nothing. Runs are grouped by (task, arm) from
+their ``config.json``; the seeds of a group are the samples. A task is the env, and on the
+pettingzoo suite its env_kwargs, team_reward and episode_limit too (two reward scales of one module
+are never compared). An arm is a preset plus the settings in which that task's runs of the preset
 differ, so runs at two values of beta are two arms (``RES-QMIX [res_beta=0.5]``), never pooled; the
 measurement cadence, t_max and the thread count do not define arms (``ARM_NEUTRAL_SETTINGS``).
+The text names each run's own episode limit and γ, and lists every run's starts and resumes
+(t_env and commit of each segment).
 
 Statistics. Curves are aligned on ``t_env``: the grid is the union of the logged steps of the
 group's runs, each run is linearly interpolated on it inside its own range and is missing (NaN)
@@ -53,7 +58,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from res_core.app.report.aggregate import (Collection, Curve, DirFiles, Run, align, collect, curve, final_table,
+from res_core.app.report.aggregate import (Collection, Curve, DirFiles, ReportInputError, Run, align, collect, curve, final_table,
                                        final_values, groups, load_run, normalized_return_curves, read_dir_files,
                                        second_half_values, smooth_series, window_values)
 from res_core.app.report.labels import label, task_label
@@ -61,7 +66,7 @@ from res_core.app.report.markdown import FIG_DIR, REPORT, write_report
 from res_core.app.report.stats import (diff_ci_text, level_text, mean_ci, mean_ci_text, quantile_text, t_cdf,
                                      t_quantile, welch_diff_ci)
 
-__all__ = ["Collection", "Curve", "DirFiles", "Run", "align", "collect", "curve", "diff_ci_text", "final_table",
+__all__ = ["Collection", "Curve", "DirFiles", "ReportInputError", "Run", "align", "collect", "curve", "diff_ci_text", "final_table",
            "final_values", "groups", "label", "level_text", "load_run", "mean_ci", "mean_ci_text",
            "normalized_return_curves", "quantile_text",
            "read_dir_files", "res_report_main", "second_half_values", "smooth_series", "t_cdf", "t_quantile",
@@ -105,9 +110,13 @@ def res_report_main(argv: Optional[Sequence[str]] = None) -> int:
     except ImportError:
         print("res-report needs matplotlib: pip install res_core[train]", file=sys.stderr)
         return 3
-    path = write_report(args.paths, Path(args.out) if args.out else None, log_scale=args.log_scale,
-                        confidence=args.confidence, final_window=args.final_window, notes=notes,
-                        title=args.title, command=cmd, smooth=args.smooth)
+    try:
+        path = write_report(args.paths, Path(args.out) if args.out else None, log_scale=args.log_scale,
+                            confidence=args.confidence, final_window=args.final_window, notes=notes,
+                            title=args.title, command=cmd, smooth=args.smooth)
+    except ReportInputError as e:
+        print(f"res-report: {e}", file=sys.stderr)
+        return 2
     col = collect(args.paths)
     print(f"res-report: {len(col.runs)} runs, {len(col.missing)} missing; wrote {path} and {path.parent / FIG_DIR}/")
     return 0

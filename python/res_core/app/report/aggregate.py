@@ -1,7 +1,9 @@
 """Reading runs and aggregating them over seeds: curves aligned on t_env, final values, tables.
 
-Runs are grouped by (task, arm) from their ``config.json``; the seeds of a group are the samples. An
-arm is a preset plus the settings in which the runs of that task and preset differ (:func:`assign_arms`),
+Runs are grouped by (task, arm) from their ``config.json``; the seeds of a group are the samples. A
+task is the env, and on the pettingzoo suite the env's settings too (:func:`assign_tasks`: module,
+env_kwargs, team_reward, episode_limit), so two reward scales of one module are two tasks. An arm is
+a preset plus the settings in which the runs of that task and preset differ (:func:`assign_arms`),
 so runs of one preset at two values of beta are two groups, never pooled.
 Curves are aligned on ``t_env``: the grid is the union of the logged steps of the group's runs, each
 run is linearly interpolated on it inside its own range and is missing (NaN) outside it (never
@@ -22,6 +24,7 @@ import numpy as np
 
 from res_core.app.config import upgrade_saved_config
 from res_core.app.report.labels import arm_name, method_key
+from res_core.app.envs.paper.vec_env import EPISODE_LIMIT as PARTICLE_EPISODE_LIMIT
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
 from res_core.app.metrics import CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
 from res_core.app.rundir import CONFIG, RESUME_OVERRIDABLE, read_metrics
@@ -47,9 +50,16 @@ class Run:
     config: dict
     rows: list[dict]
     arm: str = ""  #: what the report pools seeds over (assign_arms); the preset's name until then
+    task: str = ""  #: the task it is compared within (assign_tasks); the env's name until then
 
     def __post_init__(self) -> None:
         self.arm = self.arm or self.algo
+        self.task = self.task or self.env
+
+    @property
+    def episode_limit(self) -> Optional[int]:
+        """T, the run's time limit, from its config.json (:func:`episode_limit_of`)."""
+        return episode_limit_of(self.config)
 
     @property
     def t_env(self) -> int:
@@ -72,7 +82,7 @@ class Run:
         if self.has_true_value:
             return None
         if self.config.get("env_suite") == "mpe2":
-            return "mpe2-suite run: its episodes cannot run past the 25-step limit"
+            return f"mpe2-suite run: its episodes cannot run past the {self.episode_limit}-step limit"
         if "true_value_horizon" not in self.config:
             return "written before res-train measured true_value (no true_value_horizon in its config.json)"
         if self.config.get("true_value_horizon") == 0:
@@ -98,6 +108,38 @@ class Run:
             xs.append(float(x))
             ys.append(float(v))
         return np.asarray(xs), np.asarray(ys)
+
+
+def episode_limit_of(config: dict) -> Optional[int]:
+    """T, the time limit of a run, from its config.json: the limit its env reported, where
+    ``"_meta"`` records it (``env.info.episode_limit``); else the particle suites' (paper, mpe2, and
+    runs from before env_suite) fixed limit; on the pettingzoo suite its ``episode_limit`` setting,
+    else the ``max_cycles`` of its ``env_kwargs`` (what the adapter takes first), else None: the
+    env's own default, which older config.json files do not record."""
+    meta = config.get("_meta")
+    env = meta.get("env") if isinstance(meta, dict) else None
+    info = env.get("info") if isinstance(env, dict) else None
+    recorded = info.get("episode_limit") if isinstance(info, dict) else None
+    if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded >= 1:
+        return recorded
+    cfg = upgrade_saved_config(config)
+    if cfg.get("env_suite") != "pettingzoo":
+        return PARTICLE_EPISODE_LIMIT
+    limit = cfg.get("episode_limit")
+    if isinstance(limit, int) and not isinstance(limit, bool):
+        return limit
+    kwargs = _env_kwargs(cfg)
+    cycles = kwargs.get("max_cycles") if isinstance(kwargs, dict) else None
+    return cycles if isinstance(cycles, int) and not isinstance(cycles, bool) else None
+
+
+def _env_kwargs(config: dict) -> Any:
+    """The env_kwargs setting as a JSON value (a dict for a valid run); the raw text if it is not JSON."""
+    raw = config.get("env_kwargs", "{}")
+    try:
+        return json.loads(raw) if isinstance(raw, str) else raw
+    except ValueError:
+        return raw
 
 
 @dataclass
@@ -163,10 +205,16 @@ def load_run(run_dir: str | Path, expected_t_max: Optional[int] = None) -> Optio
     return _run_from_files(read_dir_files(run_dir), expected_t_max)
 
 
+class ReportInputError(ValueError):
+    """Nothing to report on: no run found in the paths given has a metrics row (the message says
+    what was found instead, in one line)."""
+
+
 @dataclass
 class Collection:
-    runs: list[Run] = field(default_factory=list)
-    missing: list[dict] = field(default_factory=list)  # expected runs with no data: {env, algo, seed, dir, why}
+    runs: list[Run] = field(default_factory=list)  # the runs with at least one metrics row
+    #: runs expected (sweep.json) or found (a config.json) without data: {env, algo, seed, dir, why}
+    missing: list[dict] = field(default_factory=list)
     sources: list[str] = field(default_factory=list)
     manifests: list[dict] = field(default_factory=list)
 
@@ -192,6 +240,9 @@ def collect(paths: Sequence[str | Path]) -> Collection:
         run = _run_from_files(replace(files, path=rd), t_max)
         if run is not None:
             col.runs.append(run)
+        else:
+            col.missing.append({"env": "?", "algo": "?", "seed": "?", "dir": _rel(rd),
+                                "why": "config.json unreadable (not a JSON object)"})
         return run
 
     for p in map(Path, paths):
@@ -218,17 +269,50 @@ def collect(paths: Sequence[str | Path]) -> Collection:
                 spec = expected.get(rd.resolve())
                 add(files, spec.get("t_max") if spec else None)  # one without metrics is reported below
         for rd, spec in expected.items():
-            run = next((r for r in col.runs if r.dir == rd), None)
-            if run is None:
+            if not any(r.dir == rd for r in col.runs) and not any(m["dir"] == _rel(rd) for m in col.missing):
                 why = "run directory not found" if not rd.exists() else "no config.json (never started?)"
                 col.missing.append({**{k: spec.get(k) for k in ("env", "algo", "seed")}, "dir": _rel(rd), "why": why})
-            elif not run.rows:
-                col.missing.append({**{k: spec.get(k) for k in ("env", "algo", "seed")}, "dir": _rel(rd),
-                                    "why": "no metrics yet"})
+    for run in col.runs:  # found (given, in a sweep or expected by it) but nothing logged: listed, never dropped
+        if not run.rows:
+            col.missing.append({"env": run.env, "algo": run.algo, "seed": run.seed, "dir": _rel(run.dir),
+                                "why": "no metrics yet (config.json but no metrics row)"})
     col.runs = [r for r in col.runs if r.rows]
+    assign_tasks(col.runs)
     assign_arms(col.runs)
-    col.runs.sort(key=lambda r: (r.env, method_key(r.arm), r.seed))
+    col.runs.sort(key=lambda r: (r.task, method_key(r.arm), r.seed))
     return col
+
+
+def no_runs_message(col: Collection) -> str:
+    """Why ``col`` has nothing to report, in one line: the paths, and what was found in them."""
+    where = ", ".join(col.sources)
+    if not col.missing:
+        return f"no run directories (config.json) in {where}"
+    shown = "; ".join(f"{m['dir']}: {m['why']}" for m in col.missing[:3])
+    more = f"; and {len(col.missing) - 3} more" if len(col.missing) > 3 else ""
+    return f"no run in {where} has a metrics row ({shown}{more})"
+
+
+#: The settings of a pettingzoo-suite run that are part of its task (its env, as the adapter builds
+#: it): runs of one module that differ in one of them are never compared as one task.
+TASK_SETTINGS = ("env_kwargs", "team_reward", "episode_limit")
+
+
+def assign_tasks(runs: Sequence[Run]) -> None:
+    """Set every run's ``task``: its env, plus, on the pettingzoo suite, each of TASK_SETTINGS
+    whose value differs among the pettingzoo runs of that env (``env_kwargs`` compared as JSON, so
+    spacing and key order do not split a task): ``pettingzoo.sisl.pursuit_v6[env_kwargs={...}]``."""
+    by_env: dict[str, list[tuple[Run, dict[str, Any]]]] = {}
+    for r in runs:
+        cfg = upgrade_saved_config(r.config)
+        if cfg.get("env_suite") == "pettingzoo":
+            settings = {k: cfg.get(k) for k in TASK_SETTINGS}
+            settings["env_kwargs"] = _env_kwargs(cfg)
+            by_env.setdefault(r.env, []).append((r, settings))
+    for env, members in by_env.items():
+        varying = [k for k in TASK_SETTINGS if len({json.dumps(s[k], sort_keys=True) for _, s in members}) > 1]
+        for r, s in members:
+            r.task = arm_name(env, {k: s[k] for k in varying})
 
 
 #: Settings that do not define an arm: a run's identity, its thread count, the settings a resume may
@@ -248,7 +332,7 @@ def assign_arms(runs: Sequence[Run]) -> None:
     in by upgrade_saved_config) or that computes nothing in it does not split its group."""
     by_preset: dict[tuple[str, str], list[Run]] = {}
     for r in runs:
-        by_preset.setdefault((r.env, r.algo), []).append(r)
+        by_preset.setdefault((r.task, r.algo), []).append(r)
     for rs in by_preset.values():
         settings = [_arm_settings(r) for r in rs]
         keys = sorted(set().union(*settings))
@@ -397,10 +481,11 @@ def non_finite_seeds(runs: Sequence[Run], values: Sequence[float]) -> list[int]:
 
 
 def groups(runs: Sequence[Run]) -> dict[str, dict[str, list[Run]]]:
-    """{env: {arm: [runs]}} in a stable order (the arms of :func:`assign_arms`)."""
+    """{task: {arm: [runs]}} in a stable order (the tasks of :func:`assign_tasks`, the arms of
+    :func:`assign_arms`)."""
     g: dict[str, dict[str, list[Run]]] = {}
     for r in runs:
-        g.setdefault(r.env, {}).setdefault(r.arm, []).append(r)
+        g.setdefault(r.task, {}).setdefault(r.arm, []).append(r)
     return {e: dict(sorted(m.items(), key=lambda kv: method_key(kv[0]))) for e, m in sorted(g.items())}
 
 

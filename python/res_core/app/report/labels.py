@@ -3,6 +3,8 @@ The display labels of presets and tasks belong to ``res_core.app.metrics`` (re-e
 
 An arm is what the report pools seeds over: a preset, plus the settings in which the runs of that
 task and preset differ (``res_qmix[res_beta=0.5]``); without such settings it is the preset's name.
+A task is named alike: an env, plus the env settings in which its runs differ
+(``pettingzoo.sisl.pursuit_v6[env_kwargs={"max_cycles": 100}]``).
 """
 from __future__ import annotations
 
@@ -10,8 +12,9 @@ import json
 from typing import Any, Mapping
 
 from res_core.app.metrics import PRESET_LABELS as LABELS  # noqa: F401 - re-exported
-from res_core.app.metrics import TASK_LABELS, task_label  # noqa: F401 - re-exported
+from res_core.app.metrics import TASK_LABELS  # noqa: F401 - re-exported
 from res_core.app.metrics import preset_label
+from res_core.app.metrics import task_label as env_label
 
 METHOD_ORDER = ["res_qmix", "re_qmix", "s_qmix", "qmix", "res_vdn", "vdn", "re_plus_qmix", "res_plus_qmix",
                 "re_qmix_agentwise", "res_qmix_single", "qmix_single", "res_qmix_full"]
@@ -37,6 +40,14 @@ def label(arm: str) -> str:
     preset = arm_preset(arm)
     rest = arm[len(preset):]
     return preset_label(preset) + (f" {rest}" if rest else "")
+
+
+def task_label(task: str) -> str:
+    """Display name of a task: the env's label, then its settings (``pursuit_v6 [env_kwargs=...]``
+    keeps the module path: ``pettingzoo.sisl.pursuit_v6 [env_kwargs={"max_cycles": 100}]``)."""
+    env = arm_preset(task)
+    rest = task[len(env):]
+    return env_label(env) + (f" {rest}" if rest else "")
 
 
 def method_key(arm: str) -> tuple[int, str]:

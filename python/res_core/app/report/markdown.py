@@ -11,9 +11,9 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from res_core.app.provenance import describe_commits
-from res_core.app.report.aggregate import (Collection, Run, collect, final_table, final_values, groups,
-                                       second_half_values)
+from res_core.app.provenance import describe_commits, run_segments
+from res_core.app.report.aggregate import (Collection, ReportInputError, Run, collect, final_table, final_values,
+                                       groups, no_runs_message, second_half_values)
 from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
 from res_core.app.report.labels import ABLATION, arm_preset, label, method_key, task_label
@@ -43,23 +43,87 @@ def _cell(stat: tuple[float, float, int], n_runs: int, non_finite: Sequence[int]
     return _pm(m, h) + (f" ({n} of {n_runs} seeds{'; ' + bad if bad else ''})" if n < n_runs else "")
 
 
-#: The two baselines of the value estimate, explained once (REPORT.md's "Two baselines" section).
-BASELINES_TEXT = (
-    "The estimate Q_tot is compared with two baselines. **Bias vs the cut return** (`bias` = Q_tot − "
-    "`true_return`, the paper's section-4 measure) compares it with the discounted return cut off at the "
-    "25-step time limit; but both learners bootstrap through that limit (the last step is not terminal), so Q_tot "
-    "estimates the return of the episode continued past it: with γ = 0.99 and a reward of about r̄ per step an "
-    "estimator without any max-bias tends to r̄/(1−γ) = 100·r̄ while the cut return averages about 12·r̄ over the "
-    "episode's steps, and this bias includes that time-limit bootstrapping effect. **Bias vs the continued value** "
-    "(`bias_value` = Q_tot − `true_value`, the same greedy test episodes continued past the limit with the same "
-    "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about, "
-    "once training is long enough to reach it: a frozen target network backs the value up by about one step per "
-    "target update, so after k updates even an unbiased learner is at about r̄·(1−γ^k)/(1−γ), not r̄/(1−γ) "
-    "(`res-analyze --horizon`). "
-    "With `true_value_recurrent=\"restart\"` (the default) the agents' recurrent state restarts every 25 steps of "
-    "the continuation, as at an episode's start, while the world runs on, so the DRQN never runs longer on one "
-    "state than it was trained to; with `carry` it runs on, and the policy's decay off its training horizon "
-    "dominates the value (docs/results/defaults/README.md).")
+def cut_return_steps(gamma: float, limit: int) -> float:
+    """The mean over an episode's T steps of the discounted steps left before the limit,
+    (1/T) Σ_{m=1..T} (1 − γ^m)/(1 − γ) = (T − γ(1 − γ^T)/(1 − γ)) / (T(1 − γ)) (T at γ = 1): a team
+    earning r̄ per step has a cut return of about that times r̄ (12 at γ = 0.99, T = 25)."""
+    if gamma == 1.0:
+        return (limit + 1) / 2
+    return (limit - gamma * (1 - gamma ** limit) / (1 - gamma)) / (limit * (1 - gamma))
+
+
+def _by_limit(runs: Sequence[Run]) -> dict[Optional[int], list[str]]:
+    """{T: the tasks (display names) whose runs have that episode limit}, shortest T first, None
+    (config.json does not record it) last."""
+    out: dict[Optional[int], list[str]] = {}
+    for r in runs:
+        tasks = out.setdefault(r.episode_limit, [])
+        if task_label(r.task) not in tasks:
+            tasks.append(task_label(r.task))
+    return dict(sorted(out.items(), key=lambda kv: (kv[0] is None, kv[0] or 0)))
+
+
+def _steps(limit: Optional[int]) -> str:
+    return f"{limit} steps" if limit is not None else "the env's own default, which config.json does not record,"
+
+
+def limit_text(runs: Sequence[Run], noun: str = "limit") -> str:
+    """The runs' episode limit as a phrase: 'the 25-step limit' when they share T; else 'the
+    episode limit (25 steps on predator-prey; 100 steps on pursuit)'; a T config.json does not record
+    is named as such, never guessed."""
+    by_limit = _by_limit(runs)
+    if len(by_limit) == 1:
+        (limit,) = by_limit
+        return f"the {limit}-step {noun}" if limit is not None else f"the env's own {noun} (its default; config.json does not record it)"
+    return f"the episode's {noun} (" + "; ".join(f"{_steps(t)} on {', '.join(tasks)}" for t, tasks in by_limit.items()) + ")"
+
+
+def _every_text(runs: Sequence[Run]) -> str:
+    """'every 25 steps' of the runs that measure true_value (of all runs if none does)."""
+    measuring = [r for r in runs if r.config.get("true_value_horizon")] or list(runs)
+    by_limit = _by_limit(measuring)
+    if len(by_limit) == 1 and None not in by_limit:
+        return f"every {next(iter(by_limit))} steps"
+    return "at every episode limit (" + "; ".join(f"{_steps(t)} on {', '.join(tasks)}" for t, tasks in by_limit.items()) + ")"
+
+
+def _bootstrap_text(runs: Sequence[Run]) -> str:
+    """What an unbiased estimator and the cut return tend to at the runs' γ and T."""
+    pairs = sorted({(float(r.config.get("gamma", 0.99)), r.episode_limit) for r in runs},
+                   key=lambda p: (p[0], p[1] if p[1] is not None else -1))
+
+    def fold(gamma: float) -> str:
+        return f"{1 / (1 - gamma):.3g}·r̄" if gamma < 1 else "∞"
+
+    if len(pairs) == 1 and pairs[0][1] is not None:
+        gamma, limit = pairs[0]
+        return (f"with γ = {gamma:g} and a reward of about r̄ per step an estimator without any max-bias tends to "
+                f"r̄/(1−γ) = {fold(gamma)} while the cut return averages about {cut_return_steps(gamma, limit):.3g}·r̄ "
+                "over the episode's steps")
+    cases = "; ".join(f"γ = {g:g}, T = {t}: {fold(g)} and {cut_return_steps(g, t):.3g}·r̄" if t is not None
+                      else f"γ = {g:g}, T not recorded: {fold(g)}" for g, t in pairs)
+    return ("with a reward of about r̄ per step an estimator without any max-bias tends to r̄/(1−γ) while the cut "
+            "return averages about r̄·(T − γ(1−γ^T)/(1−γ))/(T(1−γ)) over the episode's T steps (" + cases + ")")
+
+
+def baselines_text(runs: Sequence[Run]) -> str:
+    """The two baselines of the value estimate, explained once (REPORT.md's "Two baselines"
+    section), with the runs' own γ and episode limit."""
+    return (
+        "The estimate Q_tot is compared with two baselines. **Bias vs the cut return** (`bias` = Q_tot − "
+        "`true_return`, the paper's section-4 measure) compares it with the discounted return cut off at "
+        f"{limit_text(runs, 'time limit')}; but both learners bootstrap through that limit (the last step is not "
+        f"terminal), so Q_tot estimates the return of the episode continued past it: {_bootstrap_text(runs)}, and "
+        "this bias includes that time-limit bootstrapping effect. **Bias vs the continued value** "
+        "(`bias_value` = Q_tot − `true_value`, the same greedy test episodes continued past the limit with the same "
+        "policy until the neglected tail is below 1 %) removes it and isolates the overestimation the paper is about, "
+        "once training is long enough to reach it: a frozen target network backs the value up by about one step per "
+        "target update, so after k updates even an unbiased learner is at about r̄·(1−γ^k)/(1−γ), not r̄/(1−γ) "
+        "(`res-analyze --horizon`). "
+        f"With `true_value_recurrent=\"restart\"` (the default) the agents' recurrent state restarts {_every_text(runs)} "
+        "of the continuation, as at an episode's start, while the world runs on, so the DRQN never runs longer on one "
+        "state than it was trained to; with `carry` it runs on, and the policy's decay off its training horizon "
+        "dominates the value (docs/results/defaults/README.md).")
 
 #: The paper's ablation (appendix E.5, theorem 3): pairs (better, worse) in return; in bias the
 #: first should be the lower. RES-QMIX <= RE-QMIX <= QMIX is theorem 3's bias order.
@@ -73,7 +137,7 @@ def _value_missing_lines(col: Collection) -> list[str]:
     by_reason: dict[str, dict[tuple[str, str], list[int]]] = {}
     for r in col.runs:
         if not r.has_true_value:
-            by_reason.setdefault(r.true_value_missing_reason() or "", {}).setdefault((r.env, r.arm), []).append(r.seed)
+            by_reason.setdefault(r.true_value_missing_reason() or "", {}).setdefault((r.task, r.arm), []).append(r.seed)
     return [f"- {why}: " + "; ".join(f"{env} / {algo} seed{'s' if len(seeds) > 1 else ''} {','.join(map(str, seeds))}"
                                      for (env, algo), seeds in runs.items())
             for why, runs in by_reason.items()]
@@ -91,7 +155,7 @@ def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[tuple[st
     common = {k: cfgs[0].get(k) for k in sorted(keys) if all(c.get(k) == cfgs[0].get(k) for c in cfgs)}
     per_group: dict[tuple[str, str], dict[str, list[Any]]] = {}
     for r, c in zip(runs, cfgs):
-        group = per_group.setdefault((r.env, r.arm), {})
+        group = per_group.setdefault((r.task, r.arm), {})
         for k, v in c.items():
             if k not in common and v not in group.setdefault(k, []):
                 group[k].append(v)
@@ -217,7 +281,7 @@ def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool,
     figs.append(("Value estimates against both baselines (paper's figure 9)",
                  fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
                  "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
-                 "true return cut at the 25-step limit (the discounted return collected from the same steps up to "
+                 f"true return cut at {limit_text(col.runs)} (the discounted return collected from the same steps up to "
                  "the limit; the gap to it is the bias vs the cut return); dotted with markers: the true value of "
                  "the same episodes continued past the limit, measured only in every `true_value_interval`-th test "
                  "round (the gap to it is the bias vs the continued value, the overestimation itself)."))
@@ -266,12 +330,48 @@ def _runs_section(col: Collection) -> list[str]:
         L.append(f"**Incomplete runs ({len(incomplete)})**, included up to the step they reached "
                  "(curves average the seeds present at each step):")
         for r in incomplete:
-            L.append(f"- {r.env} / {r.arm} / seed {r.seed}: t_env {r.t_env} of {r.t_max}")
+            L.append(f"- {r.task} / {r.arm} / seed {r.seed}: t_env {r.t_env} of {r.t_max}")
     if not col.missing and not incomplete and col.runs:
         L.append("")
         L.append("All expected runs are present and finished.")
     L.append("")
 
+    return L
+
+
+def _resumes_section(col: Collection) -> list[str]:
+    """## Starts and resumes: every run's segments (provenance.run_segments) with their commits,
+    so that no resume goes unmentioned; the runs that never resumed in one line per commit."""
+    resumed, once, unrecorded = [], {}, {}
+    for r in col.runs:
+        segments = run_segments(r.config.get("_meta"), r.t_env)
+        if segments is None:
+            unrecorded.setdefault((r.task, r.arm), []).append(r.seed)
+        elif len(segments) > 1 or segments[0].start != 0:
+            resumed.append((r, segments))
+        else:
+            once.setdefault(segments[0].commit, []).append(r)
+    L = ["## Starts and resumes", ""]
+    L.append(f"{len(resumed)} of {len(col.runs)} runs were resumed. A segment is what one process trained: from "
+             "the run's start or a resume to the checkpoint the next resume continued from (rows a stopped process "
+             "had logged past that checkpoint were dropped, and those steps trained again), on the commit it ran.")
+    L.append("")
+    for r, segments in resumed:
+        first = "" if segments[0].start == 0 else " (its earlier starts are not recorded)"
+        commits = {s.commit for s in segments}
+        spans = ", ".join(f"{s.start}–{s.stop}" + ("" if len(commits) == 1 else f" on `{s.commit}`") for s in segments)
+        L.append(f"- {r.task} / {r.arm} / seed {r.seed}{first}: resumed at t_env "
+                 + ", ".join(str(s.start) for s in segments[1:]) + f"; segments {spans}"
+                 + (f", all on `{segments[0].commit}`" if len(commits) == 1 else "") + ".")
+    for commit, runs in once.items():
+        who = f"All {len(runs)} runs" if len(runs) == len(col.runs) > 1 else f"{len(runs)} run{'s' if len(runs) != 1 else ''}"
+        L.append(f"- {who} in one segment from t_env 0, never resumed, on `{commit}`"
+                 + (f": {', '.join(f'{r.task} / {r.arm} / seed {r.seed}' for r in runs)}" if len(runs) <= 3 else "") + ".")
+    if unrecorded:
+        L.append("- Not recorded (written before res-train recorded its starts and resumes): " + "; ".join(
+            f"{task} / {arm} seed{'s' if len(seeds) > 1 else ''} {','.join(map(str, seeds))}"
+            for (task, arm), seeds in unrecorded.items()) + ".")
+    L.append("")
     return L
 
 
@@ -313,7 +413,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
     L.append("## Two baselines: which bias is which")
     L.append("")
-    L.append(BASELINES_TEXT + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
+    L.append(baselines_text(col.runs) + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
              "return; dotted with markers: continued value); the normalized-bias figure shows the bias vs the cut "
              "return in its top row and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
     L.append("")
@@ -341,7 +441,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     if stale:
         L.append("In these runs the latest round that measured `true_value` is before the last test round "
                  "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
-        L.extend(f"- {r.env} / {r.arm} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
+        L.extend(f"- {r.task} / {r.arm} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
                  f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
     missing_value = _value_missing_lines(col)
     if missing_value:
@@ -390,7 +490,7 @@ def _figures_section(figs: list[tuple[str, Path, str]], smooth: int) -> list[str
     return L
 
 
-def _method_section(confidence: float) -> list[str]:
+def _method_section(col: Collection, confidence: float) -> list[str]:
     pct = level_text(confidence)
     L: list[str] = []
     L.append("## How the numbers are computed")
@@ -399,7 +499,7 @@ def _method_section(confidence: float) -> list[str]:
              f"range only), averaged over the seeds present at each step, with the {pct} Student-t interval "
              f"mean ± {quantile_text(confidence)}·s/√n. `q_estimate` / `true_return` come from the greedy test episodes of "
              "`res-train`: the mixer's Q_tot of each taken joint action against the discounted return collected "
-             "from that step up to the 25-step limit (the paper's section 4 measure); `true_value` is the discounted "
+             f"from that step up to {limit_text(col.runs)} (the paper's section 4 measure); `true_value` is the discounted "
              "return from the same steps over the episode continued past the limit with the same greedy policy "
              "(paper suite, every `true_value_interval`-th test round and the last), `bias_value` = q_estimate − true_value.")
     L.append("")
@@ -409,8 +509,11 @@ def _method_section(confidence: float) -> list[str]:
 def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log_scale: bool = False,
                  confidence: float = 0.95, final_window: int = 1, notes: Optional[str] = None,
                  title: Optional[str] = None, command: Optional[str] = None, smooth: int = 1) -> Path:
-    """Write OUT/REPORT.md and OUT/figures/*.png; return the REPORT.md path."""
+    """Write OUT/REPORT.md and OUT/figures/*.png; return the REPORT.md path. ReportInputError
+    (nothing written) when no run in ``paths`` has a metrics row."""
     col = collect(paths)
+    if not col.runs:  # before anything is written: no figure of nothing, no REPORT.md of nothing
+        raise ReportInputError(no_runs_message(col))
     out = Path(out) if out is not None else Path(paths[0])
     fig_dir = out / FIG_DIR
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -423,10 +526,10 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
     L.append("")
     if notes:
         L += [notes.rstrip(), ""]
-    L += _runs_section(col) + _settings_section(col)
+    L += _runs_section(col) + _resumes_section(col) + _settings_section(col)
     if col.runs:
         L += _values_section(col, confidence, final_window)
-    L += _figures_section(figs, smooth) + _method_section(confidence)
+    L += _figures_section(figs, smooth) + _method_section(col, confidence)
     out.mkdir(parents=True, exist_ok=True)
     path = out / REPORT
     path.write_text("\n".join(L))
