@@ -228,3 +228,62 @@ def test_committed_budget_stage_lists_its_resumes():
     assert "- predator_prey / qmix / seed 0: resumed at t_env 490000; segments 0–490000, 490000–1000000, all on `972aed3b6d7d`." in section
     assert "- predator_prey / qmix / seed 1: resumed at t_env 179600; segments 0–179600, 179600–1000000, all on `972aed3b6d7d`." in section
     assert "- 4 runs in one segment from t_env 0, never resumed, on `972aed3b6d7d`." in section
+
+
+# --------------------------------------------------------------------------- the Claims list
+T975_2 = 4.302652729749464  # t(0.975, 2), tabulated
+
+
+def test_interval_side_and_claim_rows_by_hand():
+    from res_core.app.report import interval_side
+    from res_core.app.report.claims import every_pair, one_arm, pair
+
+    assert [interval_side(*x) for x in ((3.0, 2.0), (-3.0, 2.0), (1.0, 2.0), (2.0, 2.0), (1.0, float("nan")))] == \
+        [1, -1, 0, 0, None]
+    # [1, 2, 6]: mean 3, s^2 = 7, h = t(0.975, 2) sqrt(7 / 3) = 6.57: contains 0
+    assert one_arm("bias", "QMIX", "2nd half", {0: 1.0, 1: 2.0, 2: 6.0}) == \
+        "| bias | QMIX | 2nd half | +3.00 ± 6.57 (n=3) | contains 0, not distinguishable | s0: +1.00, s1: +2.00, s2: +6.00 |"
+    # [10, 11, 12]: mean 11, s = 1, h = 4.303 / sqrt(3) = 2.48: above 0
+    assert one_arm("bias", "QMIX", "w", {0: 10.0, 1: 11.0, 2: 12.0}).split(" | ")[3:5] == \
+        [f"+11.00 ± {T975_2 / 3 ** 0.5:.2f} (n=3)", "above 0"]
+    assert one_arm("bias", "QMIX", "w", {0: -4.0}).split(" | ")[3:5] == ["-4.00 (n=1)", "one seed, no interval"]
+    # Welch [0, 2] - [15, 17]: va = vb = 1, df = 2, h = t(0.975, 2) sqrt(2) = 6.09
+    half = T975_2 * 2 ** 0.5
+    assert pair("return", "RES-QMIX", "QMIX", "final", {0: 0.0, 1: 2.0}, {0: 15.0, 1: 17.0}) == \
+        f"| return | RES-QMIX − QMIX | final | -15.00 ± {half:.2f} | distinguishable (RES-QMIX lower) | s0: -15.00, s1: -15.00 |"
+    assert pair("return", "A", "B", "final", {0: 0.0, 1: 2.0}, {0: 5.0, 1: 7.0}).split(" | ")[3:5] == \
+        [f"-5.00 ± {half:.2f}", "not distinguishable"]
+    rows = every_pair("return", "final", {"QMIX": {0: 1.0, 1: 2.0}, "RE-QMIX": {0: 2.0, 1: 4.0}, "RES-QMIX": {0: 3.0, 1: 3.0}})
+    assert [r.split(" | ")[1] for r in rows] == ["RE-QMIX − QMIX", "RES-QMIX − QMIX", "RES-QMIX − RE-QMIX"]
+
+
+def test_report_claims_list_holds_the_tables_numbers(tmp_path):
+    """RES-QMIX's greedy test return is 10 + seed + t/1000, QMIX's seed + t/1000 (seeds 0, 1, 2):
+    the difference is +10 at every window with per-seed +10; RES-QMIX's bias is 5 + seed (above 0),
+    QMIX's seed - 1 (contains 0), their difference +6 (distinguishable)."""
+    root = tmp_path / "runs"
+    for seed in (0, 1, 2):
+        for algo, base, bias in (("res_qmix", 10.0, 5.0 + seed), ("qmix", 0.0, seed - 1.0)):
+            d = make_run(root, f"{algo}-s{seed}", {"env": "world", "algo": algo, "seed": seed},
+                         returns=[base + seed + t / 1000 for t in STEPS])
+            rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+            (d / "metrics.jsonl").write_text("".join(json.dumps({**r, "bias": bias}) + "\n" for r in rows))
+    text = report_text(root, out=tmp_path / "rep")
+    claims = text.split("## Claims")[1].split("\n## ")[0]
+    assert "### world" in claims
+    seeds = "s0: +10.00, s1: +10.00, s2: +10.00"
+    # equal spreads: the Welch half-width of a constant difference is t(df) * sqrt(2 * var / 3) > 0,
+    # var = 1 (seed spread): df = 4
+    half = 2.7764451051977987 * (2 / 3) ** 0.5
+    assert (f"| greedy test return | RES-QMIX − QMIX | last test round | +10.00 ± {half:.2f} | "
+            f"distinguishable (RES-QMIX higher) | {seeds} |") in claims
+    assert f"| greedy test return | RES-QMIX − QMIX | 2nd half (t_env ≥ t_max/2) | +10.00 ± {half:.2f} |" in claims
+    assert (f"| bias vs the cut return (Q_tot − true_return) | RES-QMIX | 2nd half (t_env ≥ t_max/2) | "
+            f"+6.00 ± {T975_2 / 3 ** 0.5:.2f} (n=3) | above 0 | s0: +5.00, s1: +6.00, s2: +7.00 |") in claims
+    assert (f"| bias vs the cut return (Q_tot − true_return) | QMIX | last test round | "
+            f"+0.00 ± {T975_2 / 3 ** 0.5:.2f} (n=3) | contains 0, not distinguishable |") in claims
+    assert (f"| bias vs the cut return (Q_tot − true_return) | RES-QMIX − QMIX | 2nd half (t_env ≥ t_max/2) | "
+            f"+6.00 ± {half:.2f} | distinguishable (RES-QMIX higher) | s0: +6.00, s1: +6.00, s2: +6.00 |") in claims
+    assert "bias vs the continued value" not in claims  # no run measured true_value
+    # the prose claims state the same difference
+    assert f"RES-QMIX greedy test return minus QMIX's: final 10.00 ± {half:.2f} (RES-QMIX higher, interval excludes 0)" in text

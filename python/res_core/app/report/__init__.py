@@ -47,8 +47,10 @@ Figures (PNG, in ``OUT/figures``):
 - ``ablation.png`` (figure 10): RES / RE / S / QMIX (and RES-VDN / VDN when present): test return
   and bias per task.
 
-The package: ``stats`` (t-intervals), ``labels`` (display names), ``aggregate`` (reading run
-directories, alignment over seeds, tables), ``figures``, ``markdown`` (REPORT.md) and here the CLI.
+The package: ``stats`` (t-intervals and the one verdict rule, ``interval_side``), ``labels``
+(display names), ``aggregate`` (reading run directories, alignment over seeds, tables), ``claims``
+(the Claims list: one row per comparison, which docs scripts print too), ``figures``, ``markdown``
+(REPORT.md) and here the CLI.
 """
 from __future__ import annotations
 
@@ -63,11 +65,11 @@ from res_core.app.report.aggregate import (Collection, Curve, DirFiles, ReportIn
                                        second_half_values, smooth_series, window_values)
 from res_core.app.report.labels import label, task_label
 from res_core.app.report.markdown import FIG_DIR, REPORT, write_report
-from res_core.app.report.stats import (diff_ci_text, level_text, mean_ci, mean_ci_text, quantile_text, t_cdf,
-                                     t_quantile, welch_diff_ci)
+from res_core.app.report.stats import (diff_ci_text, interval_side, level_text, mean_ci, mean_ci_text, quantile_text,
+                                     t_cdf, t_quantile, welch_diff_ci)
 
 __all__ = ["Collection", "Curve", "DirFiles", "ReportInputError", "Run", "align", "collect", "curve", "diff_ci_text", "final_table",
-           "final_values", "groups", "label", "level_text", "load_run", "mean_ci", "mean_ci_text",
+           "final_values", "groups", "interval_side", "label", "level_text", "load_run", "mean_ci", "mean_ci_text",
            "normalized_return_curves", "quantile_text",
            "read_dir_files", "res_report_main", "second_half_values", "smooth_series", "t_cdf", "t_quantile",
            "task_label", "welch_diff_ci", "window_values", "write_report", "FIG_DIR", "REPORT"]

@@ -14,10 +14,11 @@ import numpy as np
 from res_core.app.provenance import describe_commits, run_segments
 from res_core.app.report.aggregate import (Collection, ReportInputError, Run, collect, final_table, final_values,
                                        groups, no_runs_message, second_half_values)
+from res_core.app.report.claims import report_claims
 from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
 from res_core.app.report.labels import ABLATION, arm_preset, label, method_key, task_label
-from res_core.app.report.stats import level_text, mean_ci, quantile_text, welch_diff_ci
+from res_core.app.report.stats import interval_side, level_text, mean_ci, quantile_text, welch_diff_ci
 
 REPORT = "REPORT.md"
 FIG_DIR = "figures"
@@ -243,27 +244,25 @@ def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confiden
 
 
 def _sign_verdict(m: float, h: float) -> str:
+    """A bias m ± h against 0 (stats.interval_side), in words."""
     if not np.isfinite(m):
         return "no data"
-    if not np.isfinite(h):
+    side = interval_side(m, h)
+    if side is None:
         return "over (one seed, no interval)" if m > 0 else "under (one seed, no interval)"
-    if m - h > 0:
-        return "overestimation (interval above 0)"
-    if m + h < 0:
-        return "underestimation (interval below 0)"
-    return "not distinguishable from 0 (interval contains 0)"
+    return {1: "overestimation (interval above 0)", -1: "underestimation (interval below 0)",
+            0: "not distinguishable from 0 (interval contains 0)"}[side]
 
 
 def _diff_verdict(d: float, h: float, pos: str, neg: str) -> str:
+    """A difference d ± h (stats.interval_side), in words: ``pos`` / ``neg`` the direction's names."""
     if not np.isfinite(d):
         return "no data"
-    if not np.isfinite(h):
+    side = interval_side(d, h)
+    if side is None:
         return f"{pos if d > 0 else neg}, no interval"
-    if d - h > 0:
-        return f"{pos}, interval excludes 0"
-    if d + h < 0:
-        return f"{neg}, interval excludes 0"
-    return "not distinguishable: the interval contains 0"
+    return {1: f"{pos}, interval excludes 0", -1: f"{neg}, interval excludes 0",
+            0: "not distinguishable: the interval contains 0"}[side]
 
 
 def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool, smooth: int) -> list[tuple[str, Path, str]]:
@@ -466,6 +465,7 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
     L.append(f"Computed from the tables above (differences: {pct} Welch t-intervals over seeds).")
     L.append("")
     L.extend(c + "\n" for c in _claims(col, confidence, final_window))
+    L.extend(report_claims(col, confidence, final_window))
     return L
 
 

@@ -8,7 +8,7 @@ with :func:`level_text` / :func:`quantile_text`, so it follows ``--confidence``.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 from scipy import stats as _scipy_stats
@@ -88,6 +88,15 @@ def welch_diff_ci(a: Sequence[float], b: Sequence[float], confidence: float = 0.
     return d, t_quantile(two_sided_quantile(confidence), df) * se
 
 
+def interval_side(m: float, h: float) -> Optional[int]:
+    """Where the interval m ± h lies, the one rule of every verdict in the reports: +1 above 0
+    (m − h > 0), −1 below 0 (m + h < 0), 0 when it contains 0; None when there is no interval (h
+    NaN: one sample) or no mean."""
+    if not np.isfinite(m) or not np.isfinite(h):
+        return None
+    return 1 if m - h > 0 else -1 if m + h < 0 else 0
+
+
 def mean_ci_text(values: Sequence[float], confidence: float = 0.95, nd: int = 2) -> str:
     """The mean of the finite ``values`` and its t-interval (:func:`mean_ci`) as a table cell:
     '+m ± h (n=N)' with ``nd`` decimals and the sign always written; '+m (n=1)' for one value;
@@ -114,4 +123,4 @@ def diff_ci_text(a: Sequence[float], b: Sequence[float], confidence: float = 0.9
     text = f"{d:+.{nd}f} ± {h:.{nd}f}"
     if not verdict:
         return text
-    return text + (", distinguishable" if abs(d) > h else ", not distinguishable")
+    return text + (", distinguishable" if interval_side(d, h) else ", not distinguishable")
