@@ -2,7 +2,8 @@
 """Predator-prey at the paper's budget, by fifth of the run and at the three stages, from the
 committed metrics.
 
-    python docs/results/paper/budget/by_fifth.py [SWEEP_DIR]     # from the repository's root
+    python docs/results/paper/budget/by_fifth.py > docs/results/paper/budget/by_fifth.md     # from the repository's root
+    python docs/results/paper/budget/by_fifth.py SWEEP_DIR
 
 SWEEP_DIR defaults to docs/results/paper/budget/sweep (QMIX and RES-QMIX, 3 seeds x 5 M steps).
 Two tables and per-seed lines, each cell the mean ± 95 % t-interval half-width over seeds (n seeds), the differences
@@ -18,16 +19,21 @@ RES-QMIX − QMIX as Welch intervals:
    res_core.app.analysis.horizon.target_horizon), the cut return and the continued value;
 3. per seed, the bias against the cut return by fifth and its growth from one fifth to the next,
    the mean log growth of the last fifth over the fourth, and at 5 M Q_tot minus each baseline
-   (per-seed differences, so a one-sample interval).
+   (per-seed differences, so a one-sample interval);
+4. the Claims list (res_core.app.report.claims): per fifth, each method's value (with its
+   per-seed values; for a bias, against 0) and RES-QMIX − QMIX in every quantity; per method, every pair of fifths in the greedy test return
+   (the same seed's difference, a one-sample interval); at 5 M, Q_tot minus each baseline.
 """
 from __future__ import annotations
 
 import math
 import sys
+from itertools import combinations
 from pathlib import Path
 
 from res_core.app.analysis.horizon import target_horizon
 from res_core.app.report import collect, diff_ci_text, groups, label, mean_ci_text, window_values
+from res_core.app.report.claims import HEADER, by_seed, one_arm, pair
 
 SWEEP = Path("docs/results/paper/budget/sweep")
 METHODS = ["qmix", "res_qmix"]
@@ -88,14 +94,45 @@ def seed_lines(methods: dict) -> list[str]:
     return out
 
 
+FIFTH_NAMES = ["first fifth", "second fifth", "third fifth", "fourth fifth", "last fifth"]
+
+
+def claims(methods: dict) -> list[str]:
+    """Part 4 of the module docstring."""
+    out = ["## Claims", "", *HEADER]
+    runs = {m: sorted(methods[m], key=lambda r: r.seed) for m in METHODS}
+    bounds = fifth_bounds(max(r.t_max or r.t_env for rs in runs.values() for r in rs))
+    per = {(m, key, k): by_seed(runs[m], window_values(runs[m], key, lo, hi))
+           for m in METHODS for key in KEYS for k, (lo, hi) in enumerate(bounds)}
+    for k, window in enumerate(FIFTH_NAMES):
+        for key, name in KEYS.items():
+            out += [one_arm(name, label(m), window, per[m, key, k]) for m in METHODS]
+            out.append(pair(name, label("res_qmix"), label("qmix"), window, per["res_qmix", key, k], per["qmix", key, k]))
+    for m in METHODS:
+        for i, j in combinations(range(5), 2):
+            later, earlier = per[m, "test_return_mean", j], per[m, "test_return_mean", i]
+            diff = {s: later[s] - earlier[s] for s in later if s in earlier}
+            out.append(one_arm(f"greedy test return, {FIFTH_NAMES[j]} − {FIFTH_NAMES[i]}", label(m), "paired by seed", diff))
+    for m in METHODS:
+        rows = [target_horizon(r, STAGES[-1] - STAGE_WINDOW + 1, STAGES[-1] + 1) for r in runs[m]]
+        for key in ("k_step", "cut_return", "continued_value"):
+            out.append(one_arm(f"Q_tot − {HORIZON_KEYS[key]}", label(m), "4.8 M–5 M",
+                               by_seed(runs[m], [row["q_tot"] - row[key] for row in rows])))
+    return out
+
+
 def main() -> None:
     sweep = Path(sys.argv[1]) if len(sys.argv) > 1 else SWEEP
     methods = groups(collect([sweep]).runs)["predator_prey"]
+    print("Printed by `python docs/results/paper/budget/by_fifth.py`"
+          " from the committed metrics (do not edit; rerun it).\n")
     print("\n".join(fifths_table(methods)))
     print()
     print("\n".join(stages_table(methods)))
     print()
-    print("\n".join(seed_lines(methods)))
+    print("```\n" + "\n".join(seed_lines(methods)) + "\n```")
+    print()
+    print("\n".join(claims(methods)))
 
 
 if __name__ == "__main__":
