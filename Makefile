@@ -28,10 +28,12 @@ $(UV): requirements/uv.txt
 develop: $(UV)
 	$(SYNC)
 
+# The docs build without --quiet: with mkdocs 1.6 --quiet drops the warnings, so --strict never
+# saw a broken link (tests/test_docs_build.py builds a copy with one and expects the failure).
 test: develop
 	cargo test -q -p res_core_kernels
 	$(BIN)/python -m pytest -q
-	$(BIN)/mkdocs build --strict --quiet --site-dir site
+	$(BIN)/mkdocs build --strict --site-dir site
 
 # The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference fails.
 docs: develop

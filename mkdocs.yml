@@ -12,6 +12,11 @@ theme:
     - search.highlight
     - content.code.copy
 
+# The run reports under results/ are reached from results.md's links, not the nav; saying so keeps
+# the build's output short (mkdocs otherwise lists every one of them on each build).
+not_in_nav: |
+  /results/
+
 nav:
   - Home: index.md
   - Installation: installation.md
