@@ -42,7 +42,7 @@ SUMMARIES = [ROOT / "README.md", ROOT / "docs" / "results.md", RESULTS / "paper"
 ANALYSES = ("softmax.md", "continuation.md", "horizon.md")
 # Tables measured once by hand and kept as written (random teams' returns, ± a standard error, and
 # single default runs): not generated, but the only record of those measurements.
-MEASURED_TABLES = [RESULTS / "defaults" / "README.md", RESULTS / "pursuit" / "README.md"]
+MEASURED_TABLES = [RESULTS / "defaults" / "README.md"]
 # Figures whose source was never committed, each said so in its sentence: {(summary, figure): why}.
 UNRECORDED = {
     ("docs/results/paper/covert_communication/NOTES.md", "24.00 ± 1.16"):
