@@ -1,5 +1,7 @@
 """The operator library imports without the experiment app: after ``import res_core``, its drop-in
-and one operator call, no module of res_core.app, nor ray, matplotlib, pettingzoo or mpe2 is loaded."""
+and one operator call, no module of res_core.app or of the integrations (res_core.torchrl,
+res_core.benchmarl), nor ray, matplotlib, pettingzoo, mpe2, torchrl, tensordict, benchmarl or vmas
+is loaded."""
 from __future__ import annotations
 
 import json
@@ -22,8 +24,9 @@ def test_the_library_loads_no_app_module_and_no_app_dependency():
     out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120, check=True)
     modules = json.loads(out.stdout.strip().splitlines()[-1])
     assert "res_core._core" in modules and "res_core.compat" in modules  # the library did load
-    app = [m for m in modules if m == "res_core.app" or m.startswith("res_core.app.")]
-    third = [m for m in modules if m.split(".")[0] in ("ray", "matplotlib", "pettingzoo", "mpe2", "gymnasium", "tensorboard")]
+    app = [m for m in modules if m.split(".")[:2] in (["res_core", "app"], ["res_core", "torchrl"], ["res_core", "benchmarl"])]
+    third = [m for m in modules if m.split(".")[0] in ("ray", "matplotlib", "pettingzoo", "mpe2", "gymnasium", "tensorboard",
+                                                      "torchrl", "tensordict", "benchmarl", "vmas", "hydra")]
     assert app == [] and third == [], (app, third)
 
 
@@ -52,3 +55,19 @@ def test_the_env_layer_imports_nothing_of_the_app_above_it():
              for m in re.findall(r"res_core\.app\.(\w+)", p.read_text())}
     assert named and {m for _, m in named} >= {"envs", "errors"}
     assert sorted((f, m) for f, m in named if m not in ("envs", "errors")) == []
+
+
+def test_the_library_does_not_import_an_integration_in_its_source():
+    """The operator library and the app name neither integration (nor torchrl / benchmarl): they
+    import without the torchrl and benchmarl extras."""
+    import re
+    from pathlib import Path
+
+    import res_core
+
+    root = Path(res_core.__file__).parent
+    integrations = {"torchrl.py", "benchmarl.py"}
+    others = [p for p in root.rglob("*.py") if p.relative_to(root).as_posix() not in integrations]
+    pattern = re.compile(r"^\s*(from|import)\s+(\.+|res_core\.)?(torchrl|tensordict|benchmarl|vmas)\b", re.M)
+    offenders = [str(p.relative_to(root)) for p in others if pattern.search(p.read_text())]
+    assert others and offenders == []

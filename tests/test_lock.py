@@ -54,6 +54,22 @@ def test_lock_pins_the_supported_mpe2():
     assert locked["mpe2"] and all(v.startswith("1.1.") for v in locked["mpe2"]), locked["mpe2"]
 
 
+def test_lock_pins_the_torchrl_that_benchmarl_allows():
+    """BenchMARL 1.5 requires torchrl < 0.12 (read from its own metadata when installed), so the
+    torchrl extra is locked at 0.11.x, with tensordict 0.11.x and vmas 1.5.x beside it."""
+    locked = _locked_versions()
+    assert locked["benchmarl"] == {"1.5.2"}, locked["benchmarl"]
+    assert locked["torchrl"] == {"0.11.1"} and locked["tensordict"] == {"0.11.0"}, (locked["torchrl"], locked["tensordict"])
+    assert locked["vmas"] == {"1.5.2"}, locked["vmas"]
+    from importlib.metadata import PackageNotFoundError, requires
+
+    try:
+        wants = [r for r in requires("benchmarl") or [] if _normalize(re.split(r"[ <>=!~;\[]", r, maxsplit=1)[0]) == "torchrl"]
+    except PackageNotFoundError:
+        pytest.skip("benchmarl is not installed here")
+    assert any("<0.12" in r.replace(" ", "") for r in wants), wants
+
+
 def test_abi3_floor_matches_requires_python():
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     floor = re.fullmatch(r">=3\.(\d+)", pyproject["project"]["requires-python"])
