@@ -13,6 +13,14 @@ known to compute that function:
 A recognized family comes with a weights function written to mirror its forward line by line
 (the same submodules, flags and reshapes), so the kernel is fed what the forward would compute.
 `compat` then checks the result at run time (`check_at_greedy`) before trusting it.
+
+Two calling conventions are known (`call_mixer`):
+  * PyMARL's: forward(agent_qs (R, T, n), states (R, T, S)) -> (R, T, 1) or (R, T);
+  * TorchRL's (any subclass of torchrl.modules.models.multiagent.Mixer, found by name without
+    importing torchrl): forward(chosen_action_value (*B, n, 1)[, state (*B, *state_shape)]) ->
+    (*B, 1), the state passed only when the mixer's `needs_state`. Every TorchRL mixer shares
+    Mixer.forward, which checks shapes and calls `self.mix`, so what a TorchRL mixer computes is
+    its class's `mix`: that is the code fingerprinted and registered for it.
 """
 
 from __future__ import annotations
@@ -182,9 +190,14 @@ NMIX_FEATURE_NORM = Family("pymarl2 nmix.Mixer", "qmix", lambda m, s: _nmix_weig
 NMIX_ABS = Family("pymarl2 nmix.Mixer", "qmix", lambda m, s: _nmix_weights(m, s, "abs"))
 VDN = Family("PyMARL VDNMixer", "vdn")
 
+TORCHRL_QMIX = Family("TorchRL QMixer", "qmix", lambda m, s: _qmix_weights(m, s, abs_flag=False))
+TORCHRL_VDN = Family("TorchRL VDNMixer", "vdn")
+
 # The globals the upstream forwards use, as their modules bind them (`import torch as th`, ...).
 _UPSTREAM_GLOBALS = {"th": lambda: sys.modules.get("torch"), "F": lambda: sys.modules.get("torch.nn.functional"),
-                     "getattr": lambda: builtins.getattr}
+                     "getattr": lambda: builtins.getattr, "torch": lambda: sys.modules.get("torch"),
+                     "nn": lambda: sys.modules.get("torch.nn"), "len": lambda: builtins.len,
+                     "tuple": lambda: builtins.tuple, "ValueError": lambda: builtins.ValueError}
 
 # Digests (`fingerprint`) of the upstream forwards, read from their repositories:
 #   372f632e: QMixer.forward of oxwhirl/pymarl src/modules/mixers/qmix.py (every commit to
@@ -203,6 +216,27 @@ UPSTREAM = {
     "f0e8f6ae822ed31578d4327865ad1dc2": VDN,
 }
 
+# TorchRL (torchrl/modules/models/multiagent.py, read from torchrl 0.11.1):
+#   3dda6b00: Mixer.forward, the shape checks every TorchRL mixer shares; anything else is other code
+#   3f50b85b: QMixer.mix (|W1|, ELU, |W_final|, V, PyMARL's module names); 44043a2f: VDNMixer.mix
+TORCHRL_FORWARD = "3dda6b00ef0c9337e36ed744e985bc5d"
+TORCHRL_MIX = {
+    "3f50b85bb4cb8da032bfa8586a097379": TORCHRL_QMIX,
+    "44043a2f164dca5b2ba0d7dd8d12be25": TORCHRL_VDN,
+}
+
+
+def is_torchrl_mixer(mixer: nn.Module) -> bool:
+    """Whether the mixer is a TorchRL Mixer (its calling convention), read from its class's bases."""
+    return any(c.__name__ == "Mixer" and c.__module__ == "torchrl.modules.models.multiagent" for c in type(mixer).__mro__)
+
+
+def _computing_function(cls: type) -> object:
+    """The method whose code decides what a mixer class computes: `mix` for TorchRL mixers (they
+    share one forward), `forward` for the others."""
+    torchrl = any(c.__name__ == "Mixer" and c.__module__ == "torchrl.modules.models.multiagent" for c in cls.__mro__)
+    return getattr(cls, "mix" if torchrl else "forward", None)
+
 
 # --------------------------------------------------------------------------------------------
 # Registration and recognition
@@ -220,9 +254,9 @@ _REGISTERED: list = []
 
 
 def register(cls: type, family: Family) -> None:
-    forward = getattr(cls, "forward", None)
+    forward = _computing_function(cls)
     if not inspect.isfunction(forward):
-        raise TypeError(f"cls: expected an nn.Module subclass with a Python forward method, got {cls!r}")
+        raise TypeError(f"cls: expected an nn.Module subclass with a Python forward (TorchRL mixers: mix) method, got {cls!r}")
     bindings = tuple(sorted((name, _resolve(forward, name)) for name in _free_names(forward)))
     _REGISTERED[:] = [r for r in _REGISTERED if r.forward is not forward]
     _REGISTERED.append(_Registered(forward, fingerprint(forward), bindings, family))
@@ -239,9 +273,17 @@ def _upstream_bindings_ok(forward) -> bool:
 
 
 def recognize(mixer: nn.Module) -> Family:
-    """The family whose code `type(mixer).forward` is, or NotReproduced saying why not."""
+    """The family whose code `type(mixer).forward` (TorchRL mixers: `mix`, behind TorchRL's own
+    Mixer.forward) is, or NotReproduced saying why not."""
     cls = type(mixer)
-    forward = getattr(cls, "forward", None)
+    if is_torchrl_mixer(mixer):
+        if fingerprint(cls.forward) != TORCHRL_FORWARD or not _upstream_bindings_ok(cls.forward):
+            raise NotReproduced(f"{cls.__qualname__}.forward is not TorchRL's Mixer.forward (a TorchRL mixer that overrides "
+                                "forward is not one the fused kernel reproduces)")
+        family = TORCHRL_MIX.get(fingerprint(cls.mix))
+        if family is not None and _upstream_bindings_ok(cls.mix):
+            return family
+    forward = _computing_function(cls)
     for reg in reversed(_REGISTERED):
         if forward is reg.forward:
             return reg.family
@@ -254,9 +296,11 @@ def recognize(mixer: nn.Module) -> Family:
     for reg in reversed(_REGISTERED):
         if digest == reg.digest and all(_resolve(forward, n) is obj for n, obj in reg.bindings):
             return reg.family
-    raise NotReproduced(f"{cls.__qualname__}.forward is not the code of a mixer the fused kernel reproduces (the forward "
+    method = "mix" if is_torchrl_mixer(mixer) else "forward"
+    raise NotReproduced(f"{cls.__qualname__}.{method} is not the code of a mixer the fused kernel reproduces (the forward "
                         "of PyMARL's, EPyMARL's or the RES authors' QMixer or VDNMixer, pymarl2's qmix.QMixer or "
-                        "nmix.Mixer, res_core.nn's mixers, or a class registered with res_core.compat.register_fused_mixer)")
+                        "nmix.Mixer, TorchRL's QMixer or VDNMixer, res_core.nn's mixers, or a class registered with "
+                        "res_core.compat.register_fused_mixer)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,10 +337,17 @@ def fused_weights(family: Family, mixer: nn.Module, states: torch.Tensor, n: int
 
 def call_mixer(mixer: nn.Module, agent_qs: torch.Tensor, states: torch.Tensor, name: str) -> torch.Tensor:
     """mixer(agent_qs (R, T, n), states (R, T, S)) as (R, T): PyMARL's mixers return (R, T, 1),
-    res_core.nn's (R, T); anything with one value per (row, step) is accepted."""
-    with torch.no_grad():
-        out = mixer(agent_qs, states)
+    res_core.nn's (R, T); anything with one value per (row, step) is accepted. A TorchRL mixer
+    is called in its convention: mixer(agent_qs (R, T, n, 1)[, states (R, T, *state_shape)])."""
     lead = tuple(agent_qs.shape[:2])
+    with torch.no_grad():
+        if is_torchrl_mixer(mixer):
+            inputs = (agent_qs.unsqueeze(-1),)  # (R, T, n, 1)
+            if mixer.needs_state:
+                inputs += (states.reshape(*lead, *mixer.state_shape),)  # (R, T, *state_shape)
+            out = mixer(*inputs)
+        else:
+            out = mixer(agent_qs, states)
     if not isinstance(out, torch.Tensor) or out.numel() != lead[0] * lead[1]:
         got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise ValueError(f"{name}: its forward on agent_qs {tuple(agent_qs.shape)} and states {tuple(states.shape)} returned "
@@ -363,7 +414,8 @@ def check_at_greedy(family: Family, mixer: nn.Module, mix: Optional[QMixWeights]
         else:
             w1, b1, w2, b2 = (t.reshape(lead[0] * lead[1], *t.shape[2:])[index] for t in mix)
             ours = (torch.nn.functional.elu((qg.unsqueeze(-1) * w1).sum(-2) + b1) * w2).sum(-1) + b2  # (m,)
-    theirs = call_mixer(mixer, qg.unsqueeze(0), states.reshape(-1, states.shape[-1])[index].unsqueeze(0), name)[0]
+    flat_states = states.reshape(lead[0] * lead[1], states.shape[-1])  # (B·T, S); S may be 0 (a mixer without state)
+    theirs = call_mixer(mixer, qg.unsqueeze(0), flat_states[index].unsqueeze(0), name)[0]
     rtol = 1e-4 if agent_qs.dtype == torch.float32 else 1e-9
     worst = float((ours - theirs).abs().max())
     tol = rtol * (1.0 + float(theirs.abs().max()))

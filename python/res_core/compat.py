@@ -21,12 +21,14 @@ The function computed is always the user's mixer's. Two paths compute it (`fused
     Q_tot = elu(q·w1(s) + b1(s))·w2(s) + b2(s) on the n·K joint actions (or the sum, for VDN).
     It runs only for mixers whose class's forward is code it reproduces: PyMARL's / EPyMARL's /
     the RES authors' QMixer (any hypernetworks), pymarl2's qmix.QMixer and nmix.Mixer (their
-    `abs` flag and `pos_func` read as their forward reads them), PyMARL's VDNMixer, res_core.nn's
+    `abs` flag and `pos_func` read as their forward reads them), PyMARL's VDNMixer, TorchRL's
+    QMixer and VDNMixer (their `mix`, behind TorchRL's own Mixer.forward), res_core.nn's
     QMixer and VDNMixer, and classes registered with `register_fused_mixer`. "Is" means the
     same function object or the same code (its syntax tree, comments and docstring aside): a
     subclass that overrides forward is not that family. Before its result is used, the fused Q_tot
     of the greedy joint action is compared with the mixer's own forward on it at up to 64 real
-    states spread over the batch (`_compat_mixers.CHECK_STATES`).
+    states spread over the batch (`_compat_mixers.CHECK_STATES`), on every call, or with
+    `check="once"` the first time a mixer object is seen (a loss called every step).
   * generic: the mixers' own forward on all n·K joint actions of the greedy subspace, stacked
     into a few calls of shape (c·B, T-1, n), then the same softmax with the same masks. Right
     for any mixer that maps (agent_qs (B, T, n), states (B, T, S)) to one Q_tot per (batch,
@@ -78,7 +80,7 @@ from . import reference as ref
 from ._validate import QMixWeights
 from .nn import mixers as _nn_mixers
 
-__all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_vdn_target", "register_fused_mixer", "TargetInfo",
+__all__ = ["pymarl_qmix_weights", "res_qmix_target", "res_qmix_next_value", "res_vdn_target", "register_fused_mixer", "TargetInfo",
            "DtypeMismatchError", "LAYOUTS", "UNAVAILABLE", "FUSED", "AUTHORS_UNAVAILABLE_Q"]
 
 LAYOUTS = ("pymarl", "pymarl2", "pymarl2_full")
@@ -367,8 +369,15 @@ def _check_dtypes(mac_out, target_mac_out, states, mixers: tuple) -> None:
                                      f"({name}.to({dtype}) or {data}.to({own}))")
 
 
-def _next_states(states: object, step: _NextStep) -> torch.Tensor:
+def _next_states(states: object, step: _NextStep, mixers: tuple) -> torch.Tensor:
+    """The states of s_(t+1), (B, T-1, state_dim). TorchRL mixers may take states (B, T,
+    *state_shape), flattened here, or None when neither mixer `needs_state`."""
     b, t1 = step.agent_qs.shape[:2]
+    torchrl = all(mx.is_torchrl_mixer(m) for m in mixers)
+    if torchrl and states is None and not any(m.needs_state for m in mixers):
+        return step.agent_qs.new_zeros(b, t1, 0)  # (B, T-1, 0): nothing to read
+    if torchrl and isinstance(states, torch.Tensor) and states.dim() > 3:
+        states = states.flatten(2)  # (B, T, *state_shape) -> (B, T, state_dim)
     if not isinstance(states, torch.Tensor) or states.dim() != 3 or tuple(states.shape[:2]) != (b, t1 + 1):
         got = v.shape_str(states) if isinstance(states, torch.Tensor) else type(states).__name__
         raise ValueError(f"states: expected batch['state'] of shape (B, T, state_dim) = ({b}, {t1 + 1}, state_dim), got {got}")
@@ -525,7 +534,25 @@ def _check_plan(plan: _Plan, mixer, target_mixer, q, tq, greedy, next_states, re
         mx.check_at_greedy(family, module, mix, utilities, greedy, next_states, real, name)
 
 
-def _mixer_target(plan: _Plan, mixer, target_mixer, next_states, beta, fused, backend):
+CHECKS = ("always", "once")
+"""`check=`: the fused path's run-time check runs on "always" (every call) or "once" (per mixer
+object and family: a mixer that passed it once is trusted after, as a loss called every step
+wants; recognition by code still runs every call)."""
+
+_PASSED_CHECK: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # mixer -> names of families it passed
+
+
+def _check_plan_once(plan: _Plan, mixer, target_mixer, q, tq, greedy, next_states, real, check: str) -> None:
+    """`_check_plan`, skipped under check="once" for mixers that passed it before as this family."""
+    pairs = ((mixer, plan.families[0].name), (target_mixer, plan.families[1].name))
+    if check == "once" and all(name in _PASSED_CHECK.get(m, ()) for m, name in pairs):
+        return
+    _check_plan(plan, mixer, target_mixer, q, tq, greedy, next_states, real)
+    for m, name in pairs:
+        _PASSED_CHECK.setdefault(m, set()).add(name)
+
+
+def _mixer_target(plan: _Plan, mixer, target_mixer, next_states, beta, fused, backend, check="always"):
     """The `target` of `_run` for res_qmix_target: the fused kernel, whose result is kept once
     the run-time check passes at the kernel's greedy actions, else (fused "auto") the generic
     path; returns (values, TargetInfo)."""
@@ -535,7 +562,7 @@ def _mixer_target(plan: _Plan, mixer, target_mixer, next_states, beta, fused, ba
         if plan.kind is not None:
             values, greedy = _fused_values(plan, q, tq, avail, real, beta, backend)
             try:
-                _check_plan(plan, mixer, target_mixer, q, tq, greedy, next_states, real)
+                _check_plan_once(plan, mixer, target_mixer, q, tq, greedy, next_states, real, check)
                 return values, TargetInfo("fused", plan.family, plan.reason + "; checked at the greedy joint action")
             except mx.NotReproduced as err:
                 if fused is True:
@@ -555,8 +582,8 @@ def _mixer_target(plan: _Plan, mixer, target_mixer, next_states, beta, fused, ba
 def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: nn.Module, target_mixer: nn.Module,
                     states: torch.Tensor, avail_actions: Optional[torch.Tensor], beta: float, *, layout: str = "pymarl",
                     unavailable: str = "exclude", mask: Optional[torch.Tensor] = None, backend: str = "auto",
-                    fused="auto", return_info: bool = False):
-    """The RES target of a PyMARL-family mixer (QMIX or any other), in place of the authors' loop.
+                    fused="auto", check: str = "always", return_info: bool = False):
+    """The RES target of a PyMARL-family or TorchRL mixer (QMIX or any other), in place of the authors' loop.
 
         target[b, t] = sum_{(a,k) counted} softmax_(a,k)(beta·Q_tot(mixer; u_ak | s_(t+1)))
                                              · Q_tot(target_mixer; u_ak | s_(t+1))
@@ -579,8 +606,11 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         target_mac_out: the target network's utilities, (B, T-1, n, K) for layout="pymarl"
             (PyMARL's target_mac_out, stacked from step 1), (B, T, n, K) for the pymarl2 layouts.
         mixer, target_mixer: the learner's mixers (nn.Module, forward(agent_qs (B, T, n),
-            states (B, T, S)) -> (B, T, 1) or (B, T)), in mac_out's dtype.
-        states: batch["state"], (B, T, state_dim), mac_out's dtype.
+            states (B, T, S)) -> (B, T, 1) or (B, T)), in mac_out's dtype; or TorchRL mixers
+            (torchrl.modules.models.multiagent.Mixer: forward(agent_qs (B, T, n, 1)[, states
+            (B, T, *state_shape)]) -> (B, T, 1)), called in their convention.
+        states: batch["state"], (B, T, state_dim), mac_out's dtype; for TorchRL mixers also
+            (B, T, *state_shape), or None when neither mixer `needs_state` (VDNMixer).
         avail_actions: batch["avail_actions"], (B, T, n, K) bool/integer (nonzero = available),
             or None (every action available).
         beta: inverse temperature (PyMARL: self.args.res_beta), finite and >= 0.
@@ -591,6 +621,7 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
         backend: "auto" (Rust on CPU, PyTorch on CUDA), "rust" or "torch".
         fused: "auto" (default), True (ValueError unless the fused kernel reproduces both
             mixers) or False (the mixers' own forward, always), see `FUSED`.
+        check: "always" (default) or "once", when the fused path's run-time check runs, see `CHECKS`.
         return_info: also return a `TargetInfo` saying which path ran and why.
     Returns:
         target_max_qvals, mac_out's dtype: (B, T-1, 1), the RES value of s_(t+1) at entry t, or
@@ -610,12 +641,67 @@ def res_qmix_target(mac_out: torch.Tensor, target_mac_out: torch.Tensor, mixer: 
     fused = _fused_choice(fused)
     mixers = (("mixer", _check_mixer_module(mixer, "mixer")), ("target_mixer", _check_mixer_module(target_mixer, "target_mixer")))
     _check_dtypes(mac_out, target_mac_out, states, mixers)
+    check = _choice(check, "check", CHECKS)
     step = _next_step(mac_out, target_mac_out, avail_actions, mask, layout, unavailable)
-    next_states = _next_states(states, step)
+    next_states = _next_states(states, step, (mixer, target_mixer))
     b = v.check_beta(beta, step.agent_qs.dtype)  # before any mixer runs
     plan = _plan(mixer, target_mixer, next_states, step.agent_qs.shape[2], fused)
-    values, info = _run(step, _mixer_target(plan, mixer, target_mixer, next_states, b, fused, backend))
+    values, info = _run(step, _mixer_target(plan, mixer, target_mixer, next_states, b, fused, backend, check))
     values = _to_layout(values, layout)
+    return (values, info) if return_info else values
+
+
+def res_qmix_next_value(agent_qs: torch.Tensor, target_agent_qs: torch.Tensor, mixer: nn.Module, target_mixer: nn.Module,
+                        states: Optional[torch.Tensor], avail_actions: Optional[torch.Tensor], beta: float, *,
+                        mask: Optional[torch.Tensor] = None, unavailable: str = "exclude", backend: str = "auto",
+                        fused="auto", check: str = "always", return_info: bool = False):
+    """`res_qmix_target` for a flat batch of next states, as TorchRL's losses hold them.
+
+        value[m] = sum_{(a,k) counted} softmax_(a,k)(beta·Q_tot(mixer; u_ak | s'_m))
+                                        · Q_tot(target_mixer; u_ak | s'_m)
+
+    g = greedy actions of agent_qs[m] (over available actions), u_ak = (k for agent a, g for
+    the others); paths, masks and checks exactly as `res_qmix_target`, which this calls on a
+    one-step view of the batch (no copy).
+
+    Args:
+        agent_qs, target_agent_qs: (M, n, K) float32/float64 utilities at the next states, from
+            the network that selects (logits) and the one that evaluates (values).
+        mixer, target_mixer: as `res_qmix_target` (PyMARL-family or TorchRL mixers).
+        states: (M, state_dim) or, for TorchRL mixers, (M, *state_shape); None for TorchRL
+            mixers that do not `needs_state`.
+        avail_actions: (M, n, K) bool/integer (nonzero = available), or None.
+        beta: inverse temperature, finite and >= 0.
+        mask: (M,) bool/integer/float, 0 where the next state is not to be valued (a terminal
+            state, padding): its value is 0; None: every state is real.
+        unavailable, backend, fused, check, return_info: as `res_qmix_target`.
+    Returns:
+        values (M,) in agent_qs' dtype, or (values, TargetInfo) with return_info.
+    """
+    q = v.float_tensor(agent_qs, "agent_qs")
+    if q.dim() != 3:
+        raise ValueError(f"agent_qs: expected next-state utilities (M, n, K), got {v.shape_str(q)}")
+    m = q.shape[0]
+    tq = v.float_tensor(target_agent_qs, "target_agent_qs", q.dtype)
+    if tuple(tq.shape) != tuple(q.shape):
+        raise ValueError(f"target_agent_qs: expected agent_qs' shape {tuple(q.shape)}, got {v.shape_str(tq)}")
+    def two_steps(t, name):  # (M, ...) -> (M, 2, ...), a view whose step 1 is t (step 0 is never read)
+        if t is None:
+            return None
+        if not isinstance(t, torch.Tensor) or t.dim() < 1 or t.shape[0] != m:
+            got = v.shape_str(t) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise ValueError(f"{name}: expected a tensor with M = {m} rows (agent_qs' first axis), got {got}")
+        return t.unsqueeze(1).expand(m, 2, *t.shape[1:])
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor) or tuple(mask.shape) not in ((m,), (m, 1)):
+            got = v.shape_str(mask) if isinstance(mask, torch.Tensor) else type(mask).__name__
+            raise ValueError(f"mask: expected (M,) = ({m},) or (M, 1), got {got}")
+        mask = mask.reshape(m, 1)  # (M, T-1 = 1)
+    out = res_qmix_target(two_steps(q, "agent_qs"), tq.unsqueeze(1), mixer, target_mixer, two_steps(states, "states"),
+                          two_steps(avail_actions, "avail_actions"), beta, layout="pymarl", unavailable=unavailable,
+                          mask=mask, backend=backend, fused=fused, check=check, return_info=return_info)
+    values, info = out if return_info else (out, None)
+    values = values.reshape(m)  # (M, 1, 1) -> (M,)
     return (values, info) if return_info else values
 
 
