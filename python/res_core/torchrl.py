@@ -1,0 +1,269 @@
+"""RES for TorchRL: `RESQMixerLoss`, a drop-in for `torchrl.objectives.multiagent.QMixerLoss`.
+
+Needs the `torchrl` extra (`pip install "res_core[torchrl]"`: torchrl 0.11, tensordict 0.11).
+
+    loss_module = RESQMixerLoss(policy, mixer, res_beta=0.05, res_lambda=0.05,
+                                action_space="categorical")
+    loss_module.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
+    out = loss_module(batch)      # batch holds "discounted_return" (see EpisodeReturns)
+    out["loss"].backward()
+
+What differs from QMixerLoss, and only this:
+  * the next value fed to TorchRL's estimator (its `value_estimate(next_value=...)` hook, so
+    TD(0), TD(1) and TD(lambda) all work) is RES's softmax over the greedy subspace (Eq. 19 of
+    Pan et al. 2021) with double estimators: greedy actions and softmax logits from the current
+    network, values from the target network, computed by res_core.compat.res_qmix_next_value
+    (fused for TorchRL's QMixer and VDNMixer, otherwise the mixer's own forward);
+  * loss = loss_td + loss_res_reg, loss_res_reg = res_lambda · mean((Q_tot - R)^2), R the
+    discounted return of the transition's episode from its step on (key "discounted_return").
+`target="max"` gives the max target instead (double-Q with double_q=True, TorchRL's own
+target-argmax with double_q=False), and res_lambda=0 drops the regularizer: QMIX with a
+double-Q target, which differs from RES-QMIX only in RES.
+
+TorchRL's QMixerLoss with `delay_value=True` (its docstring's "double DQN") takes the argmax
+over the target network's utilities, not the current network's: not double-Q.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+try:
+    from tensordict import TensorDict, TensorDictBase
+    from tensordict.utils import NestedKey
+    from torchrl.modules.tensordict_module.actors import QValueModule
+    from torchrl.objectives.multiagent import QMixerLoss
+    from torchrl.objectives.utils import distance_loss
+except ImportError as err:  # pragma: no cover - exercised in a subprocess without torchrl
+    raise ImportError(f"res_core.torchrl needs the torchrl extra: pip install \"res_core[torchrl]\" (torchrl>=0.11.1,<0.12, "
+                      f"tensordict>=0.11,<0.12); {err}") from err
+
+from . import compat
+from . import _compat_mixers as mx
+
+__all__ = ["RESQMixerLoss", "TARGETS"]
+
+TARGETS = ("res", "max")
+"""`target=`: "res" (RES's softmax over the greedy subspace) or "max" (the mixer at the greedy
+joint action)."""
+
+
+def _find_action_mask_key(network) -> Optional[NestedKey]:
+    """The action_mask_key of the (first) QValueModule inside the local value network, if any."""
+    modules = network.modules() if isinstance(network, torch.nn.Module) else ()
+    for module in modules:
+        if isinstance(module, QValueModule) and module.action_mask_key is not None:
+            return module.action_mask_key
+    return None
+
+
+class RESQMixerLoss(QMixerLoss):
+    """QMixerLoss with RES's target and regularizer (module doc).
+
+        y = r + gamma (1 - terminated) V_RES(s'),      TD(0); TD(1)/TD(lambda) through TorchRL
+        V_RES(s') = sum_{(a,k)} softmax(res_beta · Q_tot(u_ak | s'; theta)) Q_tot(u_ak | s'; theta^-)
+        loss_td = mean l(Q_tot(s, a), y),  loss_res_reg = res_lambda · mean((Q_tot(s, a) - R)^2)
+        loss = loss_td + loss_res_reg
+
+    u_ak: the greedy joint action of the current network at s' with agent a's action set to k
+    (available actions only); theta^- the target parameters (double_q=False: theta^- for the
+    selection and the logits too). Terminal next states (key "terminated") get no bootstrap and
+    are never valued. Action masks: ("next", action_mask) where the key `action_mask` is set
+    (set_keys), else the action_mask_key of the QValueModule in the local value network, else
+    every action is available.
+
+    Args:
+        local_value_network, mixer_network: as QMixerLoss (a QValueActor or TensorDictSequential
+            ending in a QValueModule; a TensorDictModule around a TorchRL Mixer whose in_keys
+            are (local_value[, state])). For target="res" the mixer must be a TorchRL Mixer
+            (torchrl.modules.models.multiagent): QMixer and VDNMixer are fused, others run their
+            own forward over the subspace.
+        res_beta: RES's inverse temperature (> 0 finite; None only with target="max").
+        res_lambda: the regularizer's weight (>= 0; 0 needs no "discounted_return").
+        double_q: select and take logits with the current network (True, the paper) or with the
+            target network (False, as TorchRL's QMixerLoss).
+        target: "res" or "max", see `TARGETS`.
+        loss_function, delay_value, action_space, priority_key: as QMixerLoss.
+        fused: res_core.compat's `fused=` ("auto", True, False).
+    Output (a TensorDict, batch size []): loss (backpropagate this one), loss_td and
+        loss_res_reg (detached: their sum is loss), target_value_mean, q_tot_mean.
+    Keys (set_keys): QMixerLoss's, plus discounted_return ("discounted_return", (*B, 1) or
+        (*B,)) and action_mask (None: found as above).
+    """
+
+    @dataclass
+    class _AcceptedKeys(QMixerLoss._AcceptedKeys):
+        """QMixerLoss's keys, plus:
+            discounted_return: the transition's discounted return R_t, (*B, 1) or (*B,).
+            action_mask: the agents' action mask key (under "next"), (*B, n, K) bool; None:
+                the local value network's QValueModule's, or none.
+        """
+
+        discounted_return: NestedKey = "discounted_return"
+        action_mask: Optional[NestedKey] = None
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, local_value_network, mixer_network, *, res_beta: Optional[float], res_lambda: float,
+                 double_q: bool = True, target: str = "res", loss_function: str = "l2", delay_value: bool = True,
+                 action_space=None, priority_key=None, fused="auto") -> None:
+        if not isinstance(target, str) or target not in TARGETS:
+            raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
+        if res_beta is None and target == "res":
+            raise ValueError("res_beta: RES needs an inverse temperature (a finite float > 0); None is only for target='max'")
+        if res_beta is not None:
+            res_beta = _positive(res_beta, "res_beta")
+        if isinstance(res_lambda, bool) or not isinstance(res_lambda, (int, float)) or not res_lambda >= 0 \
+                or res_lambda == float("inf"):
+            raise ValueError(f"res_lambda: expected a finite float >= 0, got {res_lambda!r}")
+        if not isinstance(double_q, bool):
+            raise TypeError(f"double_q: expected True or False, got {double_q!r}")
+        compat._fused_choice(fused)
+        super().__init__(local_value_network, mixer_network, loss_function=loss_function, delay_value=delay_value,
+                         action_space=action_space, priority_key=priority_key)
+        if target == "res" and not mx.is_torchrl_mixer(self.mixer_network.module):
+            raise TypeError(f"mixer_network: target='res' needs a TorchRL Mixer (torchrl.modules.models.multiagent) inside "
+                            f"the TensorDictModule, got {type(self.mixer_network.module).__name__}")
+        self.res_beta, self.res_lambda, self.double_q, self.target, self.fused = res_beta, float(res_lambda), double_q, target, fused
+        # A second mixer object for the target parameters, so that res_core sees both mixers at once.
+        self.__dict__["_target_mixer"] = copy.deepcopy(self.mixer_network)
+        self.last_target_info: Optional[compat.TargetInfo] = None
+        """Which path (fused or generic) computed the last RES target, and why."""
+
+    # ----------------------------------------------------------------------------------------
+    # keys
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        keys = set(self._in_keys)
+        if self.res_lambda > 0:
+            keys.add(self.tensor_keys.discounted_return)
+        mask = self._action_mask_key()
+        if mask is not None:
+            keys.add(("next", *_as_tuple(mask)))
+        self._in_keys = list(keys)
+
+    def _action_mask_key(self) -> Optional[NestedKey]:
+        key = self.tensor_keys.action_mask
+        return key if key is not None else _find_action_mask_key(self.local_value_network)
+
+    # ----------------------------------------------------------------------------------------
+    # the loss
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict.clone(False)
+        q_tot = self._q_tot(td, tensordict.get(self.tensor_keys.action))  # (*B), with grad
+        next_value = self._next_value(tensordict)  # (*B, 1), no grad
+        reward = tensordict.get(("next", self.tensor_keys.reward))
+        y = self.value_estimator.value_estimate(td, next_value=next_value.reshape(reward.shape).to(reward.dtype))
+        y = y.reshape(q_tot.shape)  # (*B)
+        with torch.no_grad():
+            tensordict.set(self.tensor_keys.priority, (q_tot - y).pow(2).unsqueeze(-1), inplace=True)
+        loss_td = distance_loss(q_tot, y, self.loss_function).mean()
+        loss_reg = q_tot.new_zeros(())
+        if self.res_lambda > 0:
+            ret = _return_tensor(tensordict, self.tensor_keys.discounted_return, q_tot)
+            loss_reg = self.res_lambda * (q_tot - ret).pow(2).mean()
+        return TensorDict({"loss": loss_td + loss_reg, "loss_td": loss_td.detach(), "loss_res_reg": loss_reg.detach(),
+                           "target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}, [])
+
+    def _q_tot(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """Q_tot(s, a) of the taken joint action with the current parameters, (*B), as QMixerLoss.
+        `action` is read before the network runs: its QValueModule overwrites the action key."""
+        with self.local_value_network_params.to_module(self.local_value_network):
+            self.local_value_network(td)
+        values = td.get(self.tensor_keys.action_value)  # (*B, n, K)
+        if self.action_space == "categorical":
+            chosen = values.gather(-1, action if action.shape == values.shape else action.unsqueeze(-1))
+        else:
+            chosen = (values * action.to(values.dtype)).sum(-1, keepdim=True)  # (*B, n, 1)
+        td.set(self.tensor_keys.local_value, chosen)
+        with self.mixer_network_params.to_module(self.mixer_network):
+            self.mixer_network(td)
+        return td.get(self.tensor_keys.global_value).squeeze(-1)
+
+    @torch.no_grad()
+    def _utilities(self, next_td: TensorDictBase, params) -> torch.Tensor:
+        step = next_td.clone(False)
+        with params.to_module(self.local_value_network):
+            self.local_value_network(step)
+        return step.get(self.tensor_keys.action_value)  # (*B, n, K)
+
+    @torch.no_grad()
+    def _next_value(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The target's next-state value (*B): RES or max, 0 at terminal next states."""
+        next_td = tensordict.get("next")
+        lead = tuple(next_td.batch_size)
+        target_q = self._utilities(next_td, self.target_local_value_network_params)
+        select_q = self._utilities(next_td, self.local_value_network_params) if self.double_q else target_q
+        n, k = select_q.shape[-2:]
+        mask_key = self._action_mask_key()
+        avail = None if mask_key is None else next_td.get(mask_key).reshape(-1, n, k).bool()  # (M, n, K)
+        terminated = next_td.get(self.tensor_keys.terminated).reshape(-1).bool()  # (M,)
+        q, tq = select_q.reshape(-1, n, k), target_q.reshape(-1, n, k)  # (M, n, K)
+        if avail is not None:  # QValueModule wrote finfo.min there; the kernels never read those entries
+            q, tq = q.masked_fill(~avail, 0.0), tq.masked_fill(~avail, 0.0)
+        real = ~terminated
+        if avail is not None:
+            avail = avail | terminated.reshape(-1, 1, 1)  # a terminal state is not valued: any action will do
+        with self.target_mixer_network_params.to_module(self._target_mixer), \
+                self.mixer_network_params.to_module(self.mixer_network):
+            selector = self.mixer_network if self.double_q else self._target_mixer
+            if self.target == "max":
+                values = self._max_value(next_td, q, tq, avail)
+            else:
+                states = self._states(next_td)
+                values, self.last_target_info = compat.res_qmix_next_value(
+                    q, tq, selector.module, self._target_mixer.module, states, avail, self.res_beta, mask=real,
+                    fused=self.fused, check="once", return_info=True)
+        return values.masked_fill(terminated, 0.0).reshape(lead)
+
+    def _states(self, next_td: TensorDictBase) -> Optional[torch.Tensor]:
+        """The mixer's state input at the next states, (M, *state_shape), or None (no state)."""
+        mixer = self.mixer_network.module
+        if not mixer.needs_state:
+            return None
+        state_key = [key for key in self.mixer_network.in_keys if key != self.tensor_keys.local_value]
+        if len(state_key) != 1:
+            raise ValueError(f"mixer_network: expected in_keys (local_value, state), got {self.mixer_network.in_keys}")
+        state = next_td.get(state_key[0])
+        return state.reshape(-1, *mixer.state_shape)
+
+    def _max_value(self, next_td, q, tq, avail) -> torch.Tensor:
+        """target mixer(tq at argmax of q over available actions), (M,): the target mixer's own forward."""
+        pick = q if avail is None else q.masked_fill(~avail, float("-inf"))
+        greedy = pick.argmax(-1, keepdim=True)  # (M, n, 1)
+        chosen = tq.gather(-1, greedy)  # (M, n, 1)
+        step = next_td.clone(False)
+        lead = tuple(step.batch_size)
+        step.set(self.tensor_keys.local_value, chosen.reshape(*lead, *chosen.shape[1:]))
+        self._target_mixer(step)
+        return step.get(self.tensor_keys.global_value).reshape(-1)
+
+
+def _positive(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+        raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
+    return float(value)
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _return_tensor(tensordict: TensorDictBase, key: NestedKey, like: torch.Tensor) -> torch.Tensor:
+    """The discounted return at `key`, shaped as Q_tot (*B), or a KeyError saying how to make it."""
+    ret = tensordict.get(key, None)
+    if ret is None:
+        raise KeyError(f"RESQMixerLoss: the batch has no {key!r}, the discounted return its regularizer needs "
+                       "(res_core.torchrl.EpisodeReturns attaches it to collected frames); pass res_lambda=0 to "
+                       "train without the regularizer, or set_keys(discounted_return=...) to name another key")
+    if ret.numel() != like.numel():
+        raise ValueError(f"{key!r}: expected one return per transition, {tuple(like.shape)} or {tuple(like.shape) + (1,)}, "
+                         f"got {tuple(ret.shape)}")
+    return ret.reshape(like.shape).to(like.dtype)
