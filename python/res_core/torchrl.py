@@ -45,7 +45,7 @@ except ImportError as err:  # pragma: no cover - exercised in a subprocess witho
 from . import compat
 from . import _compat_mixers as mx
 
-__all__ = ["RESQMixerLoss", "TARGETS"]
+__all__ = ["RESQMixerLoss", "EpisodeReturns", "TARGETS"]
 
 TARGETS = ("res", "max")
 """`target=`: "res" (RES's softmax over the greedy subspace) or "max" (the mixer at the greedy
@@ -267,3 +267,86 @@ def _return_tensor(tensordict: TensorDictBase, key: NestedKey, like: torch.Tenso
         raise ValueError(f"{key!r}: expected one return per transition, {tuple(like.shape)} or {tuple(like.shape) + (1,)}, "
                          f"got {tuple(ret.shape)}")
     return ret.reshape(like.shape).to(like.dtype)
+
+
+class EpisodeReturns:
+    """Attaches the discounted return R_t to collected frames whose episodes cross batch ends.
+
+        R_t = r_t + gamma (1 - done_t) R_(t+1),   within one env's stream of frames
+
+    A collector returns fixed-length frames (n_envs, T): an episode running at a batch's end has
+    no return yet (TorchRL's reward2go would treat the cut as the episode's end). This holds each
+    env's running episode back and releases its transitions, with R_t exact, in the call whose
+    frames hold the episode's end: none lost, none released later than its episode's end. Only
+    the transitions of episodes still running are pending; `state_dict` holds them for a
+    checkpoint. Episode ends are `done` (terminated or truncated: a return is the sum the episode
+    collected, not a bootstrap).
+
+    Args:
+        gamma: the discount, in [0, 1].
+        reward_key, done_key: where the frames hold r_t and the episode end, (n_envs, T[, 1]).
+        return_key: where the released transitions get R_t, shaped as the reward.
+    Call:
+        frames (n_envs, T) TensorDict, the same n_envs every call -> TensorDict (M,) of the
+        transitions whose episodes ended, env-major and in time order within an env.
+    """
+
+    def __init__(self, gamma: float, *, reward_key: NestedKey = ("next", "reward"), done_key: NestedKey = ("next", "done"),
+                 return_key: NestedKey = "discounted_return"):
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma: expected a float in [0, 1], got {gamma!r}")
+        self.gamma, self.reward_key, self.done_key, self.return_key = float(gamma), reward_key, done_key, return_key
+        self._pending: Optional[TensorDictBase] = None  # (n_envs, P): the last P frames of each env
+        self._start: Optional[torch.Tensor] = None  # (n_envs,) long: env e's running episode starts at column start[e]
+
+    def __call__(self, frames: TensorDictBase) -> TensorDictBase:
+        if not isinstance(frames, TensorDictBase) or frames.batch_dims != 2:
+            got = tuple(frames.batch_size) if isinstance(frames, TensorDictBase) else type(frames).__name__
+            raise ValueError(f"frames: expected a TensorDict of batch size (n_envs, T), got {got}")
+        n_envs, t = frames.batch_size
+        if self._pending is not None and self._pending.batch_size[0] != n_envs:
+            raise ValueError(f"frames: {n_envs} envs, but the pending episodes are of {self._pending.batch_size[0]}")
+        frames = frames.exclude(self.return_key) if self.return_key in frames.keys(True) else frames
+        joined = frames if self._pending is None else torch.cat([self._pending, frames], dim=1)  # (n_envs, P + T)
+        start = torch.zeros(n_envs, dtype=torch.long) if self._start is None else self._start
+        width = joined.batch_size[1]
+        reward = joined.get(self.reward_key)
+        done = joined.get(self.done_key).reshape(n_envs, width).bool()  # (n_envs, P + T)
+        returns = _backward_returns(reward.reshape(n_envs, width), done, self.gamma)  # (n_envs, P + T)
+        columns = torch.arange(width)
+        last_end = torch.where(done, columns, -1).max(dim=1).values  # (n_envs,), -1: no episode ended
+        released = (columns >= start.unsqueeze(1)) & (columns <= last_end.unsqueeze(1))  # (n_envs, P + T)
+        joined.set(self.return_key, returns.reshape(reward.shape).to(reward.dtype))
+        out = joined[released]  # (M,), env-major
+        new_start = torch.maximum(start, last_end + 1)
+        keep_from = int(new_start.min())
+        self._pending = joined[:, keep_from:].exclude(self.return_key) if keep_from < width else None
+        self._start = new_start - keep_from if self._pending is not None else None
+        return out
+
+    @property
+    def n_pending(self) -> int:
+        """How many transitions wait for their episode's end."""
+        if self._pending is None:
+            return 0
+        return int((self._pending.batch_size[1] - self._start).sum())
+
+    def state_dict(self) -> dict:
+        """The pending frames and where each env's running episode starts (for a checkpoint)."""
+        return {"gamma": self.gamma, "pending": None if self._pending is None else self._pending.clone(),
+                "start": None if self._start is None else self._start.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if float(state["gamma"]) != self.gamma:
+            raise ValueError(f"state: saved with gamma={state['gamma']}, this EpisodeReturns has gamma={self.gamma}")
+        self._pending, self._start = state["pending"], state["start"]
+
+
+def _backward_returns(reward: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
+    """R_t = r_t + gamma (1 - done_t) R_(t+1) over (n_envs, W), R_W = 0 (never released: no end seen)."""
+    out = torch.zeros_like(reward, dtype=torch.float64)
+    running = torch.zeros(reward.shape[0], dtype=torch.float64)
+    for t in reversed(range(reward.shape[1])):
+        running = reward[:, t].double() + gamma * (~done[:, t]).double() * running
+        out[:, t] = running
+    return out
