@@ -28,6 +28,8 @@ $(UV): requirements/uv.txt
 develop: $(UV)
 	$(SYNC)
 
+# The TorchRL / BenchMARL integration tests (tests/test_*torchrl*.py, tests/test_benchmarl.py) need the
+# extras torchrl and benchmarl in SYNC's install; without them those tests skip.
 # The docs build without --quiet: with mkdocs 1.6 --quiet drops the warnings, so --strict never
 # saw a broken link (tests/test_docs_build.py builds a copy with one and expects the failure).
 test: develop

@@ -22,6 +22,7 @@ nav:
   - Installation: installation.md
   - The operators: operators.md
   - The drop-in for PyMARL, pymarl2 and EPyMARL: drop-in.md
+  - RES for TorchRL and BenchMARL: benchmarl.md
   - Training: training.md
   - Environments: environments.md
   - Sweeps, reports and analyses: sweeps.md
