@@ -71,3 +71,27 @@ def test_the_library_does_not_import_an_integration_in_its_source():
     pattern = re.compile(r"^\s*(from|import)\s+(\.+|res_core\.)?(torchrl|tensordict|benchmarl|vmas)\b", re.M)
     offenders = [str(p.relative_to(root)) for p in others if pattern.search(p.read_text())]
     assert others and offenders == []
+
+
+def test_the_integrations_without_their_extras_say_which_extra():
+    """With torchrl (and so benchmarl) unimportable, the library still works and the integrations
+    raise an ImportError naming the extra to install."""
+    code = (
+        "import builtins\n"
+        "real = builtins.__import__\n"
+        "def blocked(name, *a, **k):\n"
+        "    if name.split('.')[0] in ('torchrl', 'benchmarl'):\n"
+        "        raise ImportError('no ' + name + ' here')\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = blocked\n"
+        "import torch, res_core, res_core.compat\n"
+        "print(res_core.vdn_subspace_target(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), 0.1)[0].shape)\n"
+        "for mod in ('res_core.torchrl', 'res_core.benchmarl'):\n"
+        "    try:\n"
+        "        __import__(mod)\n"
+        "    except ImportError as e:\n"
+        "        print(mod, 'res_core[' + mod.split('.')[1] + ']' in str(e))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:3] == ["torch.Size([1])", "res_core.torchrl True", "res_core.benchmarl True"], out.stdout
