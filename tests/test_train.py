@@ -164,6 +164,21 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
         assert torch.isfinite(v).all()
 
 
+def test_non_finite_loss_before_any_checkpoint_says_so(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, save_interval=1000)
+    real_loss = Learner.loss
+
+    def loss(self, batch):
+        value, stats = real_loss(self, batch)
+        return value * float("nan"), {**stats, "loss": float("nan")}
+
+    monkeypatch.setattr(Learner, "loss", loss)
+    with pytest.raises(StopTraining) as e:
+        train(cfg, make_env=fake_make_env, plots=False)
+    assert "Nothing was saved after it; no checkpoint was written yet. Try a smaller --lr" in str(e.value)
+    assert not (Path(cfg.out) / "checkpoint.pt").exists()
+
+
 @pytest.mark.slow
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     out = tmp_path / "sig"
