@@ -11,6 +11,7 @@ pub mod drqn;
 pub mod drqn_sequence;
 pub mod error;
 pub mod gru;
+pub mod jax_random;
 mod packed;
 pub mod particle;
 pub mod qmix;
