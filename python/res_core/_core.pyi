@@ -85,3 +85,48 @@ def particle_step(pos: npt.NDArray[np.float64], vel: npt.NDArray[np.float64],
     rel (N, Na, Ne, 2) = p_j − p_a, dist (N, Na, Ne)) after the step:
     F_a = T[a, u_a] − Σ_b C·(p_b − p_a)/r_ab·k·logaddexp(0, −(r_ab − r_min)/k),
     v_a = 0.75·v_a + F_a·dt, capped to max_speed, p_a += v_a·dt (spec §1.3-§1.5)."""
+
+SMAX_MAPS: list[str]
+"""The SMAX maps of JaxMARL's table without SMACv2, in its order: 3m, 2s3z, 25m, 3s5z, 8m, ..."""
+
+class SmaxBatch:
+    """N battles of one SMAX map in lockstep: JaxMARL 0.2.0's HeuristicEnemySMAX with its
+    defaults, natively (rust/kernels/src/smax.rs); a seed gives jaxmarl's episode of
+    jax.random.PRNGKey(seed). U = n_allies + n_enemies units, allies first; K = n_enemies + 5."""
+
+    n_envs: int
+    map_name: str
+    n_allies: int
+    n_enemies: int
+    n_actions: int
+    obs_dim: int
+    state_dim: int
+    episode_limit: int
+    unit_types: list[int]
+
+    def __init__(self, map_name: str, n_envs: int) -> None: ...
+    def reset(self, seeds: npt.NDArray[np.int64]) -> None:
+        """seeds (N,) int64 in [0, 2**32 - 1]: key = PRNGKey(seed); key, k = split(key); reset(k)."""
+    def step(self, actions: npt.NDArray[np.int64], check_avail: bool = True
+             ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """actions (N, n_allies) int64 in [0, K), available unless check_avail is False (jaxmarl runs
+        any) -> (reward (N,) float32, done (N,), battle_over (N,), won (N,) bool). Ended episodes
+        ignore their actions (reward 0)."""
+    def observe(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """-> (obs (N, n_allies, obs_dim) float32, world_state (N, 12·U) float32, avail (N, n_allies, K) bool)."""
+    def units(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_],
+                             npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """-> (positions (N, U, 2), health (N, U), alive (N, U) bool, weapon cooldowns (N, U), step (N,) int64)."""
+
+def jax_prng_key(seed: int) -> npt.NDArray[np.uint32]:
+    """jax.random.PRNGKey(seed), seed in [0, 2**32 - 1] -> (2,) uint32 = (0, seed)."""
+def jax_split(key: npt.NDArray[np.uint32], num: int) -> npt.NDArray[np.uint32]:
+    """jax.random.split(key, num) (partitionable threefry): key (2,) -> (num, 2); key i = threefry2x32(key, (hi(i), lo(i)))."""
+def jax_bits(key: npt.NDArray[np.uint32], n: int) -> npt.NDArray[np.uint32]:
+    """jax.random.bits(key, (n,)) -> (n,) uint32: x0 ^ x1 of threefry2x32(key, (hi(i), lo(i)))."""
+def jax_uniform(key: npt.NDArray[np.uint32], n: int, minval: float, maxval: float) -> npt.NDArray[np.float32]:
+    """jax.random.uniform(key, (n,), float32, minval, maxval): max(lo, fma(f, hi - lo, lo)), f = bits >> 9 | 0x3F800000 as float - 1."""
+def jax_choice(key: npt.NDArray[np.uint32], p: npt.NDArray[np.float32]) -> int:
+    """jax.random.choice(key, len(p), p=p): the first i with cumsum(p)[-1]·(1 - uniform(key)) <= cumsum(p)[i]."""
+def jax_categorical(key: npt.NDArray[np.uint32], logits: npt.NDArray[np.float32]) -> int:
+    """jax.random.categorical(key, logits): argmax(logits - log(-log(uniform(key, tiny, 1)))); equal to jax's except on near-ties."""

@@ -29,5 +29,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     ops::gru::register(m)?;
     ops::drqn::register(m)?;
     ops::particle::register(m)?;
+    ops::smax::register(m)?;
     Ok(())
 }

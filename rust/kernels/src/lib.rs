@@ -19,6 +19,7 @@ pub mod real;
 #[cfg(test)]
 mod regressions;
 pub mod returns;
+pub mod smax;
 mod scratch;
 pub mod softmax;
 pub mod subspace;

@@ -12,6 +12,7 @@ pub(crate) mod drqn;
 pub(crate) mod gru;
 pub(crate) mod particle;
 pub(crate) mod returns;
+pub(crate) mod smax;
 pub(crate) mod softmax;
 pub(crate) mod subspace;
 pub(crate) mod targets;
