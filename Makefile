@@ -14,9 +14,12 @@ export UV_PYTHON_DOWNLOADS := never
 export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 # mkdocs-material's end-of-life banner is not about this project's docs.
 export NO_MKDOCS_2_WARNING := 1
-SYNC := $(UV) sync --locked --all-extras --python $(PY)
+# The extras `make train` and `make test` need, by name: smax-record (jaxmarl, for tools/record_smax.py)
+# is left out, and conflicts with them (pyproject.toml), so --all-extras would not resolve.
+EXTRAS := --extra test --extra train --extra sweep --extra pettingzoo --extra tensorboard --extra torchrl --extra benchmarl
+SYNC := $(UV) sync --locked $(EXTRAS) --python $(PY)
 
-.PHONY: develop test docs test-fast mutants demo train bench wheel lock-upgrade clean nightly miri fuzz
+.PHONY: develop test docs test-fast mutants demo train bench wheel lock-upgrade clean nightly miri fuzz record-smax
 
 $(UV): requirements/uv.txt
 	$(PY) -m venv $(TOOLS)
@@ -44,6 +47,14 @@ docs: develop
 # The developers' quick loop (about 2 minutes): the tests not marked slow.
 test-fast: develop
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The SMAX reference data the tests replay (tests/data/smax: jax.random's draws and jaxmarl's
+# episodes of every map), recorded with jaxmarl 0.2.0 and jax 0.10.2 in their own environment
+# (.venv-smax-record, the smax-record extra); not part of make test, which needs neither.
+RECORD_VENV := .venv-smax-record
+record-smax: $(UV)
+	UV_PROJECT_ENVIRONMENT=$(abspath $(RECORD_VENV)) $(UV) sync --locked --no-install-project --extra smax-record --python $(PY)
+	$(RECORD_VENV)/bin/python tools/record_smax.py --out tests/data/smax
 
 # Mutation probes over the learner, the returns and the targets (tools/mutants.py); not part of make test.
 mutants: develop
@@ -115,4 +126,4 @@ fuzz: nightly $(CARGO_FUZZ)
 	if [ -n "$$failed" ]; then echo "fuzz: crashes in:$$failed (inputs in rust/kernels/fuzz/artifacts)"; exit 1; fi
 
 clean:
-	rm -rf $(VENV) $(TOOLS) target
+	rm -rf $(VENV) $(TOOLS) $(RECORD_VENV) target

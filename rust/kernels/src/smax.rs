@@ -20,10 +20,12 @@
 //! ```
 //!
 //! Every float is float32 in jaxmarl's order of operations, with a fused multiply-add wherever
-//! XLA's CPU compiler contracts one (the 2 × 2 rotation of the move vectors, the squared norms,
-//! the collision sum, the uniform draws), so the floats agree with jax's to a few ulps and the
-//! discrete outcomes (who is in range, alive, chosen) are jax's. The random streams are
-//! [`crate::jax_random`]'s.
+//! XLA's CPU compiler (jax 0.10.2) contracts one: the squared norms, the uniform draws, the
+//! collision sum, and, for arrays shorter than its 8-wide vector loops, the 2 × 2 rotation of the
+//! move vectors and the units' squared distances in the collision step. On 3m the episodes are then jaxmarl's bit for bit; on larger maps XLA's choices
+//! are not all reproduced, and floats differ in their last bits, which over a long episode can
+//! grow until a range comparison flips (tests/test_smax_replay.py lists the recorded episodes
+//! where that happens). The random streams are [`crate::jax_random`]'s.
 //!
 //! Layout: unit u < n_allies is ally u, then enemy u − n_allies (jaxmarl's agent order). Outputs
 //! are row-major: obs (N, n_allies, obs_dim), world_state (N, 12·U), avail (N, n_allies, K).
@@ -43,6 +45,9 @@ const RADIUS: [f32; UNIT_TYPES] = [0.375, 0.5625, 0.625, 0.5, 0.375, 0.625];
 const HEALTH: [f32; UNIT_TYPES] = [45.0, 125.0, 160.0, 150.0, 35.0, 80.0];
 const WEAPON_COOLDOWN: [f32; UNIT_TYPES] = [0.61, 1.07, 1.87, 0.86, 0.5, 0.59];
 
+/// Arrays at least this long are computed by XLA's 8-wide float32 vector loops, which do not
+/// fuse multiply-adds that its scalar code for shorter ones fuses.
+const VECTOR_WIDTH: usize = 8;
 /// The square map's side (map_width = map_height = 32).
 pub const MAP_SIZE: f32 = 32.0;
 /// World steps per env step.
@@ -163,11 +168,12 @@ fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
     norm(a[0] - b[0], a[1] - b[1])
 }
 
-/// jaxmarl's `_decode_discrete_actions` of one action: move a < 4 is R·((−1)^(a/2)·s,
-/// (−1)^(a/2 + a%2)·s), s = 1/√2, R the 45° rotation (its second product fused onto the first,
-/// as XLA's dot does: north is (−1.27e−8, 0.99999994), not (0, 1)); stop and attacks do not
-/// move. Attack actions are kept, moves become attack 0.
-fn decode(action: i32) -> ([f32; 2], i32) {
+/// jaxmarl's `_decode_discrete_actions` of one action of a team of `team` units: move a < 4 is
+/// R·((−1)^(a/2)·s, (−1)^(a/2 + a%2)·s), s = 1/√2, R the 45° rotation; stop and attacks do not
+/// move. Attack actions are kept, moves become attack 0. XLA's CPU code fuses the dot's second
+/// product onto the first for a team of fewer than 8 (north is (−1.27e−8, 0.99999994), not
+/// (0, 1)), and not in the 8-wide vector loop it emits for larger teams (jax 0.10.2, measured).
+fn decode(action: i32, team: usize) -> ([f32; 2], i32) {
     if action >= MOVE_ACTIONS as i32 - 1 {
         let attack = if action > MOVE_ACTIONS as i32 - 1 { action } else { 0 };
         return ([0.0, 0.0], attack);
@@ -176,7 +182,11 @@ fn decode(action: i32) -> ([f32; 2], i32) {
     let sign = |p: i32| if p % 2 == 0 { 1.0f32 } else { -1.0 };
     let v = [sign(action / 2) * s, sign(action / 2 + action % 2) * s];
     let r = [[s, -s], [s, s]];
-    ([r[0][1].mul_add(v[1], r[0][0] * v[0]), r[1][1].mul_add(v[1], r[1][0] * v[0])], 0)
+    if team < VECTOR_WIDTH {
+        ([r[0][1].mul_add(v[1], r[0][0] * v[0]), r[1][1].mul_add(v[1], r[1][0] * v[0])], 0)
+    } else {
+        ([r[0][0] * v[0] + r[0][1] * v[1], r[1][0] * v[0] + r[1][1] * v[1]], 0)
+    }
 }
 
 impl World {
@@ -486,7 +496,9 @@ impl World {
 
     /// jaxmarl's `_push_units_away` (firmness 1): alive unit i moves by
     /// Σ_j (p_i − p_j)·relu((r_i + r_j)/(|p_i − p_j| + [i = j] + 1e−6) − 1) / 2 over alive j,
-    /// the sum accumulated with fused multiply-adds in j order; dead units stay.
+    /// summed in j order with fused multiply-adds; the squared distance fused too for fewer than 8
+    /// units (XLA's scalar code), not for more (its vector loops: the rule that matched jaxmarl's
+    /// episodes best); dead units stay.
     fn push_units_away(&mut self, sc: &Scenario) {
         let u = sc.units();
         let old = self.pos.clone();
@@ -501,7 +513,8 @@ impl World {
                     continue;
                 }
                 let d = [old[i][0] - old[j][0], old[i][1] - old[j][1]];
-                let dist = norm(d[0], d[1]) + if i == j { 1.0 } else { 0.0 } + 1e-6;
+                let norm = if u >= VECTOR_WIDTH { (d[0] * d[0] + d[1] * d[1]).sqrt() } else { norm(d[0], d[1]) };
+                let dist = norm + if i == j { 1.0 } else { 0.0 } + 1e-6;
                 let overlap = ((ri + RADIUS[sc.unit_type(j)]) / dist - 1.0).max(0.0);
                 acc[0] = d[0].mul_add(overlap, acc[0]);
                 acc[1] = d[1].mul_add(overlap, acc[1]);
@@ -516,7 +529,7 @@ impl World {
         s.moves.clear();
         s.attacks.clear();
         for &a in ally_actions {
-            let (mv, attack) = decode(a as i32);
+            let (mv, attack) = decode(a as i32, sc.allies);
             s.moves.push(mv);
             s.attacks.push(attack);
         }
@@ -527,7 +540,7 @@ impl World {
             let mut memory = self.memory[e].clone();
             let action = heuristic_action(sc, &obs, jax_random::split_nth(enemy_key, e as u64), &mut memory, s);
             self.memory[e] = memory;
-            let (mv, attack) = decode(action);
+            let (mv, attack) = decode(action, sc.enemies);
             s.moves.push(mv);
             s.attacks.push(attack);
         }
@@ -766,12 +779,14 @@ mod tests {
         // jaxmarl's _decode_discrete_actions under jax 0.10.2 (CPU), as bits
         let jax = [[2992241316u32, 1065353215], [1065353215, 2992241316], [844757668, 3212836863], [3212836863, 844757668]];
         for (a, bits) in jax.iter().enumerate() {
-            let (v, attack) = decode(a as i32);
+            let (v, attack) = decode(a as i32, 3);
             assert_eq!([v[0].to_bits(), v[1].to_bits()], *bits, "action {a}");
             assert_eq!(attack, 0);
         }
-        assert_eq!(decode(4), ([0.0, 0.0], 0));
-        assert_eq!(decode(7), ([0.0, 0.0], 7));
+        // a team of 8 or more: east is (0.99999994, 0) exactly
+        assert_eq!(decode(1, 8).0.map(f32::to_bits), [1065353215, 0]);
+        assert_eq!(decode(4, 3), ([0.0, 0.0], 0));
+        assert_eq!(decode(7, 3), ([0.0, 0.0], 7));
     }
 
     #[test]
@@ -866,7 +881,7 @@ mod tests {
         // (28, 10) -> (4, 22): mostly west
         assert_eq!(s.attacks[5], 0);
         assert_eq!(w.memory[2].default_target, [4.0, 22.0]);
-        assert_eq!(s.moves[5], decode(3).0);
+        assert_eq!(s.moves[5], decode(3, 3).0);
     }
 
     #[test]
