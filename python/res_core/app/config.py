@@ -112,6 +112,8 @@ class TrainConfig:
     """env_suite pettingzoo: a JSON object of keyword arguments for the env's factory, e.g. '{"max_cycles": 100}'."""
     team_reward: str = "sum"
     """env_suite pettingzoo: the team reward is the sum or the mean of the agents' rewards."""
+    reward_scale: float = 1.0
+    """env_suite smax: the team reward is SMAX's ally reward times this (SMAX's returns are at most 2, a tenth of SMAC's 20)."""
     episode_limit: Optional[int] = None
     """env_suite pettingzoo: the most steps of an episode, reaching it is truncation (bootstrapped); default: the env's max_cycles. The particle suites fix it at 25."""
     strict_env: bool = False
@@ -404,6 +406,11 @@ def validate(cfg: TrainConfig) -> None:
     check("seed", lambda v: 0 <= v <= MAX_SEED, f"must be in [0, {MAX_SEED}] (torch.manual_seed's range)")
     check("threads", lambda v: 1 <= v <= MAX_THREADS, f"must be in [1, {MAX_THREADS}]")
     check("sticky_prob", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
+    check("reward_scale", lambda v: v > 0, "must be > 0")
+    if cfg.env_suite != "smax" and cfg.reward_scale != 1.0:
+        errs.append(f"reward_scale applies to the smax suite only (env_suite {cfg.env_suite!r})")
+    if cfg.env_suite == "smax" and cfg.sticky_prob != 0.0:
+        errs.append("sticky_prob: the smax suite has no sticky actions")
     check("gamma", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
     check("lr", lambda v: v > 0, "must be > 0")
     check("optim_alpha", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)")
@@ -509,7 +516,7 @@ def env_options(cfg: TrainConfig) -> EnvOptions:
     """What the run's environments are built from (``registry.make_team_env``)."""
     return EnvOptions(env_suite=cfg.env_suite, env=cfg.env, opponent=cfg.opponent, action_order=cfg.action_order,
                       sticky_prob=cfg.sticky_prob, env_kwargs=cfg.env_kwargs, team_reward=cfg.team_reward,
-                      episode_limit=cfg.episode_limit)
+                      episode_limit=cfg.episode_limit, reward_scale=cfg.reward_scale)
 
 
 def check_env_sizes(cfg: TrainConfig, info: Any) -> None:

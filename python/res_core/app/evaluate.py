@@ -16,7 +16,7 @@ from res_core.app.collect import collect
 from res_core.app.controller import Controller
 from res_core.app.envs.base import SeedsLike
 from res_core.app.learner import Learner
-from res_core.app.metrics import normalized_bias
+from res_core.app.metrics import BATTLE_WON_KEY, normalized_bias
 
 __all__ = ["evaluate", "random_team_returns", "value_estimates"]
 
@@ -27,8 +27,10 @@ def evaluate(env, learner: Learner, seeds: SeedsLike, *, continue_steps: int = 0
     """E = env.n_envs greedy episodes of ``env`` from ``seeds``, continued ``continue_steps`` steps past
     the limit (0: not continued, true_value None).
 
-    Returns test_return_mean / test_return_std (of the undiscounted returns of the recorded steps)
-    and ``value_estimates`` of the learner's Q_tot on them (learner.cfg's gamma and backend).
+    Returns test_return_mean / test_return_std (of the undiscounted returns of the recorded steps),
+    test_battle_won_mean (the share of the E episodes whose battle the team won, from the env's
+    ``battle_won`` (E,) bool; None for an env without one) and ``value_estimates`` of the learner's
+    Q_tot on them (learner.cfg's gamma and backend).
     """
     cfg = learner.cfg
     ro = collect(env, Controller(learner.agent, env.n_envs, cfg.backend), seeds, extra_steps=continue_steps,
@@ -39,7 +41,9 @@ def evaluate(env, learner: Learner, seeds: SeedsLike, *, continue_steps: int = 0
         continued = {"continued_reward": torch.from_numpy(ro.continued_reward),
                      "continued_mask": torch.from_numpy(ro.continued_mask)}
     est = value_estimates(q_tot, ro.batch.reward, ro.batch.filled, cfg.gamma, cfg.backend, **continued)
-    return {"test_return_mean": float(np.mean(ro.returns)), "test_return_std": float(np.std(ro.returns)), **est}
+    won = getattr(env, "battle_won", None)  # (E,) bool of the episodes just collected
+    return {"test_return_mean": float(np.mean(ro.returns)), "test_return_std": float(np.std(ro.returns)),
+            BATTLE_WON_KEY: None if won is None else float(np.mean(won)), **est}
 
 
 def value_estimates(q_tot: torch.Tensor, reward: torch.Tensor, mask: torch.Tensor, gamma: float,

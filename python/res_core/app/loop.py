@@ -49,7 +49,7 @@ from res_core.app.envs.registry import make_team_env
 from res_core.app.errors import ConfigError, EnvWarning
 from res_core.app.evaluate import evaluate
 from res_core.app.learner import Learner, NonFiniteLossError
-from res_core.app.metrics import TIMING_KEYS  # noqa: F401 - re-exported
+from res_core.app.metrics import TEST_ROUND_KEYS, TIMING_KEYS  # noqa: F401 - TIMING_KEYS re-exported
 from res_core.app.rundir import CHECKPOINT, CONFIG, METRICS, MetricsWriter, RunDirError
 from res_core.app.seeding import sample_generator, eval_episode_seeds, train_episode_seeds
 from res_core.app.state import TrainState, checkpoint, restore
@@ -142,8 +142,7 @@ def metrics_row(run: Run, final: bool) -> dict[str, Any]:
         "return_mean": float(np.mean(st.returns)) if st.returns else None,
         "return_std": float(np.std(st.returns)) if st.returns else None,
         "n_episodes": len(st.returns),
-        **{k: st.last_test.get(k) for k in ("test_return_mean", "test_return_std", "q_estimate", "true_return", "bias",
-                                            "normalized_bias", "true_value", "bias_value", "normalized_bias_value")},
+        **{k: st.last_test.get(k) for k in TEST_ROUND_KEYS},
         "test_t_env": st.last_test.get("t_env"),
         **{k: mean(k) for k in ("loss", "td_error_abs", "reg_loss", "q_taken_mean", "target_mean", "grad_norm")},
         "n_updates": run.learner.n_updates,

@@ -16,7 +16,10 @@ TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
 # (the loop measures it every ``true_value_interval``-th test round and at the end, paper suite only).
 CUT_RETURN_KEYS = ("q_estimate", "true_return", "bias", "normalized_bias")
 TRUE_VALUE_KEYS = ("true_value", "bias_value", "normalized_bias_value")
-TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+# The share of a test round's episodes whose battle the team won (smax suite, SMAC's test win rate;
+# null on suites without battles).
+BATTLE_WON_KEY = "test_battle_won_mean"
+TEST_ROUND_KEYS = ("test_return_mean", "test_return_std", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS, BATTLE_WON_KEY)
 # A row's keys whose value was non-finite (NaN or inf): written as null, and named in this list so
 # that a reader tells "non-finite" from "not measured".
 NON_FINITE_KEY = "non_finite"

@@ -8,7 +8,9 @@
   each test round that measured it, every ``true_value_interval``-th one and the last: the same
   episodes continued past the limit with the same greedy policy, which is what Q_tot estimates since
   the learner bootstraps through the limit). Runs without true_value (mpe2 suite, older runs) show
-  the first two only. ``log_scale`` uses a symmetric log axis (values may be negative).
+  the first two only. ``log_scale`` uses a symmetric log axis (values may be negative);
+- win_rate.png, for runs whose test rounds count won battles (smax suite): test_battle_won_mean,
+  the share of greedy test episodes won, against environment steps.
 
 Several runs overlay in one figure, one colour each, labelled ``algo env sN`` from their config.json.
 """
@@ -66,8 +68,9 @@ def _series(rows: list[dict], key: str) -> tuple[list, list]:
 
 
 def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = False, labels: Optional[list[str]] = None) -> list[Path]:
-    """Write returns.png and value_estimates.png for one or more runs into ``out_dir``; return the
-    paths [returns.png, value_estimates.png].
+    """Write returns.png and value_estimates.png for one or more runs into ``out_dir``, and
+    win_rate.png if any of them measured test_battle_won_mean; return the paths written
+    [returns.png, value_estimates.png(, win_rate.png)].
 
     returns.png: the training return (ε-greedy episodes, thin) and the greedy test return (ε = 0,
     markers) per run. value_estimates.png: top, the estimate Q_tot of the taken joint actions and the
@@ -92,6 +95,10 @@ def plot_runs(run_dirs: Iterable[Path], out_dir: Path, *, log_scale: bool = Fals
     returns_png, values_png = out_dir / "returns.png", out_dir / "value_estimates.png"
     _save(_returns_figure(plt, data, labels, colors), returns_png)
     _save(_values_figure(plt, data, labels, colors, log_scale), values_png)
+    if any(_series(rows, metrics.BATTLE_WON_KEY)[0] for rows in data):
+        win_png = out_dir / "win_rate.png"
+        _save(_win_rate_figure(plt, data, labels, colors), win_png)
+        return [returns_png, values_png, win_png]
     return [returns_png, values_png]
 
 
@@ -106,6 +113,21 @@ def _returns_figure(plt, data: list[list[dict]], labels: list[str], colors: list
     ax.set_xlabel("environment steps")
     ax.set_ylabel("undiscounted episode return")
     ax.set_title("Returns: greedy test episodes and ε-greedy training episodes", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _win_rate_figure(plt, data: list[list[dict]], labels: list[str], colors: list[str]):
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, (rows, label) in enumerate(zip(data, labels)):
+        x, y = _series(rows, metrics.BATTLE_WON_KEY)
+        ax.plot(x, y, color=colors[i % len(colors)], lw=2, marker="o", ms=3, label=f"{label}: greedy test win rate")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("battles won (share of test episodes)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("Test win rate: greedy test episodes whose battle the team won", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -7,6 +7,7 @@ paper          the RES authors' four particle tasks, native         maddpg, scri
 mpe2           the same four on PettingZoo's mpe2 (1.1), and        scripted, random; none     no
                cooperative_navigation (simple_spread_v3)            for cooperative_navigation
 pettingzoo     any ``ParallelEnv``: ``MODULE[:FACTORY]``            none (every agent learns)  no
+smax           JaxMARL's SMAX maps (3m, 2s3z, ...), native          heuristic                  no
 =============  ==================================================  =========================  ==========
 
 Nothing here imports mpe2 or pettingzoo: the factories are imported when an env is built.
@@ -20,6 +21,7 @@ from typing import Any, Optional
 
 from res_core.app.envs.paper.actions import ACTION_ORDERS
 from res_core.app.envs.paper.opponent_policies import PAPER_OPPONENT_NAMES
+from res_core._core import SMAX_MAPS
 
 __all__ = ["PARTICLE_TASKS", "SUITES", "Suite", "EnvOptions", "make_team_env", "env_label", "check_env_names"]
 
@@ -53,6 +55,8 @@ SUITES: dict[str, Suite] = {s.name: s for s in (
           "res_core.app.envs.mpe2:make_mpe2_team_env"),
     Suite("pettingzoo", None, {"*": (NO_OPPONENT,)}, ("by_role",), 1, False,
           "res_core.app.envs.pettingzoo:make_pettingzoo_team_env", masks_actions=True),
+    Suite("smax", tuple(SMAX_MAPS), {"*": ("heuristic",)}, ("by_role",), 8, False,
+          "res_core.app.envs.smax:make_smax_team_env", masks_actions=True),
 )}
 
 
@@ -68,6 +72,7 @@ class EnvOptions:
     env_kwargs: str = "{}"  #: JSON object for a PettingZoo factory
     team_reward: str = "sum"  #: PettingZoo: how the agents' rewards make the team's
     episode_limit: Optional[int] = None  #: PettingZoo: the time limit (None: the env's max_cycles)
+    reward_scale: float = 1.0  #: smax: the team reward is SMAX's ally reward times this
 
 
 def check_env_names(env_suite: str, env: str, opponent: Optional[str], action_order: str) -> list[str]:

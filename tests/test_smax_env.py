@@ -1,0 +1,156 @@
+"""SmaxVecEnv, the smax suite's team env: the protocol, lockstep battles equal to the replay of
+each (itself jaxmarl's episode, tests/test_smax_replay.py), terminal vs truncated ends, the reward
+scale and bad input."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from res_core.app.envs import EnvOptions, TeamVecEnv, make_team_env
+from res_core.app.envs.base import EpisodeSeeds
+from res_core.app.envs.smax import SmaxVecEnv, replay
+
+DATA = Path(__file__).parent / "data" / "smax"
+
+
+def random_available(avail: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(N, n) uniform available actions from avail (N, n, K)."""
+    u = rng.random(avail.shape) * avail  # (N, n, K)
+    return u.argmax(axis=-1).astype(np.int64)
+
+
+def test_protocol_and_sizes():
+    env = make_team_env(EnvOptions("smax", "3m", "heuristic"), 2)
+    assert isinstance(env, TeamVecEnv) and not env.can_continue
+    i = env.info
+    assert (i.n_agents, i.n_actions, i.obs_dim, i.state_dim, i.episode_limit) == (3, 8, 75, 72, 101)
+    env.reset(np.array([4, 5]))
+    ob = env.observe()
+    assert ob.obs.shape == (2, 3, 75) and ob.state.shape == (2, 72) and ob.avail.shape == (2, 3, 8)
+    assert ob.obs.dtype == np.float32 and ob.avail.dtype == np.bool_
+
+
+@pytest.mark.parametrize("map_name", ["3m", "2s3z", "5m_vs_6m"])
+def test_lockstep_battles_are_their_replays(map_name):
+    """N = 12 battles (enough to be shared with the thread pool) step for step against the replay
+    of each one's seed and actions."""
+    n = 12
+    env = SmaxVecEnv(map_name, n)
+    seeds = EpisodeSeeds.from_env_seeds(np.arange(100, 100 + n))
+    env.reset(seeds)
+    rng = np.random.default_rng(0)
+    obs, states, avails, rewards, ends = [env.observe()], [], [], [], []
+    taken = []
+    running = np.ones(n, bool)
+    for _ in range(env.info.episode_limit):
+        a = random_available(obs[-1].avail, rng)
+        res = env.step(a)
+        taken.append(a)
+        rewards.append(res.reward)
+        ends.append(res.terminated | res.truncated)
+        assert not np.any((res.terminated | res.truncated) & ~running), "an episode ends once"
+        running &= ~(res.terminated | res.truncated)
+        obs.append(env.observe())
+        if not running.any():
+            break
+    for e in range(n):
+        ref = replay(map_name, int(seeds.env[e]), np.stack(taken)[:, e])
+        t_end = len(ref["done"])
+        assert np.flatnonzero(np.array(ends)[:, e]).tolist() == [t_end - 1]
+        for t in range(t_end + 1):
+            np.testing.assert_array_equal(obs[t].obs[e], ref["obs"][t])
+            np.testing.assert_array_equal(obs[t].state[e], ref["world_state"][t])
+            np.testing.assert_array_equal(obs[t].avail[e], ref["avail"][t])
+        np.testing.assert_array_equal(np.array(rewards)[:t_end, e], ref["reward"][:, 0].astype(np.float64))
+        assert np.all(np.array(rewards)[t_end:, e] == 0.0), "no reward after the end"
+        # after its end the env keeps its last observation
+        np.testing.assert_array_equal(obs[-1].obs[e], ref["obs"][-1])
+
+
+def run_recorded(name: str, reward_scale: float = 1.0):
+    ref = np.load(DATA / name)
+    env = SmaxVecEnv(str(ref["map"]), 1, reward_scale=reward_scale)
+    env.reset(EpisodeSeeds(np.array([int(ref["seed"])]), np.array([0]), np.array([0])))
+    results = [env.step(a[None]) for a in ref["actions"]]
+    return ref, env, results
+
+
+def test_a_won_battle_is_terminal_and_won():
+    ref, env, res = run_recorded("3m-attack-2.npz", reward_scale=10.0)
+    assert str(ref["ending"]) == "won"
+    assert res[-1].terminated[0] and not res[-1].truncated[0]
+    assert not any(r.terminated[0] or r.truncated[0] for r in res[:-1])
+    assert env.battle_won[0]
+    np.testing.assert_allclose([r.reward[0] for r in res], 10.0 * ref["reward"][:, 0], rtol=1e-6)
+
+
+def test_the_time_limit_is_truncation():
+    ref, env, res = run_recorded("3m-evade-4.npz")
+    assert str(ref["ending"]) == "time_limit" and len(res) == 101 == env.info.episode_limit
+    assert res[-1].truncated[0] and not res[-1].terminated[0]
+    assert not env.battle_won[0]
+
+
+def test_a_lost_battle_is_terminal():
+    ref, env, res = run_recorded("3m-west-2.npz")
+    assert str(ref["ending"]).startswith("lost")
+    assert res[-1].terminated[0] and not res[-1].truncated[0] and not env.battle_won[0]
+
+
+def test_bad_input_is_a_value_error_before_any_change():
+    with pytest.raises(ValueError, match="map_name: unknown SMAX map 'MMM2'; valid maps: 3m, 2s3z"):
+        SmaxVecEnv("MMM2", 1)
+    with pytest.raises(ValueError, match="reward_scale"):
+        SmaxVecEnv("3m", 1, reward_scale=0.0)
+    with pytest.raises(ValueError, match="n_envs"):
+        SmaxVecEnv("3m", 0)
+    env = SmaxVecEnv("3m", 2)
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.step(np.zeros((2, 3), np.int64))
+    env.reset(np.array([1, 2]))
+    before = env.observe()
+    with pytest.raises(ValueError, match=r"actions: expected shape \(2, 3\), got \(2, 4\)"):
+        env.step(np.zeros((2, 4), np.int64))
+    with pytest.raises(ValueError, match="actions: action 5 of agent 1 in env 1 is not available"):
+        env.step(np.array([[4, 4, 4], [4, 5, 4]]))
+    after = env.observe()
+    np.testing.assert_array_equal(before.obs, after.obs)
+    np.testing.assert_array_equal(before.state, after.state)
+
+
+TINY = ["--env-suite", "smax", "--algo", "res_qmix", "--t-max", "400", "--batch-size", "2", "--buffer-size", "8",
+        "--batch-size-run", "4", "--test-nepisode", "4", "--test-interval", "150", "--log-interval", "150",
+        "--no-progress", "--rnn-hidden-dim", "8", "--mixing-embed-dim", "4", "--hypernet-embed", "8"]
+
+
+def test_res_train_on_3m_writes_the_win_rate(tmp_path):
+    from res_core.app.cli import res_train_main
+    from res_core.app.rundir import read_metrics
+
+    out = tmp_path / "run"
+    assert res_train_main([*TINY, "--env", "3m", "--reward-scale", "10", "--tensorboard", "--out", str(out)]) == 0
+    rows = read_metrics(out)
+    won = [r["test_battle_won_mean"] for r in rows if r.get("test_t_env") is not None]
+    assert won and all(0.0 <= w <= 1.0 for w in won)
+    # 4 test episodes: the rate is a multiple of 1/4
+    assert all(abs(4 * w - round(4 * w)) < 1e-12 for w in won)
+    assert (out / "plots" / "win_rate.png").exists()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    assert "test/test_battle_won_mean" in acc.Tags()["scalars"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--env", "MMM2"], "unknown env 'MMM2' for env_suite 'smax'; valid envs: 3m"),
+    (["--env", "3m", "--reward-scale", "0"], "reward_scale must be > 0"),
+    (["--env", "3m", "--sticky-prob", "0.1"], "sticky_prob: the smax suite has no sticky actions"),
+])
+def test_res_train_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, message):
+    from res_core.app.cli import res_train_main
+
+    out = tmp_path / "run"
+    assert res_train_main([*TINY, *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
