@@ -581,6 +581,9 @@ impl World {
 /// Battles handled by one task: a battle step is a few µs on the small maps.
 pub const ENVS_PER_TASK: usize = 4;
 
+/// The most battles one batch holds (each is a few KiB on the largest map).
+pub const MAX_ENVS: usize = 1 << 20;
+
 /// Where [`SmaxBatch::step`] writes: one entry per env.
 pub struct StepOut<'a> {
     /// (N,) the allies' reward (0 for an env whose episode had ended before)
@@ -614,8 +617,8 @@ impl SmaxBatch {
     /// `n_envs` battles of `map` (any name of [`map_names`]), each reset from seed 0.
     pub fn new(map: &str, n_envs: usize) -> Result<Self> {
         let scenario = Scenario::new(map)?;
-        if n_envs == 0 {
-            return Err(KernelError::Value("n_envs: expected at least 1 env, got 0".into()));
+        if n_envs == 0 || n_envs > MAX_ENVS {
+            return Err(KernelError::Value(format!("n_envs: expected 1 to {MAX_ENVS} envs, got {n_envs}")));
         }
         let world = World::reset(&scenario, 0);
         let mut worlds = Vec::new();
@@ -926,7 +929,7 @@ mod tests {
         assert!(run(&mut b, &[0, 1], true).is_err());
         assert_eq!(b.worlds(), &before[..]);
         assert!(b.reset(&[-1, 0]).is_err() && b.reset(&[0, 1 << 32]).is_err() && b.reset(&[0]).is_err());
-        assert!(SmaxBatch::new("3m", 0).is_err());
+        assert!(SmaxBatch::new("3m", 0).is_err() && SmaxBatch::new("3m", MAX_ENVS + 1).is_err());
         // unchecked, jaxmarl's way: an attack out of range does nothing
         run(&mut b, &[0, 1, 2, 3, 4, 5], false).unwrap();
     }
