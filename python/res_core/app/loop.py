@@ -49,7 +49,7 @@ from res_core.app.envs.registry import make_team_env
 from res_core.app.errors import ConfigError, EnvWarning
 from res_core.app.evaluate import evaluate
 from res_core.app.learner import Learner, NonFiniteLossError
-from res_core.app.metrics import TEST_ROUND_KEYS, TIMING_KEYS  # noqa: F401 - TIMING_KEYS re-exported
+from res_core.app.metrics import BATTLE_WON_KEY, TEST_ROUND_KEYS, TIMING_KEYS  # noqa: F401 - TIMING_KEYS re-exported
 from res_core.app.rundir import CHECKPOINT, CONFIG, METRICS, MetricsWriter, RunDirError
 from res_core.app.seeding import sample_generator, eval_episode_seeds, train_episode_seeds
 from res_core.app.state import TrainState, checkpoint, restore
@@ -132,6 +132,12 @@ class Run:
                 env.close()
 
 
+def test_round_keys(env) -> tuple[str, ...]:
+    """The test-round keys of a run's metrics rows: the win rate only where the env fights battles
+    (smax), so the rows of every other suite keep the keys (and bytes) they always had."""
+    return TEST_ROUND_KEYS if hasattr(env, "battle_won") else tuple(k for k in TEST_ROUND_KEYS if k != BATTLE_WON_KEY)
+
+
 def metrics_row(run: Run, final: bool) -> dict[str, Any]:
     """The metrics row of the interval since the last one (no side effects)."""
     st, timers, now = run.state, run.timers, time.perf_counter()
@@ -142,7 +148,7 @@ def metrics_row(run: Run, final: bool) -> dict[str, Any]:
         "return_mean": float(np.mean(st.returns)) if st.returns else None,
         "return_std": float(np.std(st.returns)) if st.returns else None,
         "n_episodes": len(st.returns),
-        **{k: st.last_test.get(k) for k in TEST_ROUND_KEYS},
+        **{k: st.last_test.get(k) for k in test_round_keys(run.train_env)},
         "test_t_env": st.last_test.get("t_env"),
         **{k: mean(k) for k in ("loss", "td_error_abs", "reg_loss", "q_taken_mean", "target_mean", "grad_norm")},
         "n_updates": run.learner.n_updates,
