@@ -39,6 +39,13 @@ def seeds(n: int, base: int = 0) -> EpisodeSeeds:
     return EpisodeSeeds(base + np.arange(n), base + 100 + np.arange(n), base + 200 + np.arange(n))
 
 
+def step_right(env, steps: int):
+    """``steps`` steps of action 1 for every agent still in its episode (0 for those that left); the last StepResult."""
+    for _ in range(steps):
+        res = env.step(np.where(env.observe().avail[..., 1], 1, 0))
+    return res
+
+
 def rows(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
@@ -88,8 +95,7 @@ def test_the_generic_path_trains_to_the_same_targets_as_the_mpe2_suite(tmp_path)
 def test_an_env_cut_keeps_each_agents_real_observation_state_and_mask():
     env = PettingZooTeamEnv(f"{TOY}:parallel_env", 1, env_kwargs={"max_cycles": 4})
     env.reset(seeds(1))
-    for t in range(4):
-        res = env.step(np.where(env.observe().avail[..., 1], 1, 0))
+    res = step_right(env, 4)
     assert res.truncated.all() and not res.terminated.any()
     copy, ob = env._envs[0], env.observe()
     for i, a in enumerate(("agent_0", "agent_1")):  # truncated by max_cycles: their real last view
@@ -103,16 +109,14 @@ def test_an_env_cut_keeps_each_agents_real_observation_state_and_mask():
 def test_terminated_and_truncated_on_one_step_is_terminal():
     env = PettingZooTeamEnv(f"{TOY}:same_step_end_env", 1, env_kwargs={"max_cycles": 4})
     env.reset(seeds(1))
-    for t in range(4):
-        res = env.step(np.where(env.observe().avail[..., 1], 1, 0))
+    res = step_right(env, 4)
     assert res.terminated.all() and not res.truncated.any()
 
 
 def test_an_agent_terminated_beside_agents_cut_leaves_the_episode_cut():
     env = PettingZooTeamEnv(f"{TOY}:parallel_env", 1, env_kwargs={"max_cycles": 3})  # agent_2 terminates at step 3 too
     env.reset(seeds(1))
-    for t in range(3):
-        res = env.step(np.where(env.observe().avail[..., 1], 1, 0))
+    res = step_right(env, 3)
     assert res.truncated.all() and not res.terminated.any()  # agent_0 and agent_1 were cut: bootstrap
     ob = env.observe()
     assert ob.obs[0, 2].tolist() == [0.0, 0.0] and ob.obs[0, 0, 1] == 3.0  # the terminated one left, the cut ones stay
