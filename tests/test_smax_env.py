@@ -154,3 +154,22 @@ def test_res_train_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, ar
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("map_name, res_lambda", [("3m", 1e-2), ("2s3z", 5e-2), ("3s5z", 5e-2), ("27m_vs_30m", 5e-2)])
+@pytest.mark.parametrize("algo", ["res_qmix", "qmix", "res_vdn"])
+def test_the_smac_settings_of_appendix_e1_are_the_defaults(map_name, res_lambda, algo):
+    # Appendix E.1: "For RES-QMIX in SMAC, the regularization coefficient lambda is 1e-2 for 3m and the
+    # super hard map MMM2 while being 5e-2 for the remaining maps. The hyperparameter beta for the
+    # softmax operator is fixed to be 5.0 for all maps." The target update interval stays PyMARL's
+    # 200 episodes on SMAC (the 800 of QMIX was tuned for the particle tasks only).
+    from res_core.app.config import TrainConfig, resolve
+
+    cfg = resolve(TrainConfig(env_suite="smax", env=map_name, algo=algo))
+    assert cfg.res_beta == 5.0
+    assert cfg.res_lambda == (0.0 if algo == "qmix" else res_lambda)
+    assert cfg.target_update_interval == 200
+    assert (cfg.epsilon_anneal_time, cfg.batch_size, cfg.buffer_size, cfg.lr, cfg.gamma) == (50_000, 32, 5000, 5e-4, 0.99)
+    # the particle tasks keep theirs
+    paper = resolve(TrainConfig(env="predator_prey", algo=algo))
+    assert (paper.res_beta, paper.target_update_interval) == (0.05, 200 if algo == "res_vdn" else 800)

@@ -87,6 +87,27 @@ TASK_DEFAULTS: dict[str, dict[str, float]] = {
 }
 _GENERIC_TASK_DEFAULTS = {"res_beta": 0.05, "res_lambda": 0.05}
 
+# Appendix E.1, RES-QMIX in SMAC: beta 5.0 on every map; lambda 1e-2 on 3m and MMM2, 5e-2 on the
+# others. The smax suite serves the same maps (MMM2 is not among SMAX's) and uses these numbers.
+SMAX_RES_BETA = 5.0
+SMAX_RES_LAMBDA: dict[str, float] = {"3m": 1e-2, "MMM2": 1e-2}
+SMAX_DEFAULT_RES_LAMBDA = 5e-2
+#: PyMARL's target update interval, which the paper keeps on SMAC (it tuned 800 for the particle tasks only).
+SMAX_TARGET_UPDATE_INTERVAL = 200
+
+
+def task_defaults(env_suite: str, env: str) -> dict[str, float]:
+    """res_beta and res_lambda of a task when the run does not set them (appendix E.1)."""
+    if env_suite == "smax":
+        return {"res_beta": SMAX_RES_BETA, "res_lambda": SMAX_RES_LAMBDA.get(env, SMAX_DEFAULT_RES_LAMBDA)}
+    return TASK_DEFAULTS.get(env, _GENERIC_TASK_DEFAULTS)
+
+
+def default_target_update_interval(env_suite: str, preset: "Preset") -> int:
+    """Episodes between target updates when the run does not set them: the preset's on the particle
+    suites (appendix E.1: 800 for QMIX-based learners, 200 for VDN), PyMARL's 200 on smax."""
+    return SMAX_TARGET_UPDATE_INTERVAL if env_suite == "smax" else preset.target_update_interval
+
 # Appendix E.1: epsilon anneals over 50000 steps (the paper's "warmup").
 PAPER_EPSILON_ANNEAL_TIME = 50_000
 #: The largest run seed: torch.manual_seed takes a signed 64-bit integer.
@@ -137,9 +158,9 @@ class TrainConfig:
     double_q: Optional[bool] = None
     """Double estimators: softmax weights / greedy actions from the current network, values from the target network (default: the preset's, on except the *_single presets)."""
     res_beta: Optional[float] = None
-    """Inverse temperature beta of the softmax operator (default: per task, appendix E.1: 0.05)."""
+    """Inverse temperature beta of the softmax operator (default: per task, appendix E.1: 0.05 on the particle tasks, 5.0 on smax)."""
     res_lambda: Optional[float] = None
-    """Regularization coefficient lambda (default: per task, appendix E.1; 0 when regularizer is none)."""
+    """Regularization coefficient lambda (default: per task, appendix E.1: smax 1e-2 on 3m, 5e-2 on the other maps; 0 when regularizer is none)."""
     full_space_max_joint_actions: int = 65_536
     """Refuse the full-space softmax when K^n exceeds this."""
     backend: str = "auto"
@@ -173,7 +194,7 @@ class TrainConfig:
     epsilon_anneal_time: Optional[int] = None
     """Steps of the linear epsilon anneal. Default: the paper's 50000 (appendix E.1), whatever t_max is; a short run that should also exploit sets it explicitly (make train uses 20000)."""
     target_update_interval: Optional[int] = None
-    """Episodes between hard target-network updates. Default: the preset's (800 QMIX, 200 VDN; appendix E.1), whatever t_max is; a short run sets it explicitly (make train uses 160)."""
+    """Episodes between hard target-network updates. Default: the preset's (800 QMIX, 200 VDN; appendix E.1) on the particle suites, PyMARL's 200 on smax, whatever t_max is; a short run sets it explicitly (make train uses 160)."""
 
     # ---- networks ----
     rnn_hidden_dim: int = 64
@@ -314,7 +335,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if errs:
         raise invalid_configuration(errs)
     p = PRESETS[cfg.algo]
-    task = TASK_DEFAULTS.get(cfg.env, _GENERIC_TASK_DEFAULTS)
+    task = task_defaults(cfg.env_suite, cfg.env)
     suite = SUITES[cfg.env_suite]
     r = dataclasses.replace(cfg)
     if cfg.opponent is None:
@@ -333,7 +354,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if cfg.epsilon_anneal_time is None:
         r.epsilon_anneal_time = PAPER_EPSILON_ANNEAL_TIME
     if cfg.target_update_interval is None:
-        r.target_update_interval = p.target_update_interval
+        r.target_update_interval = default_target_update_interval(cfg.env_suite, p)
     if r.out is None:
         r.out = f"runs/{env_label(r.env)}-{r.algo}-s{r.seed}"
     validate(r)
@@ -558,4 +579,7 @@ def describe_presets() -> str:
     lines.append("")
     lines.append("per-task defaults (appendix E.1, RES-QMIX): " + "; ".join(
         f"{k}: beta={v['res_beta']}, lambda={v['res_lambda']}" for k, v in TASK_DEFAULTS.items()))
+    lines.append(f"smax (appendix E.1, SMAC): beta={SMAX_RES_BETA} on every map, lambda="
+                 + ", ".join(f"{v} on {k}" for k, v in SMAX_RES_LAMBDA.items() if k != "MMM2")
+                 + f", {SMAX_DEFAULT_RES_LAMBDA} on the others; target_update_interval={SMAX_TARGET_UPDATE_INTERVAL} for every preset")
     return "\n".join(lines)
