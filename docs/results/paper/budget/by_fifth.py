@@ -33,6 +33,7 @@ from pathlib import Path
 
 from res_core.app.analysis.horizon import target_horizon
 from res_core.app.report import collect, diff_ci_text, groups, label, mean_ci_text, window_values
+from res_core.app.report.fifths import fifth_bounds
 from res_core.app.report.claims import HEADER, by_seed, one_arm, pair
 
 SWEEP = Path("docs/results/paper/budget/sweep")
@@ -67,11 +68,6 @@ def stages_table(methods: dict) -> list[str]:
             out.append(f"| {stage / 1e6:g} M | {label(m)} | "
                        + " | ".join(mean_ci_text([row[k] for row in rows]) for k in HORIZON_KEYS) + " |")
     return out
-
-
-def fifth_bounds(t_max: float) -> list[tuple[float, float]]:
-    """[lo, hi) of the five fifths of a run of ``t_max`` steps (the last one open)."""
-    return [(k * t_max / 5, (k + 1) * t_max / 5 if k < 4 else float("inf")) for k in range(5)]
 
 
 def seed_lines(methods: dict) -> list[str]:

@@ -20,6 +20,7 @@ import math
 from itertools import combinations
 from typing import Mapping, Sequence
 
+from res_core.app.metrics import BATTLE_WON_KEY
 from res_core.app.report.aggregate import Collection, Run, final_values, groups, second_half_values
 from res_core.app.report.labels import label, method_key, task_label
 from res_core.app.report.stats import diff_ci_text, interval_side, level_text, mean_ci, mean_ci_text, welch_diff_ci
@@ -30,7 +31,8 @@ __all__ = ["HEADER", "by_seed", "one_arm", "pair", "every_pair", "report_claims"
 HEADER = ("| quantity | arms | window | difference ± interval | verdict | per seed |", "|---|---|---|---|---|---|")
 
 #: What the report lists, per task: (metric key, quantity, whether one arm against 0 means something).
-REPORT_QUANTITIES = (("test_return_mean", "greedy test return", False),
+REPORT_QUANTITIES = ((BATTLE_WON_KEY, "test win rate", False),
+                     ("test_return_mean", "greedy test return", False),
                      ("return_mean", "training return (ε-greedy)", False),
                      ("bias", "bias vs the cut return (Q_tot − true_return)", True),
                      ("bias_value", "bias vs the continued value (Q_tot − true_value)", True))

@@ -11,7 +11,9 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from res_core.app.metrics import BATTLE_WON_KEY
 from res_core.app.provenance import describe_commits, run_segments
+from res_core.app.report.fifths import by_fifth_section, fights_battles
 from res_core.app.report.aggregate import (Collection, ReportInputError, Run, collect, final_table, final_values,
                                        groups, no_runs_message, second_half_values)
 from res_core.app.report.claims import report_claims
@@ -271,6 +273,11 @@ def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool,
     figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
                  f"Mean greedy test return (ε = 0, `test_nepisode` episodes per test round) over seeds with the "
                  f"{level_text(confidence)} confidence band, per task and method."))
+    if fights_battles(col.runs):
+        figs.append(("Test win rate", fig_learning_curves(col, fig_dir / "win_rate.png", confidence, key=BATTLE_WON_KEY,
+                                                          ylabel="test win rate", smooth=smooth),
+                     f"The share of the greedy test episodes of each test round won (SMAC's test win rate), mean over "
+                     f"seeds with the {level_text(confidence)} confidence band."))
     figs.append(("Learning curves (training return, ε-greedy)",
                  fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
                                      ylabel="training return (ε-greedy)", smooth=smooth),
@@ -529,6 +536,8 @@ def write_report(paths: Sequence[str | Path], out: Optional[Path] = None, *, log
     L += _runs_section(col) + _resumes_section(col) + _settings_section(col)
     if col.runs:
         L += _values_section(col, confidence, final_window)
+    if fights_battles(col.runs):
+        L += by_fifth_section(col, confidence)
     L += _figures_section(figs, smooth) + _method_section(col, confidence)
     out.mkdir(parents=True, exist_ok=True)
     path = out / REPORT

@@ -1,0 +1,88 @@
+"""res-report on runs that fight battles (the smax suite): the win rate by fifth of the run, the
+pairs of arms in each fifth, the win-rate figure and Claims rows; none of it for other runs.
+
+The hand-made runs have test rounds every 1000 steps of a 10 000-step run, win rate
+w(t) = base + seed / 10 + t / 100 000 (t = the test round's step), so each fifth [2000 k, 2000 (k+1))
+holds the rounds at 2000 k and 2000 k + 1000 (the last fifth also 10 000), and every expected
+mean and interval below is computed by hand from that formula.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from res_core.app.report import write_report
+from res_core.app.report.fifths import fifth_bounds
+
+T_MAX = 10_000
+STEPS = range(1000, T_MAX + 1, 1000)
+BASE = {"qmix": 0.1, "res_qmix": 0.3}
+T975 = {2: 4.302652729749464}  # the t quantile for 3 seeds (2 degrees of freedom), tabulated
+
+
+def win(algo: str, seed: int, t: int) -> float:
+    return BASE[algo] + seed / 10 + t / 100_000
+
+
+def make_run(root: Path, algo: str, seed: int, battles: bool = True) -> None:
+    d = root / f"3m-{algo}-s{seed}"
+    d.mkdir(parents=True)
+    cfg = {"env": "3m", "env_suite": "smax", "algo": algo, "seed": seed, "t_max": T_MAX, "gamma": 0.99,
+           "reward_scale": 10.0, "out": str(d), "_meta": {"versions": {"python": "3"}, "torch_threads": 1}}
+    (d / "config.json").write_text(json.dumps(cfg))
+    rows = []
+    for t in STEPS:
+        row = {"t_env": t, "episode": t // 20, "return_mean": 1.0, "test_return_mean": 10 * win(algo, seed, t),
+               "q_estimate": 5.0, "true_return": 4.0, "bias": 1.0, "normalized_bias": 0.25, "test_t_env": t,
+               "final": t == T_MAX}
+        if battles:
+            row["test_battle_won_mean"] = win(algo, seed, t)
+        rows.append(row)
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def fifth_mean(algo: str, seed: int, k: int) -> float:
+    ts = [t for t in STEPS if 2000 * k <= t < (2000 * (k + 1) if k < 4 else math.inf)]
+    return float(np.mean([win(algo, seed, t) for t in ts]))
+
+
+def test_fifth_bounds_are_the_five_fifths():
+    assert fifth_bounds(10.0) == [(0.0, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, 8.0), (8.0, math.inf)]
+
+
+def test_the_report_has_the_win_rate_by_fifth_and_every_pair(tmp_path):
+    for algo in BASE:
+        for seed in range(3):
+            make_run(tmp_path, algo, seed)
+    text = write_report([tmp_path], tmp_path / "out").read_text()
+    assert (tmp_path / "out" / "figures" / "win_rate.png").exists()
+    section = text.split("## By fifth of the run")[1]
+    for algo, name in (("qmix", "QMIX"), ("res_qmix", "RES-QMIX")):
+        cells = []
+        for k in range(5):
+            v = [fifth_mean(algo, s, k) for s in range(3)]  # the seeds differ by 0.1: s = 0.1, h = t * 0.1 / sqrt(3)
+            cells.append(f"{np.mean(v):+.2f} ± {T975[2] * np.std(v, ddof=1) / math.sqrt(3):.2f} (n=3)")
+        assert f"| test win rate | {name} | " + " | ".join(cells) + " |" in section
+    # RES-QMIX - QMIX = 0.2 in every fifth and seed; the Welch interval of two equal spreads
+    # (s = 0.1 each, n = 3) has df = 4: h = 2.776 * sqrt(2 * 0.01 / 3) = 0.23, containing 0.2
+    h = 2.7764451051977987 * math.sqrt(2 * 0.01 / 3)
+    for k, head in enumerate(["0k–2k", "2k–4k", "4k–6k", "6k–8k", "8k–10k"]):
+        row = (f"| test win rate | RES-QMIX − QMIX | fifth {k + 1} ({head}) | +0.20 ± {h:.2f} | not distinguishable | "
+               "s0: +0.20, s1: +0.20, s2: +0.20 |")
+        assert row in section, row
+    # the final Claims list has the win rate too (the last test round: 0.2 apart as well)
+    claims = text.split("## Claims")[1]
+    assert f"| test win rate | RES-QMIX − QMIX | last test round | +0.20 ± {h:.2f} | not distinguishable |" in claims
+
+
+def test_runs_without_battles_have_no_battle_sections(tmp_path):
+    for algo in BASE:
+        for seed in range(3):
+            make_run(tmp_path, algo, seed, battles=False)
+    text = write_report([tmp_path], tmp_path / "out").read_text()
+    assert "By fifth of the run" not in text and "win rate" not in text
+    assert not (tmp_path / "out" / "figures" / "win_rate.png").exists()
