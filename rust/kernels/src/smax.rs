@@ -20,12 +20,13 @@
 //! ```
 //!
 //! Every float is float32 in jaxmarl's order of operations, with a fused multiply-add wherever
-//! XLA's CPU compiler (jax 0.10.2) contracts one: the squared norms, the uniform draws, the
-//! collision sum, and, for arrays shorter than its 8-wide vector loops, the 2 × 2 rotation of the
-//! move vectors and the units' squared distances in the collision step. On 3m the episodes are then jaxmarl's bit for bit; on larger maps XLA's choices
-//! are not all reproduced, and floats differ in their last bits, which over a long episode can
-//! grow until a range comparison flips (tests/test_smax_replay.py lists the recorded episodes
-//! where that happens). The random streams are [`crate::jax_random`]'s.
+//! XLA's CPU compiler (jax 0.10.2) contracts one, as read from the machine code it emits for
+//! SMAX's step on each map: the norms (x² fused onto the rounded y², see [`norm`]), the uniform
+//! draws, the collision sum, and the 2 × 2 rotation of the move vectors of a team of fewer than
+//! 8. XLA leaves two kinds of array to the YNNPACK library, which does not fuse: the rotation of
+//! a team of 8 or more, and the collision step's squared distances on the maps of 50 units or
+//! more. The recorded episodes (tests/test_smax_replay.py) are then jaxmarl's bit for bit on
+//! every map. The random streams are [`crate::jax_random`]'s.
 //!
 //! Layout: unit u < n_allies is ally u, then enemy u − n_allies (jaxmarl's agent order). Outputs
 //! are row-major: obs (N, n_allies, obs_dim), world_state (N, 12·U), avail (N, n_allies, K).
@@ -45,9 +46,14 @@ const RADIUS: [f32; UNIT_TYPES] = [0.375, 0.5625, 0.625, 0.5, 0.375, 0.625];
 const HEALTH: [f32; UNIT_TYPES] = [45.0, 125.0, 160.0, 150.0, 35.0, 80.0];
 const WEAPON_COOLDOWN: [f32; UNIT_TYPES] = [0.61, 1.07, 1.87, 0.86, 0.5, 0.59];
 
-/// Arrays at least this long are computed by XLA's 8-wide float32 vector loops, which do not
-/// fuse multiply-adds that its scalar code for shorter ones fuses.
-const VECTOR_WIDTH: usize = 8;
+/// XLA's CPU compiler (jax 0.10.2) hands a dot of at least this many rows to YNNPACK, whose
+/// kernel does not fuse multiply-adds; a smaller one it compiles itself, fused (the move
+/// decoding of a team of fewer than 8 units).
+const YNN_DOT_ROWS: usize = 8;
+/// From this many units on (25m and 27m_vs_30m, the two largest maps of the table; the next is
+/// 21) XLA hands the collision step's U × U squared distances to YNNPACK too, which adds the two
+/// squares without fusing them.
+const YNN_UNITS: usize = 50;
 /// The square map's side (map_width = map_height = 32).
 pub const MAP_SIZE: f32 = 32.0;
 /// World steps per env step.
@@ -159,9 +165,11 @@ pub struct World {
     memory: Vec<EnemyMemory>,
 }
 
-/// sqrt(x² + y²) as XLA computes jnp.linalg.norm of a 2-vector: y² fused onto the rounded x².
+/// sqrt(x² + y²) as XLA's own CPU code computes jnp.linalg.norm of a 2-vector (jax 0.10.2, read
+/// from the machine code of every norm in SMAX's step, reset and avail, scalar or vector): x²
+/// fused onto the rounded y².
 fn norm(x: f32, y: f32) -> f32 {
-    y.mul_add(y, x * x).sqrt()
+    x.mul_add(x, y * y).sqrt()
 }
 
 fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -172,7 +180,7 @@ fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
 /// R·((−1)^(a/2)·s, (−1)^(a/2 + a%2)·s), s = 1/√2, R the 45° rotation; stop and attacks do not
 /// move. Attack actions are kept, moves become attack 0. XLA's CPU code fuses the dot's second
 /// product onto the first for a team of fewer than 8 (north is (−1.27e−8, 0.99999994), not
-/// (0, 1)), and not in the 8-wide vector loop it emits for larger teams (jax 0.10.2, measured).
+/// (0, 1)); the YNNPACK kernel it calls for larger teams does not (jax 0.10.2).
 fn decode(action: i32, team: usize) -> ([f32; 2], i32) {
     if action >= MOVE_ACTIONS as i32 - 1 {
         let attack = if action > MOVE_ACTIONS as i32 - 1 { action } else { 0 };
@@ -182,7 +190,7 @@ fn decode(action: i32, team: usize) -> ([f32; 2], i32) {
     let sign = |p: i32| if p % 2 == 0 { 1.0f32 } else { -1.0 };
     let v = [sign(action / 2) * s, sign(action / 2 + action % 2) * s];
     let r = [[s, -s], [s, s]];
-    if team < VECTOR_WIDTH {
+    if team < YNN_DOT_ROWS {
         ([r[0][1].mul_add(v[1], r[0][0] * v[0]), r[1][1].mul_add(v[1], r[1][0] * v[0])], 0)
     } else {
         ([r[0][0] * v[0] + r[0][1] * v[1], r[1][0] * v[0] + r[1][1] * v[1]], 0)
@@ -496,9 +504,9 @@ impl World {
 
     /// jaxmarl's `_push_units_away` (firmness 1): alive unit i moves by
     /// Σ_j (p_i − p_j)·relu((r_i + r_j)/(|p_i − p_j| + [i = j] + 1e−6) − 1) / 2 over alive j,
-    /// summed in j order with fused multiply-adds; the squared distance fused too for fewer than 8
-    /// units (XLA's scalar code), not for more (its vector loops: the rule that matched jaxmarl's
-    /// episodes best); dead units stay.
+    /// summed in j order with fused multiply-adds, |p_i − p_j| as [`norm`] computes it (XLA's
+    /// kernels, scalar or vector, on every map below [`YNN_UNITS`] units; from there on
+    /// YNNPACK's, without the fused square); dead units stay.
     fn push_units_away(&mut self, sc: &Scenario) {
         let u = sc.units();
         let old = self.pos.clone();
@@ -513,7 +521,7 @@ impl World {
                     continue;
                 }
                 let d = [old[i][0] - old[j][0], old[i][1] - old[j][1]];
-                let norm = if u >= VECTOR_WIDTH { (d[0] * d[0] + d[1] * d[1]).sqrt() } else { norm(d[0], d[1]) };
+                let norm = if u >= YNN_UNITS { (d[0] * d[0] + d[1] * d[1]).sqrt() } else { norm(d[0], d[1]) };
                 let dist = norm + if i == j { 1.0 } else { 0.0 } + 1e-6;
                 let overlap = ((ri + RADIUS[sc.unit_type(j)]) / dist - 1.0).max(0.0);
                 acc[0] = d[0].mul_add(overlap, acc[0]);
@@ -790,6 +798,14 @@ mod tests {
         assert_eq!(decode(1, 8).0.map(f32::to_bits), [1065353215, 0]);
         assert_eq!(decode(4, 3), ([0.0, 0.0], 0));
         assert_eq!(decode(7, 3), ([0.0, 0.0], 7));
+    }
+
+    #[test]
+    fn norms_fuse_x_squared_onto_the_rounded_y_squared() {
+        // jax.jit(lambda v: jnp.linalg.norm(v, axis=-1)) under jax 0.10.2 (CPU) of
+        // (0.7535131, 0.53814334), as bits; y² fused onto the rounded x² gives 1064110834
+        let (x, y) = (f32::from_bits(1061217852), f32::from_bits(1057604547));
+        assert_eq!(norm(x, y).to_bits(), 1064110835);
     }
 
     #[test]

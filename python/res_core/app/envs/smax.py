@@ -2,9 +2,9 @@
 
 The battles are jaxmarl's own episodes: the same seed and ally actions give the same states,
 observations, available actions and rewards (tests/test_smax_replay.py replays episodes recorded
-with jaxmarl 0.2.0 and jax 0.10.2: discrete values equal and floats within 1e-4, bit for bit on
-3m; on maps of 8 units or more float32 rounding differs from XLA's in the last bits, and in some
-long episodes that grows until it changes the battle: docs/environments.md). The
+with jaxmarl 0.2.0 and jax 0.10.2: discrete values equal and floats within 1e-4; the recorded
+episodes are in fact equal bit for bit on every map, the kernel following the float32 operations
+XLA's CPU compiler emits, fused multiply-adds included: docs/environments.md). The
 defaults: unit_list observations, discrete actions (0-3 move north, east, south, west; 4 stop;
 5 + k attack enemy k), 8 world steps per env step, walls kill, the heuristic enemy shoots the
 closest ally in range, won-battle bonus 1, max_steps 100. Maps: jaxmarl's table without SMACv2
