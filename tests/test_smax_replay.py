@@ -1,11 +1,9 @@
 """The replay contract of the native SMAX suite: ``res_core.app.envs.smax.replay(map, seed,
 actions)`` equals jaxmarl 0.2.0's episode (HeuristicEnemySMAX, jax 0.10.2), recorded by
 tools/record_smax.py into tests/data/smax/: discrete values (avail, alive, done, won, the number of
-steps) equal, floats to 1e-4, at every step of every episode; no jaxmarl needed here.
-
-DIVERGING: the recorded episodes where the contract does not hold yet. There the float32
-differences left by XLA's fusion choices on larger maps (see rust/kernels/src/smax.rs) grow past
-1e-4 over the episode; they are strict xfails, so that one that starts to pass is noticed."""
+steps) equal, floats to 1e-4, at every step of every episode; no jaxmarl needed here. The
+kernel follows XLA's float32 operations (rust/kernels/src/smax.rs), so on the recorded episodes
+the floats are in fact equal bit for bit, which is tested too."""
 import json
 from pathlib import Path
 
@@ -18,27 +16,12 @@ DATA = Path(__file__).parent / "data" / "smax"
 EPISODES = sorted(p for p in DATA.glob("*.npz") if p.name != "jax_random.npz")
 FLOATS = ("obs", "world_state", "unit_positions", "unit_health", "unit_weapon_cooldowns", "reward")
 DISCRETE = ("avail", "unit_alive", "done")
-DIVERGING = {"10m_vs_11m-random-0", "3s_vs_5z-random-0", "6h_vs_8z-random-0"}
 
 
-def _param(path: Path):
-    marks = [pytest.mark.xfail(strict=True, reason="floats drift past 1e-4 (XLA's fused multiply-adds)")] if path.stem in DIVERGING else []
-    return pytest.param(path, id=path.stem, marks=marks)
-
-
-@pytest.fixture(scope="module", params=[_param(p) for p in EPISODES])
+@pytest.fixture(scope="module", params=EPISODES, ids=[p.stem for p in EPISODES])
 def episode(request):
     ref = dict(np.load(request.param))
     return ref, replay(str(ref["map"]), int(ref["seed"]), ref["actions"])
-
-
-def test_the_exact_maps_are_bit_identical():
-    """3m: every float equal, not only to 1e-4."""
-    for path in (p for p in EPISODES if p.stem.startswith("3m-") and p.stem != "3m-evade-4"):
-        ref = np.load(path)
-        out = replay("3m", int(ref["seed"]), ref["actions"])
-        for name in FLOATS[:-1]:
-            np.testing.assert_array_equal(out[name], ref[name], err_msg=f"{path.stem} {name}")
 
 
 def test_every_map_and_ending_is_recorded():
@@ -62,6 +45,13 @@ def test_the_episode_is_jaxmarls(episode):
     for name in FLOATS:
         assert out[name].shape == ref[name].shape, name
         np.testing.assert_allclose(out[name], ref[name], rtol=0, atol=1e-4, err_msg=name)
+
+
+def test_the_episode_is_jaxmarls_bit_for_bit(episode):
+    """Every float equal, not only to 1e-4: XLA's operations, fused multiply-adds included."""
+    ref, out = episode
+    for name in FLOATS:
+        np.testing.assert_array_equal(out[name], ref[name], err_msg=name)
 
 
 def test_the_time_limit_is_step_101():
