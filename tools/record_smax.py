@@ -174,8 +174,11 @@ def main(argv=None) -> int:
 #: one (3m, 2s3z, 3s5z, 8m); the others lose to the heuristic.
 ATTACK_SEEDS = {"3m": 2, "2s3z": 2, "3s5z": 0, "8m": 0}
 #: The other ends: walking into the west wall (units killed by it), evading to the time limit
-#: (101 steps), a second random episode, and focus fire that runs out of time on 2s3z.
-EXTRA_EPISODES = [["3m", "west", 2], ["3m", "evade", 4], ["3m", "random", 4711], ["2s3z", "attack", 8]]
+#: (101 steps), a second random episode, and focus fire that runs out of time on 2s3z. Then three
+#: random battles with many collisions, where a float32 operation order that differs from XLA's
+#: in one squared distance drifted furthest past 1e-4 (of 66 checked: 1.96, 0.010, 0.0011).
+EXTRA_EPISODES = [["3m", "west", 2], ["3m", "evade", 4], ["3m", "random", 4711], ["2s3z", "attack", 8],
+                  ["3s5z", "random", 7], ["6h_vs_8z", "random", 1], ["10m_vs_11m", "random", 7]]
 
 
 def default_plan(maps) -> list:
