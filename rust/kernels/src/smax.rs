@@ -51,8 +51,11 @@ const WEAPON_COOLDOWN: [f32; UNIT_TYPES] = [0.61, 1.07, 1.87, 0.86, 0.5, 0.59];
 /// decoding of a team of fewer than 8 units).
 const YNN_DOT_ROWS: usize = 8;
 /// From this many units on (25m and 27m_vs_30m, the two largest maps of the table; the next is
-/// 21) XLA hands the collision step's U × U squared distances to YNNPACK too, which adds the two
-/// squares without fusing them.
+/// 21) XLA hands the collision step's U × U squared distances and their sum to YNNPACK too. Its
+/// library code is not in the compiled executable, so this one is inferred from the replays: the
+/// two squares added without fusing, the sum over j fused in j order (every recorded 25m and
+/// 27m_vs_30m episode is then bit for bit; with the squares fused, 25m seed 0 leaves jaxmarl's
+/// battle).
 const YNN_UNITS: usize = 50;
 /// The square map's side (map_width = map_height = 32).
 pub const MAP_SIZE: f32 = 32.0;
