@@ -5,6 +5,7 @@
     python bench/train_speed.py --quick              # 1 round, 48 episodes
     python bench/train_speed.py --baseline-ref REF   # and the same paper run on commit REF, side by side
     python bench/train_speed.py --baseline-ref f78be1e --baseline-settings '{}'   # the mpe2-only code of long ago
+    python bench/train_speed.py --profile smax:3m    # only the learner-update profile, on SMAX 3m episodes
 
 Setting: predator_prey, res_qmix, 1 thread (torch and res_core), batch_size 32, no test rounds
 during the measured interval. Variants (each a full res-train run, in its own process):
@@ -110,21 +111,25 @@ def run_variant(name: str, settings: dict, episodes: int, tmp: str, round_index:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def profile_update(n_updates: int) -> dict:
-    """cProfile of Learner.train at B = 32 on paper predator_prey episodes, by stage; torch.profiler top ops."""
+def profile_update(n_updates: int, suite: str = "paper", env_name: str = ENV) -> dict:
+    """cProfile of Learner.train at B = 32 on episodes of ``env_name`` (default: paper predator_prey),
+    by stage; torch.profiler top ops. The batch: 32 episodes collected with epsilon 0.5 (smax: its
+    time axis cut to the longest episode, as the buffer's sample does)."""
     from res_core.app.collect import collect
+    from res_core.app.config import env_options
     from res_core.app.controller import Controller
-    from res_core.app.envs import EnvOptions, make_team_env
+    from res_core.app.envs import make_team_env
     from res_core.app.loop import keep_freed_memory
 
     set_threads(1)
     keep_freed_memory()  # as res-train runs its updates
-    cfg = resolve(TrainConfig(env=ENV, algo=ALGO, out="unused", threads=1))
-    env = make_team_env(EnvOptions("paper", ENV, "maddpg"), 32)
+    cfg = resolve(TrainConfig(env_suite=suite, env=env_name, algo=ALGO, out="unused", threads=1))
+    env = make_team_env(env_options(cfg), 32)
     info = env.info
     torch.manual_seed(0)
     learner = Learner(cfg, info.n_agents, info.n_actions, info.obs_dim, info.state_dim)
     batch = collect(env, Controller(learner.agent, 32), np.arange(32), explore_seeds=np.arange(32), epsilon=0.5).batch
+    batch = batch.truncate(batch.max_filled())
     for _ in range(5):
         learner.train(batch, episode=0)
     times = []
@@ -155,8 +160,21 @@ def profile_update(n_updates: int) -> dict:
         for _ in range(5):
             learner.train(batch, episode=0)
     table = tp.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
-    return {"update_ms_median": 1000 * statistics.median(times), "stages_ms": {k: 1000 * v for k, v in per_call.items()},
+    return {"env": f"{suite}:{env_name}", "batch_shape": list(batch.obs.shape),
+            "update_ms_median": 1000 * statistics.median(times), "stages_ms": {k: 1000 * v for k, v in per_call.items()},
             "torch_profiler_top": table}
+
+
+def profile_only(spec: str, n_updates: int) -> None:
+    """--profile SUITE:ENV: only the learner-update profile on that env; bench/train_speed_<env>.json."""
+    suite, _, env_name = spec.partition(":")
+    prof = profile_update(n_updates, suite, env_name)
+    print(f"learner update at B = 32 ({spec}, batch obs {tuple(prof['batch_shape'])}): median "
+          f"{prof['update_ms_median']:.1f} ms; cumulative time per update by stage (cProfile):\n")
+    print_table(["stage", "ms per update"], [[k, f"{v:.2f}"] for k, v in prof["stages_ms"].items()])
+    print("\ntorch.profiler, 5 updates, top operators by self CPU time:\n")
+    print(prof["torch_profiler_top"])
+    write_json(os.path.join(HERE, f"train_speed_{env_name}.json"), {"machine": machine_info(), "update_profile": prof})
 
 
 def time_test_round(rounds: int) -> dict:
@@ -190,7 +208,11 @@ def main() -> None:
     p.add_argument("--baseline-ref", default=None, help="a commit to run beside this code (built once)")
     p.add_argument("--baseline-settings", default=None,
                    help=f"res-train settings (JSON) of the baseline run (default: the {HEADLINE!r} variant's)")
+    p.add_argument("--profile", metavar="SUITE:ENV", default=None,
+                   help="only profile one learner update on that env (e.g. smax:3m), writing bench/train_speed_ENV.json")
     args = p.parse_args()
+    if args.profile:
+        return profile_only(args.profile, 20 if args.quick else 50)
     rounds = args.rounds or (1 if args.quick else 3)
     episodes = args.episodes or (48 if args.quick else 96)
     set_threads(1)
