@@ -4,6 +4,8 @@ transition of an ended episode comes out once, in the call holding its episode's
 return the whole stream gives; a checkpoint of the pending state resumes exactly."""
 from __future__ import annotations
 
+import io
+
 import pytest
 import torch
 
@@ -75,13 +77,41 @@ def test_a_checkpoint_of_the_pending_state_resumes_exactly():
     whole = EpisodeReturns(GAMMA)
     split = EpisodeReturns(GAMMA)
     for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
-        if k == 3:  # save, then a fresh object resumes from the saved state
-            state = split.state_dict()
+        if k == 3:  # save to bytes, then a fresh object resumes from what torch.load(weights_only=True) reads
+            assert split.n_pending > 0
+            blob = io.BytesIO()
+            torch.save(split.state_dict(), blob)
+            blob.seek(0)
             split = EpisodeReturns(GAMMA)
-            split.load_state_dict(state)
+            split.load_state_dict(torch.load(blob, weights_only=True))
         one, two = whole(stream[:, a:b]), split(stream[:, a:b])
         assert one["id"].tolist() == two["id"].tolist()
         torch.testing.assert_close(one["discounted_return"], two["discounted_return"], rtol=0, atol=0)
+
+
+def test_truncate_running_ends_the_running_episodes_at_the_cut():
+    """After truncate_running at a cut, every release is the whole stream's with done set at the
+    cut's last step where an episode was running there (a truncation), and the pending
+    transitions come out in the next call."""
+    stream = _stream(4, 30, 3)
+    running = ~stream["next", "done"][:, 11, 0]  # (n_envs,) an episode runs across the cut
+    assert bool(running.any())
+    cut = stream.clone()
+    cut["next", "done"][running, 11] = True
+    want = _whole_stream_returns(cut)
+    returns = EpisodeReturns(GAMMA)
+    out = returns(stream[:, :12])
+    got = dict(zip(out["id"].tolist(), out["discounted_return"].reshape(-1).tolist()))
+    pending = returns.n_pending
+    assert returns.truncate_running() == pending > 0
+    out = returns(stream[:, 12:20])
+    assert {int(i) for i in stream["id"][:, :12].reshape(-1)} <= got.keys() | set(out["id"].tolist())
+    got.update(zip(out["id"].tolist(), out["discounted_return"].reshape(-1).tolist()))
+    out = returns(stream[:, 20:])
+    got.update(zip(out["id"].tolist(), out["discounted_return"].reshape(-1).tolist()))
+    assert got.keys() == want.keys()
+    for i in want:
+        assert got[i] == pytest.approx(want[i][0], rel=1e-12, abs=1e-12), i
 
 
 def test_bad_input_is_named():

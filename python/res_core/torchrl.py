@@ -279,7 +279,7 @@ class EpisodeReturns:
     env's running episode back and releases its transitions, with R_t exact, in the call whose
     frames hold the episode's end: none lost, none released later than its episode's end. Only
     the transitions of episodes still running are pending; `state_dict` holds them for a
-    checkpoint. Episode ends are `done` (terminated or truncated: a return is the sum the episode
+    checkpoint (`truncate_running` when the envs restart rather than continue). Episode ends are `done` (terminated or truncated: a return is the sum the episode
     collected, not a bootstrap).
 
     Args:
@@ -332,14 +332,44 @@ class EpisodeReturns:
         return int((self._pending.batch_size[1] - self._start).sum())
 
     def state_dict(self) -> dict:
-        """The pending frames and where each env's running episode starts (for a checkpoint)."""
-        return {"gamma": self.gamma, "pending": None if self._pending is None else self._pending.clone(),
+        """The pending frames and where each env's running episode starts (for a checkpoint):
+        tensors, dicts and torch.Size only, so that torch.load(weights_only=True) reads it."""
+        return {"gamma": self.gamma, "pending": None if self._pending is None else self._pending.state_dict(),
                 "start": None if self._start is None else self._start.clone()}
 
     def load_state_dict(self, state: dict) -> None:
+        """Resumes from `state_dict()`: the next frames must continue the same envs' streams."""
         if float(state["gamma"]) != self.gamma:
             raise ValueError(f"state: saved with gamma={state['gamma']}, this EpisodeReturns has gamma={self.gamma}")
-        self._pending, self._start = state["pending"], state["start"]
+        pending = state["pending"]
+        if pending is not None and not isinstance(pending, TensorDictBase):
+            pending = _td_from_state(pending)
+        self._pending, self._start = pending, None if state["start"] is None else state["start"].clone()
+
+    def truncate_running(self) -> int:
+        """Ends every running episode at its last pending frame, as a truncation: that frame's
+        done (and "truncated", where the frames have it next to done) becomes True, so the next
+        call releases the episode with R_t over the rewards it collected, and the next frames
+        start new episodes. For a stream that restarts (the envs were reset) rather than
+        continues. Returns how many transitions that releases."""
+        count = self.n_pending
+        if count == 0:
+            return 0
+        running = self._start < self._pending.batch_size[1]  # (n_envs,) envs with a running episode
+        done_key = _as_tuple(self.done_key)
+        keys = [done_key] + [(*done_key[:-1], "truncated")] * ((*done_key[:-1], "truncated") in self._pending.keys(True))
+        for key in keys:
+            flag = self._pending.get(key).clone()  # (n_envs, P[, 1])
+            flag[running, -1] = True
+            self._pending.set(key, flag)
+        return count
+
+
+def _td_from_state(state) -> TensorDict:
+    """A TensorDict rebuilt from TensorDictBase.state_dict()'s nested dicts ("__batch_size", "__device")."""
+    items = {key: _td_from_state(value) if isinstance(value, dict) else value
+             for key, value in state.items() if key not in ("__batch_size", "__device")}
+    return TensorDict(items, batch_size=state["__batch_size"], device=state.get("__device"))
 
 
 def _backward_returns(reward: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
