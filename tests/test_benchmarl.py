@@ -29,28 +29,34 @@ SHORT = dict(max_n_iters=2, max_n_frames=None, off_policy_collected_frames_per_b
 HYDRA = [f"experiment.{k}={'null' if v is None else '[]' if v == [] else v}" for k, v in SHORT.items()] + ["task.max_steps=5"]
 
 
-def _experiment(algorithm_config, tmp_path):
+def _experiment(algorithm_config, tmp_path, max_steps=5, **changes):
     config = ExperimentConfig.get_from_yaml()
-    for key, value in SHORT.items():
+    for key, value in {**SHORT, **changes}.items():
         setattr(config, key, value)
     config.save_folder = str(tmp_path)
     task = VmasTask.BALANCE.get_from_yaml()
-    task.config["max_steps"] = 5
+    task.config["max_steps"] = max_steps
     return Experiment(task=task, algorithm_config=algorithm_config, model_config=MlpConfig.get_from_yaml(), seed=0,
                       config=config)
 
 
-def _check_buffer_returns(buffer):
-    """The stored returns against R_t = r_t + gamma (1 - done_t) R_(t+1) over each env's episodes:
-    the buffer holds whole episodes, env-major and in time order per process_batch call."""
-    data = buffer[:]
+def _check_returns(data):
+    """The stored returns against R_t = r_t + gamma (1 - done_t) R_(t+1) over the buffer's flat
+    order: it holds whole episodes, env-major and in time order per process_batch call."""
     r, done, ret = (data[k].reshape(-1).double() for k in (("next", "reward"), ("next", "done"), "discounted_return"))
     want, running = torch.zeros_like(r), 0.0
     for t in reversed(range(r.numel())):
         running = float(r[t]) + (0.0 if bool(done[t]) else GAMMA * running)
         want[t] = running
-    assert bool(done[-1]) and r.numel() == 2 * 20  # every collected frame, each episode ended
+    assert bool(done[-1])
     torch.testing.assert_close(ret, want, rtol=1e-5, atol=1e-5)
+
+
+def _check_buffer_returns(buffer):
+    """Every collected frame is in the buffer (each episode ended), with its exact return."""
+    data = buffer[:]
+    assert data.numel() == 2 * 20
+    _check_returns(data)
 
 
 @pytest.mark.slow
@@ -84,3 +90,42 @@ def test_the_shipped_yaml_loads_into_the_config():
     from benchmarl.algorithms import algorithm_config_registry
 
     assert algorithm_config_registry["resqmix"] is ResQmixConfig and algorithm_config_registry["resvdn"] is ResVdnConfig
+
+
+@pytest.mark.slow
+def test_a_restored_experiment_keeps_the_pending_episodes(tmp_path):
+    """Checkpointed after one iteration with episodes running (7-step episodes, 10 steps a batch),
+    restored by BenchMARL's own reload_from_file: the pending frames come back from the
+    checkpoint (read with torch.load(weights_only=True)), truncated at the checkpoint, and the
+    restored run's first iteration puts them in the buffer with R over the rewards they collected."""
+    config = ResQmixConfig(mixing_embed_dim=8, delay_value=True, loss_function="l2", res_beta=0.05, res_lambda=0.05)
+    first = _experiment(config, tmp_path, max_steps=7, max_n_iters=1, checkpoint_interval=20)
+    first.run()
+    (group,) = first.group_map
+    saved = first.algorithm._returns[group]
+    assert saved.n_pending == 2 * 3  # each env: steps 7..9 of its second episode
+    (checkpoint,) = (first.folder_name / "checkpoints").glob("*.pt")
+    on_disk = torch.load(checkpoint, weights_only=True)[f"loss_{group}"]["episode_returns._extra_state"]
+    torch.testing.assert_close(on_disk["start"], saved._start, rtol=0, atol=0)
+    kept = first.replay_buffers[group][:]
+    with pytest.warns(UserWarning, match="6 transitions of episodes running at the checkpoint"):
+        restored = Experiment.reload_from_file(str(checkpoint), experiment_patch={"max_n_iters": 2})
+    pending = restored.algorithm._returns[group]._pending
+    want_done = saved._pending["next", "done"].clone()
+    want_done[:, -1] = True  # truncated at the checkpoint
+    assert (pending["next", "done"] == want_done).all()
+    for key in (("agents", "observation"), ("next", "reward"), ("agents", "action")):
+        torch.testing.assert_close(pending[key], saved._pending[key], rtol=0, atol=0)
+    rewards = saved._pending["next", "reward"].reshape(2, 3).double()
+    restored.run()
+    data = restored.replay_buffers[group][:]
+    assert data.numel() == 14 + 2 * (3 + 7)  # the restored buffer, then per env its 3 truncated and one new episode
+    torch.testing.assert_close(data[:14]["agents", "observation"], kept["agents", "observation"], rtol=0, atol=0)
+    for env, at in ((0, 14), (1, 24)):
+        got = data[at:at + 3]
+        r = rewards[env]
+        want = torch.stack([r[0] + GAMMA * r[1] + GAMMA ** 2 * r[2], r[1] + GAMMA * r[2], r[2]])
+        torch.testing.assert_close(got["discounted_return"].reshape(-1).double(), want, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(got["agents", "observation"], saved._pending["agents", "observation"][env], rtol=0,
+                                   atol=0)
+    _check_returns(data)

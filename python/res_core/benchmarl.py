@@ -13,7 +13,8 @@ They are BenchMARL's Qmix and Vdn with `res_core.torchrl.RESQMixerLoss` as the l
 softmax target with double estimators, plus res_lambda·(Q_tot - R)^2) and `process_batch`
 attaching each transition's discounted return R with `res_core.torchrl.EpisodeReturns`: a
 transition enters the replay buffer when its episode has ended (exact R), in the iteration
-whose frames hold that end. `target="max"` gives QMIX/VDN with a double-Q max target.
+whose frames hold that end. `target="max"` gives QMIX/VDN with a double-Q max target. The
+pending episodes are part of BenchMARL's checkpoints (`_CheckpointedReturns`).
 
 Recurrent models (BenchMARL's GRU/LSTM) are refused for now: BenchMARL stores fixed-length
 (env, T) sequences, which holding episodes back would break, and its target pass never resets
@@ -22,9 +23,12 @@ the hidden state at episode starts inside a sequence.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import MISSING, dataclass
 from pathlib import Path
 from typing import Dict, Tuple, Type
+
+import torch
 
 try:
     from benchmarl.algorithms import Qmix, QmixConfig, Vdn, VdnConfig, algorithm_config_registry
@@ -65,7 +69,12 @@ class _ResMixin:
                              action_value=(group, "action_value"), local_value=(group, "chosen_action_value"),
                              global_value="chosen_action_value", priority="td_error")
         loss_module.make_value_estimator(ValueEstimators.TD0, gamma=self.experiment_config.gamma)
+        # The loss's state_dict is what BenchMARL's checkpoints hold for the group: the pending episodes go there.
+        loss_module.episode_returns = _CheckpointedReturns(self._group_returns(group))
         return loss_module, True
+
+    def _group_returns(self, group: str) -> EpisodeReturns:
+        return self._returns.setdefault(group, EpisodeReturns(self.experiment_config.gamma))
 
     def process_batch(self, group: str, batch: TensorDictBase) -> TensorDictBase:
         """BenchMARL's (global reward, done, terminated), then the frames (n_envs, T) -> the
@@ -73,8 +82,33 @@ class _ResMixin:
         batch = super().process_batch(group, batch)
         if batch.batch_dims == 1:  # a single env's (T,) frames
             batch = batch.unsqueeze(0)
-        returns = self._returns.setdefault(group, EpisodeReturns(self.experiment_config.gamma))
+        returns = self._group_returns(group)
         return returns(batch.reshape(batch.batch_size[0], -1) if batch.batch_dims > 2 else batch)
+
+
+class _CheckpointedReturns(torch.nn.Module):
+    """A group's EpisodeReturns as the extra state of its loss module, so that BenchMARL's
+    Experiment.state_dict (which holds each loss's state_dict) saves the pending episodes.
+
+    Restoring (Experiment.reload_from_file, restore_file) loads them, then truncates them: BenchMARL
+    does not checkpoint its environments, a restored collector starts them anew, so an episode
+    running at the checkpoint never continues. Its transitions enter the buffer in the restored
+    run's first iteration, with done at the checkpoint's last step and R over the rewards it
+    collected (a truncation); none is lost, and none is glued to another episode's rewards."""
+
+    def __init__(self, returns: EpisodeReturns):
+        super().__init__()
+        self.returns = returns
+
+    def get_extra_state(self) -> dict:
+        return self.returns.state_dict()
+
+    def set_extra_state(self, state: dict) -> None:
+        self.returns.load_state_dict(state)
+        count = self.returns.truncate_running()
+        if count:
+            warnings.warn(f"res_core.benchmarl: {count} transitions of episodes running at the checkpoint enter the "
+                          "buffer as truncated there (BenchMARL restarts the environments on restore)", stacklevel=2)
 
 
 class ResQmix(_ResMixin, Qmix):
