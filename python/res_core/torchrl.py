@@ -157,8 +157,13 @@ class RESQMixerLoss(QMixerLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.clone(False)
-        q_tot = self._q_tot(td, tensordict.get(self.tensor_keys.action))  # (*B), with grad
-        next_value = self._next_value(tensordict)  # (*B, 1), no grad
+        action = tensordict.get(self.tensor_keys.action)
+        if self._recurrent():
+            q_tot, select_q, target_q = self._sequence_passes(td, tensordict.get("next"), action)
+        else:
+            q_tot = self._q_tot(td, action)  # (*B), with grad
+            select_q = target_q = None
+        next_value = self._next_value(tensordict, select_q, target_q)  # (*B), no grad
         reward = tensordict.get(("next", self.tensor_keys.reward))
         y = self.value_estimator.value_estimate(td, next_value=next_value.reshape(reward.shape).to(reward.dtype))
         y = y.reshape(q_tot.shape)  # (*B)
@@ -172,12 +177,16 @@ class RESQMixerLoss(QMixerLoss):
         return TensorDict({"loss": loss_td + loss_reg, "loss_td": loss_td.detach(), "loss_res_reg": loss_reg.detach(),
                            "target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}, [])
 
-    def _q_tot(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+    def _q_tot(self, td: TensorDictBase, action: torch.Tensor, values: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Q_tot(s, a) of the taken joint action with the current parameters, (*B), as QMixerLoss.
-        `action` is read before the network runs: its QValueModule overwrites the action key."""
-        with self.local_value_network_params.to_module(self.local_value_network):
-            self.local_value_network(td)
-        values = td.get(self.tensor_keys.action_value)  # (*B, n, K)
+        `action` is read before the network runs: its QValueModule overwrites the action key.
+        `values`: the current utilities at s (*B, n, K) when already computed (sequences)."""
+        if values is None:
+            with self.local_value_network_params.to_module(self.local_value_network):
+                self.local_value_network(td)
+            values = td.get(self.tensor_keys.action_value)  # (*B, n, K)
+        else:
+            td.set(self.tensor_keys.action_value, values)
         if self.action_space == "categorical":
             chosen = values.gather(-1, action if action.shape == values.shape else action.unsqueeze(-1))
         else:
@@ -195,12 +204,16 @@ class RESQMixerLoss(QMixerLoss):
         return step.get(self.tensor_keys.action_value)  # (*B, n, K)
 
     @torch.no_grad()
-    def _next_value(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The target's next-state value (*B): RES or max, 0 at terminal next states."""
+    def _next_value(self, tensordict: TensorDictBase, select_q: Optional[torch.Tensor] = None,
+                    target_q: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The target's next-state value (*B): RES or max, 0 at terminal next states.
+        select_q, target_q: the utilities at the next states (*B, n, K) when already computed
+        (sequences), else one pass of each network over the "next" entries."""
         next_td = tensordict.get("next")
         lead = tuple(next_td.batch_size)
-        target_q = self._utilities(next_td, self.target_local_value_network_params)
-        select_q = self._utilities(next_td, self.local_value_network_params) if self.double_q else target_q
+        if target_q is None:
+            target_q = self._utilities(next_td, self.target_local_value_network_params)
+            select_q = self._utilities(next_td, self.local_value_network_params) if self.double_q else target_q
         n, k = select_q.shape[-2:]
         mask_key = self._action_mask_key()
         avail = None if mask_key is None else next_td.get(mask_key).reshape(-1, n, k).bool()  # (M, n, K)
@@ -222,6 +235,85 @@ class RESQMixerLoss(QMixerLoss):
                     q, tq, selector.module, self._target_mixer.module, states, avail, self.res_beta, mask=real,
                     fused=self.fused, check="once", return_info=True)
         return values.masked_fill(terminated, 0.0).reshape(lead)
+
+    # ----------------------------------------------------------------------------------------
+    # recurrent local value networks: (B, T) sequences
+
+    def _recurrent(self) -> bool:
+        """A local value network that reads "is_init" is run over (B, T) sequences (time last)."""
+        return "is_init" in self.local_value_network.in_keys
+
+    def _sequence_passes(self, td: TensorDictBase, next_td: TensorDictBase, action: torch.Tensor):
+        """Q_tot (B, T) with grad, and the utilities of the selecting and the target network at
+        the next states (B, T, n, K), with the hidden state an uninterrupted run would have there.
+
+        Each network runs once over X = (o_0, ..., o_(T-1), o'_(T-1)) with the sequence's is_init
+        (False at the appended step). For a causal network the output of X at t+1 is its value at
+        o'_t after o_0..o_t wherever the episode continues into step t+1 (o'_t = o_(t+1); not
+        done_t, not is_init_(t+1)); the first T outputs are those of the sequence itself. A next
+        state the sequence does not continue into (an episode end at t < T-1 that is not
+        terminated, i.e. truncated) gets its own row: X with step t+1 replaced by o'_t (is_init
+        False), read at t+1. Terminal next states are never valued."""
+        if td.batch_dims < 2:
+            raise ValueError(f"tensordict: a recurrent local value network (it reads 'is_init') needs (B, T) sequences, "
+                             f"got batch size {tuple(td.batch_size)}")
+        dim = td.batch_dims - 1  # the time axis
+        x = self._appended_sequence(td, next_td, dim)  # (B, T + 1)
+        rows, where = self._broken_rows(x, next_td, dim)  # (R, T + 1), (R,) per leading index
+        with self.local_value_network_params.to_module(self.local_value_network):
+            self.local_value_network(x)
+        values = x.get(self.tensor_keys.action_value)  # (B, T + 1, n, K)
+        q_tot = self._q_tot(td, action, values.narrow(dim, 0, td.batch_size[dim]))
+        with torch.no_grad():
+            select_q = values.narrow(dim, 1, td.batch_size[dim]).detach().clone()  # (B, T, n, K)
+            target_q = self._utilities(x, self.target_local_value_network_params).narrow(dim, 1, td.batch_size[dim]).clone()
+            if rows is not None:
+                steps = where[-1] + 1
+                select_rows = self._utilities(rows, self.local_value_network_params)
+                target_rows = self._utilities(rows, self.target_local_value_network_params)
+                arange = torch.arange(steps.numel())
+                select_q[where] = select_rows[arange, steps]
+                target_q[where] = target_rows[arange, steps]
+        return q_tot, (select_q if self.double_q else target_q), target_q
+
+    def _appended_sequence(self, td: TensorDictBase, next_td: TensorDictBase, dim: int) -> TensorDictBase:
+        """The network's inputs over the sequence and, appended, the last step's next entries (B, T + 1)."""
+        keys = [key for key in self.local_value_network.in_keys if key != "is_init"]
+        here, there = td.select(*keys, strict=False), next_td.select(*keys, strict=False)
+        if set(here.keys(True, True)) != set(there.keys(True, True)):
+            missing = set(here.keys(True, True)) ^ set(there.keys(True, True))
+            raise ValueError(f"tensordict: the local value network's inputs {sorted(map(str, missing))} are in only one "
+                             "of the batch and its 'next' entries")
+        last = there.narrow(dim, there.batch_size[dim] - 1, 1)
+        x = torch.cat([here, last], dim)
+        is_init = td.get("is_init")
+        x.set("is_init", torch.cat([is_init, torch.zeros_like(is_init.narrow(dim, 0, 1))], dim))
+        return x
+
+    def _broken_rows(self, x: TensorDictBase, next_td: TensorDictBase, dim: int):
+        """Rows for the next states at t < T-1 that step t+1 of the sequence does not continue
+        (done_t or is_init_(t+1)) and that are not terminal: X with step t+1 replaced by o'_t.
+        Returns (rows (R, T + 1), the (b, t) indices as a tuple of (R,) tensors), or (None, None)."""
+        t_len = next_td.batch_size[dim]
+        done = next_td.get(self.tensor_keys.done).reshape(next_td.batch_size).bool()  # (B, T)
+        terminated = next_td.get(self.tensor_keys.terminated).reshape(next_td.batch_size).bool()
+        is_init = x.get("is_init").reshape(x.batch_size).bool()  # (B, T + 1)
+        broken = (done | is_init.narrow(dim, 1, t_len)) & ~terminated
+        broken = broken.narrow(dim, 0, t_len - 1)  # the last step always continues into the appended one
+        if not bool(broken.any()):
+            return None, None
+        where = broken.nonzero(as_tuple=True)  # (b, t), each (R,)
+        rows = x[where[:-1]].clone()  # (R, T + 1)
+        arange = torch.arange(where[0].numel())
+        replaced = next_td.select(*[k for k in x.keys(True, True) if k != "is_init"])[where]  # (R,)
+        for key in replaced.keys(True, True):
+            value = rows.get(key).clone()
+            value[arange, where[-1] + 1] = replaced.get(key)
+            rows.set(key, value)
+        init = rows.get("is_init").clone()
+        init[arange, where[-1] + 1] = False
+        rows.set("is_init", init)
+        return rows, where
 
     def _states(self, next_td: TensorDictBase) -> Optional[torch.Tensor]:
         """The mixer's state input at the next states, (M, *state_shape), or None (no state)."""
