@@ -141,6 +141,22 @@ def test_gradients_equal_a_hand_written_loop(kind):
         torch.testing.assert_close(theirs[name], ours[name], rtol=1e-9, atol=1e-10, msg=name)
 
 
+def test_the_regularizer_averages_over_the_known_returns_only():
+    loss, *nets = _loss("qmix", res_beta=0.8, res_lambda=0.25)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    td = _batch((9,), seed=8)
+    known = torch.tensor([True, False, True, True, False, True, False, True, True]).unsqueeze(-1)
+    td["discounted_return_known"] = known
+    td["discounted_return"][~known] = 1e6  # unknown returns must not enter
+    out = loss(td.clone())
+    q_tot, _ = _reference(td, *nets, 0.8)
+    ret, k = td["discounted_return"].squeeze(-1), known.squeeze(-1)
+    want = 0.25 * (q_tot[k] - ret[k]).pow(2).sum() / k.sum()
+    torch.testing.assert_close(out["loss_res_reg"], want.detach(), rtol=1e-10, atol=1e-10)
+    del td["discounted_return_known"]  # without the key every return counts
+    assert float(loss(td.clone())["loss_res_reg"]) > 1e10
+
+
 def test_td_lambda_over_sequences_equals_the_recursion():
     loss, *nets = _loss("qmix", res_beta=0.6, res_lambda=0.0)
     loss.make_value_estimator(ValueEstimators.TDLambda, gamma=GAMMA, lmbda=0.7)

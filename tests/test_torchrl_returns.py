@@ -12,7 +12,7 @@ import torch
 pytest.importorskip("torchrl")
 from tensordict import TensorDict  # noqa: E402
 
-from res_core.torchrl import EpisodeReturns  # noqa: E402
+from res_core.torchrl import EpisodeReturns, sequence_returns  # noqa: E402
 
 GAMMA = 0.9
 
@@ -112,6 +112,24 @@ def test_truncate_running_ends_the_running_episodes_at_the_cut():
     assert got.keys() == want.keys()
     for i in want:
         assert got[i] == pytest.approx(want[i][0], rel=1e-12, abs=1e-12), i
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sequence_returns_know_exactly_the_episodes_that_end_in_the_row(seed):
+    """Rows of T frames cut from the stream: R_t is the whole stream's wherever the row holds the
+    end of t's episode (known), and unknown (0) for an episode running at the row's end."""
+    t_len = 7
+    stream = _stream(4, t_len * 6, seed)
+    want = _whole_stream_returns(stream)
+    for k in range(6):
+        rows = sequence_returns(stream[:, k * t_len:(k + 1) * t_len].clone(), GAMMA)
+        for i, r, known in zip(rows["id"].reshape(-1).tolist(), rows["discounted_return"].reshape(-1).tolist(),
+                               rows["discounted_return_known"].reshape(-1).tolist()):
+            ends_here = i in want and want[i][1] // t_len == k
+            assert known == ends_here, i
+            assert r == (pytest.approx(want[i][0], rel=1e-12, abs=1e-12) if known else 0.0)
+    with pytest.raises(ValueError, match="frames"):
+        sequence_returns(stream[0], GAMMA)
 
 
 def test_bad_input_is_named():

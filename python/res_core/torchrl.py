@@ -16,6 +16,10 @@ What differs from QMixerLoss, and only this:
     (fused for TorchRL's QMixer and VDNMixer, otherwise the mixer's own forward);
   * loss = loss_td + loss_res_reg, loss_res_reg = res_lambda · mean((Q_tot - R)^2), R the
     discounted return of the transition's episode from its step on (key "discounted_return").
+  * a recurrent local value network (one that reads "is_init") runs over (B, T) sequences with
+    the last next observation appended, so next states are valued with the hidden state an
+    uninterrupted run has there (QMixerLoss's next pass restarts the RNN at the first next
+    observation and never resets it inside the sequence).
 `target="max"` gives the max target instead (double-Q with double_q=True, TorchRL's own
 target-argmax with double_q=False), and res_lambda=0 drops the regularizer: QMIX with a
 double-Q target, which differs from RES-QMIX only in RES.
@@ -45,7 +49,7 @@ except ImportError as err:  # pragma: no cover - exercised in a subprocess witho
 from . import compat
 from . import _compat_mixers as mx
 
-__all__ = ["RESQMixerLoss", "EpisodeReturns", "TARGETS"]
+__all__ = ["RESQMixerLoss", "EpisodeReturns", "sequence_returns", "TARGETS"]
 
 TARGETS = ("res", "max")
 """`target=`: "res" (RES's softmax over the greedy subspace) or "max" (the mixer at the greedy
@@ -68,6 +72,7 @@ class RESQMixerLoss(QMixerLoss):
         V_RES(s') = sum_{(a,k)} softmax(res_beta · Q_tot(u_ak | s'; theta)) Q_tot(u_ak | s'; theta^-)
         loss_td = mean l(Q_tot(s, a), y),  loss_res_reg = res_lambda · mean((Q_tot(s, a) - R)^2)
         loss = loss_td + loss_res_reg
+    (loss_res_reg's mean: over the transitions whose R is known, where the batch says which.)
 
     u_ak: the greedy joint action of the current network at s' with agent a's action set to k
     (available actions only); theta^- the target parameters (double_q=False: theta^- for the
@@ -99,11 +104,14 @@ class RESQMixerLoss(QMixerLoss):
     class _AcceptedKeys(QMixerLoss._AcceptedKeys):
         """QMixerLoss's keys, plus:
             discounted_return: the transition's discounted return R_t, (*B, 1) or (*B,).
+            return_known: where R_t is known, (*B, 1) or (*B,) bool (see sequence_returns); a
+                batch without it has every return known.
             action_mask: the agents' action mask key (under "next"), (*B, n, K) bool; None:
                 the local value network's QValueModule's, or none.
         """
 
         discounted_return: NestedKey = "discounted_return"
+        return_known: NestedKey = "discounted_return_known"
         action_mask: Optional[NestedKey] = None
 
     default_keys = _AcceptedKeys
@@ -173,7 +181,12 @@ class RESQMixerLoss(QMixerLoss):
         loss_reg = q_tot.new_zeros(())
         if self.res_lambda > 0:
             ret = _return_tensor(tensordict, self.tensor_keys.discounted_return, q_tot)
-            loss_reg = self.res_lambda * (q_tot - ret).pow(2).mean()
+            known = tensordict.get(self.tensor_keys.return_known, None)
+            if known is None:
+                loss_reg = self.res_lambda * (q_tot - ret).pow(2).mean()
+            else:  # the mean over the transitions whose return is known
+                known = _return_tensor(tensordict, self.tensor_keys.return_known, q_tot).bool()
+                loss_reg = self.res_lambda * (q_tot - ret).pow(2).masked_fill(~known, 0.0).sum() / known.sum().clamp(min=1)
         return TensorDict({"loss": loss_td + loss_reg, "loss_td": loss_td.detach(), "loss_res_reg": loss_reg.detach(),
                            "target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}, [])
 
@@ -462,6 +475,42 @@ def _td_from_state(state) -> TensorDict:
     items = {key: _td_from_state(value) if isinstance(value, dict) else value
              for key, value in state.items() if key not in ("__batch_size", "__device")}
     return TensorDict(items, batch_size=state["__batch_size"], device=state.get("__device"))
+
+
+def sequence_returns(frames: TensorDictBase, gamma: float, *, reward_key: NestedKey = ("next", "reward"),
+                     done_key: NestedKey = ("next", "done"), return_key: NestedKey = "discounted_return",
+                     known_key: NestedKey = "discounted_return_known") -> TensorDictBase:
+    """The discounted return of each transition of fixed-length rows, where the row knows it.
+
+        R_t = r_t + gamma (1 - done_t) R_(t+1),   known_t = (some done_s with s >= t in the row)
+
+    For recurrent models, which train on whole rows (one env's T frames of one collection) and
+    so cannot wait for an episode running at a row's end: the transitions of that episode get
+    known_t = False (R_t = 0), and RESQMixerLoss leaves them out of its regularizer only (their
+    TD term is unchanged). Every known R_t is exact: it needs only the rewards from t to the
+    episode's end, all in the row. Episode ends are `done`, as in EpisodeReturns.
+
+    Args:
+        frames: (n_envs, T) TensorDict, written in place and returned.
+        gamma: the discount, in [0, 1].
+        reward_key, done_key: r_t and the episode end, (n_envs, T[, 1]).
+        return_key, known_key: where R_t and known_t go, shaped as the reward.
+    """
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma: expected a float in [0, 1], got {gamma!r}")
+    if not isinstance(frames, TensorDictBase) or frames.batch_dims != 2:
+        got = tuple(frames.batch_size) if isinstance(frames, TensorDictBase) else type(frames).__name__
+        raise ValueError(f"frames: expected a TensorDict of batch size (n_envs, T), got {got}")
+    n_envs, width = frames.batch_size
+    reward = frames.get(reward_key)
+    done = frames.get(done_key).reshape(n_envs, width).bool()  # (n_envs, T)
+    columns = torch.arange(width)
+    last_end = torch.where(done, columns, -1).max(dim=1).values  # (n_envs,)
+    known = columns <= last_end.unsqueeze(1)  # (n_envs, T)
+    returns = _backward_returns(reward.reshape(n_envs, width), done, float(gamma)).masked_fill(~known, 0.0)
+    frames.set(return_key, returns.reshape(reward.shape).to(reward.dtype))
+    frames.set(known_key, known.reshape(reward.shape))
+    return frames
 
 
 def _backward_returns(reward: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
