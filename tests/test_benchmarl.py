@@ -16,6 +16,7 @@ pytest.importorskip("vmas")
 
 from benchmarl.environments import VmasTask  # noqa: E402
 from benchmarl.experiment import Experiment, ExperimentConfig  # noqa: E402
+from benchmarl.models import GruConfig, LstmConfig  # noqa: E402
 from benchmarl.models.mlp import MlpConfig  # noqa: E402
 
 from res_core.benchmarl import CONFIG_DIR, ResQmixConfig, ResVdnConfig  # noqa: E402
@@ -29,15 +30,15 @@ SHORT = dict(max_n_iters=2, max_n_frames=None, off_policy_collected_frames_per_b
 HYDRA = [f"experiment.{k}={'null' if v is None else '[]' if v == [] else v}" for k, v in SHORT.items()] + ["task.max_steps=5"]
 
 
-def _experiment(algorithm_config, tmp_path, max_steps=5, **changes):
+def _experiment(algorithm_config, tmp_path, max_steps=5, model=None, **changes):
     config = ExperimentConfig.get_from_yaml()
     for key, value in {**SHORT, **changes}.items():
         setattr(config, key, value)
     config.save_folder = str(tmp_path)
     task = VmasTask.BALANCE.get_from_yaml()
     task.config["max_steps"] = max_steps
-    return Experiment(task=task, algorithm_config=algorithm_config, model_config=MlpConfig.get_from_yaml(), seed=0,
-                      config=config)
+    return Experiment(task=task, algorithm_config=algorithm_config, model_config=model or MlpConfig.get_from_yaml(),
+                      seed=0, config=config)
 
 
 def _check_returns(data):
@@ -129,3 +130,31 @@ def test_a_restored_experiment_keeps_the_pending_episodes(tmp_path):
         torch.testing.assert_close(got["agents", "observation"], saved._pending["agents", "observation"][env], rtol=0,
                                    atol=0)
     _check_returns(data)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model_config", [GruConfig, LstmConfig], ids=["gru", "lstm"])
+def test_recurrent_models_train_on_whole_rows(model_config, tmp_path):
+    """7-step episodes in rows of 10 steps: the rows enter the buffer whole, each transition's R
+    exact where its row holds its episode's end (the recursion within the row) and marked
+    unknown for the episode running at the row's end; the RES loss ran (fused) on them."""
+    model = model_config.get_from_yaml()
+    model.hidden_size = 16
+    config = ResQmixConfig(mixing_embed_dim=8, delay_value=True, loss_function="l2", res_beta=0.05, res_lambda=0.05)
+    experiment = _experiment(config, tmp_path, max_steps=7, model=model)
+    experiment.run()
+    (group,) = experiment.group_map
+    loss = experiment.losses[group]
+    assert loss.last_target_info.path == "fused", loss.last_target_info
+    data = experiment.replay_buffers[group][:]
+    assert tuple(data.batch_size) == (2 * 2, 10)  # 2 iterations of 2 envs' rows
+    for row in data.unbind(0):
+        r, done = row["next", "reward"].reshape(-1).double(), row["next", "done"].reshape(-1)
+        last = int(done.nonzero().max())
+        want, running = torch.zeros_like(r), 0.0
+        for t in reversed(range(last + 1)):
+            running = float(r[t]) + (0.0 if bool(done[t]) else GAMMA * running)
+            want[t] = running
+        known = row["discounted_return_known"].reshape(-1)
+        assert known.tolist() == [t <= last for t in range(10)] and last < 9
+        torch.testing.assert_close(row["discounted_return"].reshape(-1).double(), want, rtol=1e-5, atol=1e-5)

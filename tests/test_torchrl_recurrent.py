@@ -1,4 +1,4 @@
-"""RESQMixerLoss with a recurrent local value network (BenchMARL's GRU) over (B, T) sequences
+"""RESQMixerLoss with a recurrent local value network (BenchMARL's GRU and LSTM) over (B, T) sequences
 holding episode ends, truncations and starts inside a sequence: its TD target per transition
 (read back from the priority it writes) against an independent reference that steps BenchMARL's
 own model one step at a time, as its collector does (hidden state in, hidden state out, reset
@@ -18,7 +18,7 @@ from _torchrl_reference import res_next_values  # noqa: E402
 from benchmarl.algorithms import QmixConfig  # noqa: E402
 from benchmarl.environments import VmasTask  # noqa: E402
 from benchmarl.experiment import Experiment, ExperimentConfig  # noqa: E402
-from benchmarl.models import GruConfig  # noqa: E402
+from benchmarl.models import GruConfig, LstmConfig  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.objectives import ValueEstimators  # noqa: E402
 
@@ -31,15 +31,15 @@ B, T = 3, 6
 ENDS = [{}, {2: False, 4: True}, {1: True, 3: False, 4: False, 5: False}]
 
 
-@pytest.fixture(scope="module")
-def networks(tmp_path_factory):
+@pytest.fixture(scope="module", params=["gru", "lstm"])
+def networks(request, tmp_path_factory):
     config = ExperimentConfig.get_from_yaml()
     for key, value in dict(max_n_iters=1, max_n_frames=None, off_policy_collected_frames_per_batch=12,
                            off_policy_n_envs_per_worker=2, evaluation=False, render=False, loggers=[],
                            create_json=False, checkpoint_interval=0, gamma=GAMMA,
                            save_folder=str(tmp_path_factory.mktemp("gru"))).items():
         setattr(config, key, value)
-    model = GruConfig.get_from_yaml()
+    model = (GruConfig if request.param == "gru" else LstmConfig).get_from_yaml()
     model.hidden_size = 16
     experiment = Experiment(task=VmasTask.BALANCE.get_from_yaml(), algorithm_config=QmixConfig.get_from_yaml(),
                             model_config=model, seed=0, config=config)
@@ -92,18 +92,17 @@ def _sequences(n, d, k):
 @torch.no_grad()
 def _stepwise_utilities(policy, params, inputs, starts):
     """BenchMARL's model stepped as its collector steps it: inputs (L, n, d) one row's observations,
-    starts (L,) bool resets; the hidden state carried in the tensordict. Returns (L, n, K)."""
-    gru = policy.module[0]
-    hidden = None
+    starts (L,) bool resets; the hidden state(s) carried in the tensordict, from zeros. Returns (L, n, K)."""
+    rnn = policy.module[0]
+    names = [key[-1] for key in policy.in_keys if isinstance(key, tuple) and key[-1].startswith("_hidden")]
+    hidden = {name: torch.zeros(1, rnn.n_agents, rnn.n_layers, rnn.hidden_size) for name in names}
     out = []
     with params.to_module(policy):
         for obs, start in zip(inputs, starts):
-            if hidden is None:
-                hidden = torch.zeros(1, gru.n_agents, gru.n_layers, gru.hidden_size)
-            step = TensorDict({"agents": TensorDict({"observation": obs.unsqueeze(0), "_hidden_gru_0": hidden}, [1, gru.n_agents]),
+            step = TensorDict({"agents": TensorDict({"observation": obs.unsqueeze(0), **hidden}, [1, rnn.n_agents]),
                                "is_init": start.reshape(1, 1)}, [1])
             policy(step)
-            hidden = step["next", "agents", "_hidden_gru_0"]
+            hidden = {name: step["next", "agents", name] for name in names}
             out.append(step["agents", "action_value"][0])
     return torch.stack(out)
 
@@ -138,7 +137,7 @@ def _reference(loss, td):
 
 
 @pytest.mark.parametrize("double_q", [True, False])
-def test_td_targets_over_sequences_equal_the_stepwise_gru(networks, double_q):
+def test_td_targets_over_sequences_equal_the_stepwise_model(networks, double_q):
     loss = _loss(networks, double_q)
     td = _sequences(4, 16, 9)  # VMAS balance: 4 agents, 16 observations, 9 actions
     loss(td)

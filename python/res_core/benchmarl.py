@@ -16,9 +16,11 @@ transition enters the replay buffer when its episode has ended (exact R), in the
 whose frames hold that end. `target="max"` gives QMIX/VDN with a double-Q max target. The
 pending episodes are part of BenchMARL's checkpoints (`_CheckpointedReturns`).
 
-Recurrent models (BenchMARL's GRU/LSTM) are refused for now: BenchMARL stores fixed-length
-(env, T) sequences, which holding episodes back would break, and its target pass never resets
-the hidden state at episode starts inside a sequence.
+Recurrent models (BenchMARL's GRU/LSTM): BenchMARL stores and samples fixed-length rows (one
+env's T frames of one iteration), which enter the buffer as they are; `sequence_returns` gives
+each transition its R where the row holds its episode's end, and the transitions of an episode
+running at the row's end are left out of the regularizer (not of the TD loss). RESQMixerLoss
+values the next states of a row with the hidden state an uninterrupted run has there.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ except ImportError as err:  # pragma: no cover - exercised in a subprocess witho
     raise ImportError(f"res_core.benchmarl needs the benchmarl extra: pip install \"res_core[benchmarl]\" "
                       f"(benchmarl>=1.5.2,<1.6); {err}") from err
 
-from .torchrl import EpisodeReturns, RESQMixerLoss
+from .torchrl import EpisodeReturns, RESQMixerLoss, sequence_returns
 
 __all__ = ["ResQmix", "ResQmixConfig", "ResVdn", "ResVdnConfig", "CONFIG_DIR", "register"]
 
@@ -54,9 +56,6 @@ class _ResMixin:
 
     def _res_init(self, res_beta, res_lambda, target):
         self.res_beta, self.res_lambda, self.target = res_beta, res_lambda, target
-        if self.has_rnn:
-            raise NotImplementedError(f"{type(self).__name__}: recurrent models are not supported yet (BenchMARL's "
-                                      "fixed-length sequences and its missing hidden-state reset); use an MLP model")
         self._returns: Dict[str, EpisodeReturns] = {}
 
     def _get_loss(self, group: str, policy_for_loss: TensorDictModule, continuous: bool) -> Tuple[LossModule, bool]:
@@ -69,8 +68,8 @@ class _ResMixin:
                              action_value=(group, "action_value"), local_value=(group, "chosen_action_value"),
                              global_value="chosen_action_value", priority="td_error")
         loss_module.make_value_estimator(ValueEstimators.TD0, gamma=self.experiment_config.gamma)
-        # The loss's state_dict is what BenchMARL's checkpoints hold for the group: the pending episodes go there.
-        loss_module.episode_returns = _CheckpointedReturns(self._group_returns(group))
+        if not self.has_rnn:  # the loss's state_dict is what BenchMARL's checkpoints hold for the group
+            loss_module.episode_returns = _CheckpointedReturns(self._group_returns(group))
         return loss_module, True
 
     def _group_returns(self, group: str) -> EpisodeReturns:
@@ -78,10 +77,13 @@ class _ResMixin:
 
     def process_batch(self, group: str, batch: TensorDictBase) -> TensorDictBase:
         """BenchMARL's (global reward, done, terminated), then the frames (n_envs, T) -> the
-        transitions (M,) whose episodes ended, each with its "discounted_return"."""
+        transitions (M,) whose episodes ended, each with its "discounted_return"; for recurrent
+        models the rows (n_envs, T) themselves, with "discounted_return_known" (sequence_returns)."""
         batch = super().process_batch(group, batch)
         if batch.batch_dims == 1:  # a single env's (T,) frames
             batch = batch.unsqueeze(0)
+        if self.has_rnn:  # BenchMARL's fixed-length rows stay whole: R where the row holds the episode's end
+            return sequence_returns(batch, self.experiment_config.gamma)
         returns = self._group_returns(group)
         return returns(batch.reshape(batch.batch_size[0], -1) if batch.batch_dims > 2 else batch)
 
