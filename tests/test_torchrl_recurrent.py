@@ -153,3 +153,20 @@ def test_a_recurrent_network_needs_sequences(networks):
     td = _sequences(4, 16, 9)[:, 0]
     with pytest.raises(ValueError, match=r"\(B, T\) sequences"):
         loss(td)
+
+
+def test_torchrls_own_recurrent_modules_are_refused():
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.modules import GRUModule, MLP, QValueModule, VDNMixer
+
+    gru = GRUModule(input_size=5, hidden_size=8, in_key=("agents", "observation"), out_key=("agents", "h"))
+    head = TensorDictModule(MLP(in_features=8, out_features=3, depth=0), in_keys=[("agents", "h")],
+                            out_keys=[("agents", "action_value")])
+    qv = QValueModule(action_value_key=("agents", "action_value"), action_space="categorical",
+                      out_keys=[("agents", "action"), ("agents", "action_value"), ("agents", "chosen_action_value")])
+    policy = TensorDictSequential(gru, head, qv)
+    assert "is_init" in policy.in_keys
+    mixer = TensorDictModule(VDNMixer(2, "cpu"), in_keys=[("agents", "chosen_action_value")],
+                             out_keys=["chosen_action_value"])
+    with pytest.raises(NotImplementedError, match="GRUModule"):
+        RESQMixerLoss(policy, mixer, res_beta=BETA, res_lambda=0.0, action_space="categorical")

@@ -138,6 +138,7 @@ class RESQMixerLoss(QMixerLoss):
             raise TypeError(f"mixer_network: target='res' needs a TorchRL Mixer (torchrl.modules.models.multiagent) inside "
                             f"the TensorDictModule, got {type(self.mixer_network.module).__name__}")
         self.res_beta, self.res_lambda, self.double_q, self.target, self.fused = res_beta, float(res_lambda), double_q, target, fused
+        self._recurrent()  # refuses the recurrent networks it does not handle
         # A second mixer object for the target parameters, so that res_core sees both mixers at once.
         self.__dict__["_target_mixer"] = copy.deepcopy(self.mixer_network)
         self.last_target_info: Optional[compat.TargetInfo] = None
@@ -253,8 +254,17 @@ class RESQMixerLoss(QMixerLoss):
     # recurrent local value networks: (B, T) sequences
 
     def _recurrent(self) -> bool:
-        """A local value network that reads "is_init" is run over (B, T) sequences (time last)."""
-        return "is_init" in self.local_value_network.in_keys
+        """A local value network that reads "is_init" is run over (B, T) sequences (time last).
+        TorchRL's own GRUModule/LSTMModule (whose sequence mode is set_recurrent_mode's and
+        whose hidden state comes from the batch) are refused: that path is not checked."""
+        if "is_init" not in self.local_value_network.in_keys:
+            return False
+        from torchrl.modules import GRUModule, LSTMModule
+
+        if any(isinstance(m, (GRUModule, LSTMModule)) for m in self.local_value_network.modules()):
+            raise NotImplementedError("local_value_network: RESQMixerLoss's sequence path is checked with BenchMARL's "
+                                      "GRU and LSTM models, not with TorchRL's GRUModule/LSTMModule")
+        return True
 
     def _sequence_passes(self, td: TensorDictBase, next_td: TensorDictBase, action: torch.Tensor):
         """Q_tot (B, T) with grad, and the utilities of the selecting and the target network at
@@ -316,7 +326,7 @@ class RESQMixerLoss(QMixerLoss):
         if not bool(broken.any()):
             return None, None
         where = broken.nonzero(as_tuple=True)  # (b, t), each (R,)
-        rows = x[where[:-1]].clone()  # (R, T + 1)
+        rows = x[where[:-1]].narrow(1, 0, int(where[-1].max()) + 2).clone()  # (R, <= T): a causal network needs no more
         arange = torch.arange(where[0].numel())
         replaced = next_td.select(*[k for k in x.keys(True, True) if k != "is_init"])[where]  # (R,)
         for key in replaced.keys(True, True):
