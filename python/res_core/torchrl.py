@@ -187,7 +187,8 @@ class RESQMixerLoss(QMixerLoss):
                 loss_reg = self.res_lambda * (q_tot - ret).pow(2).mean()
             else:  # the mean over the transitions whose return is known
                 known = _return_tensor(tensordict, self.tensor_keys.return_known, q_tot).bool()
-                loss_reg = self.res_lambda * (q_tot - ret).pow(2).masked_fill(~known, 0.0).sum() / known.sum().clamp(min=1)
+                squares = (q_tot - ret).pow(2).masked_fill(~known, 0.0)
+                loss_reg = self.res_lambda * squares.sum() / known.sum().clamp(min=1)
         return TensorDict({"loss": loss_td + loss_reg, "loss_td": loss_td.detach(), "loss_res_reg": loss_reg.detach(),
                            "target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}, [])
 
@@ -289,7 +290,8 @@ class RESQMixerLoss(QMixerLoss):
         q_tot = self._q_tot(td, action, values.narrow(dim, 0, td.batch_size[dim]))
         with torch.no_grad():
             select_q = values.narrow(dim, 1, td.batch_size[dim]).detach().clone()  # (B, T, n, K)
-            target_q = self._utilities(x, self.target_local_value_network_params).narrow(dim, 1, td.batch_size[dim]).clone()
+            target_q = self._utilities(x, self.target_local_value_network_params)
+            target_q = target_q.narrow(dim, 1, td.batch_size[dim]).clone()  # (B, T, n, K)
             if rows is not None:
                 steps = where[-1] + 1
                 select_rows = self._utilities(rows, self.local_value_network_params)
@@ -394,8 +396,9 @@ class EpisodeReturns:
     env's running episode back and releases its transitions, with R_t exact, in the call whose
     frames hold the episode's end: none lost, none released later than its episode's end. Only
     the transitions of episodes still running are pending; `state_dict` holds them for a
-    checkpoint (`truncate_running` when the envs restart rather than continue). Episode ends are `done` (terminated or truncated: a return is the sum the episode
-    collected, not a bootstrap).
+    checkpoint (`truncate_running` when the envs restart rather than continue). Episode ends
+    are `done` (terminated or truncated: a return is the sum the episode collected, not a
+    bootstrap).
 
     Args:
         gamma: the discount, in [0, 1].
