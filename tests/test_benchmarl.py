@@ -158,3 +158,13 @@ def test_recurrent_models_train_on_whole_rows(model_config, tmp_path):
         known = row["discounted_return_known"].reshape(-1)
         assert known.tolist() == [t <= last for t in range(10)] and last < 9
         torch.testing.assert_close(row["discounted_return"].reshape(-1).double(), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_a_first_iteration_without_an_episode_end_is_refused_in_one_line(tmp_path):
+    # 2 envs x 10 steps a batch and episodes of 50 steps: no transition can enter the buffer in the
+    # first iteration, where BenchMARL's own sample() would then fail with an IndexError.
+    config = ResQmixConfig(mixing_embed_dim=8, delay_value=True, loss_function="l2", res_beta=0.05, res_lambda=0.05)
+    experiment = _experiment(config, tmp_path, max_steps=50)
+    with pytest.raises(ValueError, match=r"no episode ended in the first iteration's frames \(2 envs x 10 steps\)"):
+        experiment.run()

@@ -85,7 +85,17 @@ class _ResMixin:
         if self.has_rnn:  # BenchMARL's fixed-length rows stay whole: R where the row holds the episode's end
             return sequence_returns(batch, self.experiment_config.gamma)
         returns = self._group_returns(group)
-        return returns(batch.reshape(batch.batch_size[0], -1) if batch.batch_dims > 2 else batch)
+        released = returns(batch.reshape(batch.batch_size[0], -1) if batch.batch_dims > 2 else batch)
+        # BenchMARL samples right after this: from an empty buffer its sample() fails with an IndexError.
+        # (batch_size.numel(): TensorDict.numel() is 1 for a batch size of (0,).)
+        if released.batch_size.numel() == 0 and len(self.experiment.replay_buffers[group]) == 0:
+            n_envs, t = batch.batch_size[0], batch.batch_size[-1]
+            raise ValueError(f"{type(self).__name__}: no episode ended in the first iteration's frames ({n_envs} envs x "
+                             f"{t} steps), so the replay buffer would be empty: an MLP model's transitions enter it "
+                             "when their episode ends. Collect more steps per env each iteration than an episode "
+                             "lasts (experiment.off_policy_collected_frames_per_batch / off_policy_n_envs_per_worker "
+                             "> the task's max_steps)")
+        return released
 
 
 class _CheckpointedReturns(torch.nn.Module):
