@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from res_core import _core
 from res_core.app.envs import EnvOptions, TeamVecEnv, make_team_env
 from res_core.app.envs.base import EpisodeSeeds
 from res_core.app.envs.smax import SmaxVecEnv, replay
@@ -116,6 +117,43 @@ def test_bad_input_is_a_value_error_before_any_change():
     after = env.observe()
     np.testing.assert_array_equal(before.obs, after.obs)
     np.testing.assert_array_equal(before.state, after.state)
+
+
+def test_a_masked_reset_restarts_only_those_battles():
+    """SmaxBatch.reset(seeds, mask) (the auto-reset of bench/env_speed_smax.py): N = 12 battles (shared
+    with the thread pool) play 6 random steps, those of the mask restart from new seeds, then all
+    play on. Each restarted battle from there is the replay of its new seed and the actions after the
+    reset; every other battle is the replay of its first seed and all its actions."""
+    map_name, n, t_reset = "2s3z", 12, 6
+    batch = _core.SmaxBatch(map_name, n)
+    first, second = np.arange(200, 200 + n), np.arange(300, 300 + n)
+    mask = np.zeros(n, np.bool_)
+    mask[[0, 5, 6, 11]] = True
+    batch.reset(first)
+    rng = np.random.default_rng(1)
+    taken, obs = [], [batch.observe()[0]]
+    for t in range(40):
+        if t == t_reset:
+            batch.reset(second, mask)
+            obs[-1] = batch.observe()[0]
+        a = random_available(batch.observe()[2], rng)
+        batch.step(a)
+        taken.append(a)
+        obs.append(batch.observe()[0])
+    taken, obs = np.stack(taken), np.stack(obs)  # (T, N, n), (T + 1, N, n, d)
+    for e in range(n):
+        start, seed = (t_reset, second[e]) if mask[e] else (0, first[e])
+        ref = replay(map_name, int(seed), taken[start:, e])
+        steps = len(ref["done"])
+        np.testing.assert_allclose(obs[start:start + steps + 1, e], ref["obs"], atol=1e-4, err_msg=f"env {e}")
+    with pytest.raises(ValueError, match=r"mask: expected shape \[12\], got \[11\]"):
+        batch.reset(second, mask[:11])
+    with pytest.raises(TypeError, match="mask: expected dtype bool"):
+        batch.reset(second, mask.astype(np.int64))
+    before = batch.observe()[0]
+    with pytest.raises(ValueError, match="seeds: expected seeds in"):
+        batch.reset(np.where(mask, second, -1), mask)  # an unused seed out of range too
+    np.testing.assert_array_equal(batch.observe()[0], before)
 
 
 TINY = ["--env-suite", "smax", "--algo", "res_qmix", "--t-max", "400", "--batch-size", "2", "--buffer-size", "8",

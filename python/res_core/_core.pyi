@@ -105,8 +105,9 @@ class SmaxBatch:
     unit_types: list[int]
 
     def __init__(self, map_name: str, n_envs: int) -> None: ...
-    def reset(self, seeds: npt.NDArray[np.int64]) -> None:
-        """seeds (N,) int64 in [0, 2**32 - 1]: key = PRNGKey(seed); key, k = split(key); reset(k)."""
+    def reset(self, seeds: npt.NDArray[np.int64], mask: Optional[npt.NDArray[np.bool_]] = None) -> None:
+        """seeds (N,) int64 in [0, 2**32 - 1]: key = PRNGKey(seed); key, k = split(key); reset(k).
+        mask (N,) bool: only the envs where it is true restart (every seed is checked)."""
     def step(self, actions: npt.NDArray[np.int64], check_avail: bool = True
              ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
         """actions (N, n_allies) int64 in [0, K), available unless check_avail is False (jaxmarl runs

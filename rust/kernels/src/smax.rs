@@ -639,15 +639,31 @@ impl SmaxBatch {
     /// Starts N episodes: env e from `seeds[e]` in [0, 2^32) (jaxmarl's reset of
     /// PRNGKey(seed)'s second split, see [`World::reset`]).
     pub fn reset(&mut self, seeds: &[i64]) -> Result<()> {
-        check_len("seeds", seeds.len(), self.n_envs())?;
+        self.reset_where(seeds, None)
+    }
+
+    /// Restarts the envs where `mask` (N,) is true (all of them if `mask` is None), env e from
+    /// `seeds[e]` as in [`SmaxBatch::reset`]; the others keep their battles. Every seed must be in
+    /// range, used or not. Checked before anything changes.
+    pub fn reset_where(&mut self, seeds: &[i64], mask: Option<&[bool]>) -> Result<()> {
+        let n = self.n_envs();
+        check_len("seeds", seeds.len(), n)?;
+        if let Some(m) = mask {
+            check_len("mask", m.len(), n)?;
+        }
         if let Some(s) = seeds.iter().find(|&&s| !(0..=u32::MAX as i64).contains(&s)) {
             return Err(KernelError::Value(format!("seeds: expected seeds in [0, 2**32 - 1], got {s}")));
         }
         let sc = &self.scenario;
-        let mut items: Vec<_> = self.worlds.chunks_mut(ENVS_PER_TASK).zip(seeds.chunks(ENVS_PER_TASK)).collect();
+        let all = [true; ENVS_PER_TASK];
+        let masks: Vec<&[bool]> = match mask {
+            Some(m) => m.chunks(ENVS_PER_TASK).collect(),
+            None => seeds.chunks(ENVS_PER_TASK).map(|c| &all[..c.len()]).collect(),
+        };
+        let mut items: Vec<_> = self.worlds.chunks_mut(ENVS_PER_TASK).zip(seeds.chunks(ENVS_PER_TASK)).zip(masks).collect();
         items.shrink_to_fit();
-        for_each_item_set(items, |_, (worlds, seeds)| {
-            for (w, &seed) in worlds.iter_mut().zip(seeds) {
+        for_each_item_set(items, |_, ((worlds, seeds), mask)| {
+            for ((w, &seed), _) in worlds.iter_mut().zip(seeds).zip(mask).filter(|(_, &m)| m) {
                 *w = World::reset(sc, seed as u32);
             }
         });
@@ -932,6 +948,36 @@ mod tests {
         assert!(SmaxBatch::new("3m", 0).is_err() && SmaxBatch::new("3m", MAX_ENVS + 1).is_err());
         // unchecked, jaxmarl's way: an attack out of range does nothing
         run(&mut b, &[0, 1, 2, 3, 4, 5], false).unwrap();
+    }
+
+    #[test]
+    fn a_masked_reset_restarts_only_the_masked_envs() {
+        let mut b = SmaxBatch::new("2s3z", 6).unwrap();
+        b.reset(&[1, 2, 3, 4, 5, 6]).unwrap();
+        let (mut r, mut d, mut o, mut won) = ([0.0f32; 6], [false; 6], [false; 6], [false; 6]);
+        let stop = vec![4i64; 6 * b.scenario.allies];
+        b.step(&stop, true, StepOut { reward: &mut r, done: &mut d, battle_over: &mut o, won: &mut won }).unwrap();
+        let stepped = b.worlds().to_vec();
+        let mask = [false, true, false, false, true, false];
+        let seeds = [10, 20, 30, 40, 50, 60];
+        b.reset_where(&seeds, Some(&mask)).unwrap();
+        for e in 0..6 {
+            // a restarted env is the episode of its new seed from the start: World::reset
+            let want = if mask[e] { World::reset(&b.scenario, seeds[e] as u32) } else { stepped[e].clone() };
+            assert_eq!(b.worlds()[e], want, "env {e}");
+        }
+        assert_eq!(b.worlds()[1].step, 0);
+        assert_eq!(b.worlds()[0].step, 1);
+        // bad mask or seed: an error, nothing changed (an unused seed out of range too)
+        let before = b.worlds().to_vec();
+        assert!(b.reset_where(&seeds, Some(&mask[..5])).is_err());
+        assert!(b.reset_where(&[10, -1, 30, 40, 50, 60], Some(&[true, false, false, false, false, false])).is_err());
+        assert_eq!(b.worlds(), &before[..]);
+        // no mask: every env, as reset
+        b.reset_where(&seeds, None).unwrap();
+        let mut fresh = SmaxBatch::new("2s3z", 6).unwrap();
+        fresh.reset(&seeds).unwrap();
+        assert_eq!(b.worlds(), fresh.worlds());
     }
 
     #[test]

@@ -70,14 +70,25 @@ impl SmaxBatch {
         self.inner.scenario.unit_types.clone()
     }
 
-    /// Starts one episode per env from seeds (N,) int64 in [0, 2**32 - 1].
-    fn reset(&mut self, py: Python<'_>, seeds: &Bound<'_, PyAny>) -> PyResult<()> {
+    /// Starts one episode per env from seeds (N,) int64 in [0, 2**32 - 1]; with mask (N,) bool,
+    /// only the envs where it is true (the others keep their battles).
+    #[pyo3(signature = (seeds, mask=None))]
+    fn reset(&mut self, py: Python<'_>, seeds: &Bound<'_, PyAny>, mask: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        let n = self.inner.n_envs();
         let v = view::<i64>(seeds, "seeds", 1)?;
-        expect_shape(&v, "seeds", &[self.inner.n_envs()])?;
+        expect_shape(&v, "seeds", &[n])?;
         let s = slice(&v, "seeds")?;
-        let share = worth_sharing_battles(self.inner.n_envs(), self.inner.scenario.units());
+        let m = match mask {
+            Some(m) => Some(view::<bool>(m, "mask", 1)?),
+            None => None,
+        };
+        if let Some(m) = &m {
+            expect_shape(m, "mask", &[n])?;
+        }
+        let m = m.as_ref().map(|m| slice(m, "mask")).transpose()?;
+        let share = worth_sharing_battles(n, self.inner.scenario.units());
         let inner = &mut self.inner;
-        run(py, share, || inner.reset(s))
+        run(py, share, || inner.reset_where(s, m))
     }
 
     /// One env step: actions (N, n_allies) int64 in [0, K) (available ones if check_avail)
