@@ -19,7 +19,7 @@ export NO_MKDOCS_2_WARNING := 1
 EXTRAS := --extra test --extra train --extra sweep --extra pettingzoo --extra tensorboard --extra torchrl --extra benchmarl
 SYNC := $(UV) sync --locked $(EXTRAS) --python $(PY)
 
-.PHONY: develop test docs test-fast mutants demo train bench wheel lock-upgrade clean nightly miri fuzz record-smax
+.PHONY: develop test docs test-fast mutants demo train bench bench-smax wheel lock-upgrade clean nightly miri fuzz record-smax
 
 $(UV): requirements/uv.txt
 	$(PY) -m venv $(TOOLS)
@@ -55,6 +55,18 @@ RECORD_VENV := .venv-smax-record
 record-smax: $(UV)
 	UV_PROJECT_ENVIRONMENT=$(abspath $(RECORD_VENV)) $(UV) sync --locked --no-install-project --extra smax-record --python $(PY)
 	$(RECORD_VENV)/bin/python tools/record_smax.py --out tests/data/smax
+
+# SMAX's raw speed against jaxmarl's jitted, vmapped SMAX (bench/env_speed_smax.py), both in one
+# process: a venv of its own (.venv-smax-bench) from the lock with the smax-record extra (jaxmarl,
+# jax) and the project (its base dependencies resolve with jaxmarl's pins; the extra conflicts with
+# train's, so it never enters .venv). The extension is built with the `dist` profile, as for `make bench`
+# (BENCH_SMAX_PROFILE=release: the quicker build).
+BENCH_SMAX_VENV := .venv-smax-bench
+BENCH_SMAX_PROFILE ?= dist
+bench-smax: $(UV)
+	MATURIN_PEP517_ARGS="--profile $(BENCH_SMAX_PROFILE)" UV_PROJECT_ENVIRONMENT=$(abspath $(BENCH_SMAX_VENV)) \
+	  $(UV) sync --locked --no-dev --extra smax-record --python $(PY) --reinstall-package res-core
+	$(BENCH_SMAX_VENV)/bin/python bench/env_speed_smax.py
 
 # Mutation probes over the learner, the returns and the targets (tools/mutants.py); not part of make test.
 mutants: develop
@@ -126,4 +138,4 @@ fuzz: nightly $(CARGO_FUZZ)
 	if [ -n "$$failed" ]; then echo "fuzz: crashes in:$$failed (inputs in rust/kernels/fuzz/artifacts)"; exit 1; fi
 
 clean:
-	rm -rf $(VENV) $(TOOLS) $(RECORD_VENV) target
+	rm -rf $(VENV) $(TOOLS) $(RECORD_VENV) $(BENCH_SMAX_VENV) target

@@ -150,13 +150,25 @@ def _run(cmd: list) -> str:
         return ""
 
 
+def _dist_version(dist: str) -> Optional[str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return None
+
+
 def machine_info() -> dict:
-    """CPU model, cores and the versions the numbers depend on."""
+    """CPU model, cores and the versions the numbers depend on.
+
+    Imports neither torch nor res_core: a benchmark that did not import them (bench/env_speed_smax.py
+    loads res_core's extension alone) gets their installed versions, and no torch capability.
+    """
     import numpy
-    import torch
 
-    import res_core
-
+    torch = sys.modules.get("torch")
+    res_core = sys.modules.get("res_core")
     model = ""
     for line in _run(["lscpu"]).splitlines():
         if line.startswith("Model name:"):
@@ -166,11 +178,11 @@ def machine_info() -> dict:
         "cpu_model": model or platform.processor(),
         "cores": os.cpu_count(),
         "python": sys.version.split()[0],
-        "torch": torch.__version__,
+        "torch": torch.__version__ if torch else _dist_version("torch"),
         "numpy": numpy.__version__,
-        "res_core": getattr(res_core, "__version__", "?"),
+        "res_core": getattr(res_core, "__version__", "?") if res_core else _dist_version("res_core"),
         "rustc": rustc,
-        "torch_cpu_capability": getattr(torch.backends.cpu, "get_cpu_capability", lambda: "?")(),
+        "torch_cpu_capability": getattr(torch.backends.cpu, "get_cpu_capability", lambda: "?")() if torch else None,
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
         "OPENBLAS_L2_SIZE": os.environ.get("OPENBLAS_L2_SIZE"),
         "RES_CORE_NUM_THREADS": os.environ.get("RES_CORE_NUM_THREADS"),
