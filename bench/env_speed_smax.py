@@ -29,7 +29,9 @@ Reported: median time per call, env steps per second (N / time per call), the pr
 per call, and native over jaxmarl steps per second at the same N. Both run on one thread
 (RES_CORE_NUM_THREADS=1, XLA_FLAGS=--xla_cpu_multi_thread_eigen=false, unless set). The mean
 episode length each side saw is kept in the JSON (the two sides play the same random policy, so
-their episodes should be alike). Writes bench/env_speed_smax.json.
+their episodes should be alike). Each side first takes 101 untimed calls (the episode limit), so
+that the timed calls see battles at every stage and their resets, as a long rollout does.
+Writes bench/env_speed_smax.json.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from _timing import fmt_ratio, fmt_time, machine_info, print_table, time_row, wr
 
 MAPS = ("3m", "2s3z", "3s5z", "27m_vs_30m")
 N_VALUES = (1, 8, 64)
+BURN_IN = 101  # untimed calls first (SMAX's episode limit): battles at mixed stages, resets in every sample
 PREDRAWN_FLOATS = 1 << 22  # the native side's pre-drawn uniforms, cycled (16 MiB)
 N_PREDRAWN = 4096  # steps of them at most
 
@@ -169,6 +172,10 @@ def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: f
     for n in n_values:
         variants[f"jaxmarl N={n}"] = JaxmarlStepper(jax, env, n)
         variants[f"native N={n}"] = NativeStepper(core, map_name, n)
+    for v in variants.values():  # the steady state of auto-reset, as in a long rollout
+        for _ in range(BURN_IN):
+            v()
+        v.steps = v.episodes = 0
     outputs = {}
     timings = time_row(variants, min_sample_s=0.02, rounds=rounds, budget_s=budget, outputs=outputs)
     rows = []
@@ -184,6 +191,7 @@ def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: f
                 "p75": tm.p75, "cpu_seconds_per_call": tm.cpu_median, "rounds": tm.rounds, "number": tm.number,
                 "first_call_s": tm.first_call, "error": tm.error, "env_steps_per_s": sps,
                 "ratio_to_jaxmarl": sps / jax_sps if sps and jax_sps else None,
+                "env_steps_timed": v.steps, "episodes_ended_timed": v.episodes,
                 "mean_episode_length": v.steps / v.episodes if v.episodes else None, "dtypes": dtypes,
             })
     return rows
