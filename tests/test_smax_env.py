@@ -31,12 +31,37 @@ def test_protocol_and_sizes():
     assert ob.obs.dtype == np.float32 and ob.avail.dtype == np.bool_
 
 
+# jaxmarl 0.2.0's smax_env.py, transcribed: unit_type_weapon_cooldowns (marine, marauder, stalker,
+# zealot, zergling, hydralisk) and the map's side.
+JAXMARL_WEAPON_COOLDOWNS = (0.61, 1.07, 1.87, 0.86, 0.5, 0.59)
+JAXMARL_MAP_SIDE = 32.0
+
+
+def smac_state_by_hand(world_state: np.ndarray, unit_types) -> np.ndarray:
+    """smac_scaled_state, one value at a time: per unit [health, x, y, cooldown, one-hot 6], then
+    the teams, then the type indices."""
+    u = len(unit_types)
+    out = np.zeros(world_state.shape, np.float64)
+    for i in range(u):
+        f = world_state[10 * i: 10 * (i + 1)].astype(np.float64)
+        out[10 * i] = f[0]
+        out[10 * i + 1] = f[1] / JAXMARL_MAP_SIDE
+        out[10 * i + 2] = f[2] / JAXMARL_MAP_SIDE
+        out[10 * i + 3] = min(max(f[3] / JAXMARL_WEAPON_COOLDOWNS[unit_types[i]], 0.0), 1.0)
+        out[10 * i + 4: 10 * i + 10] = f[4:]
+        out[10 * u + i] = world_state[10 * u + i]
+        out[11 * u + i] = world_state[11 * u + i] / 5.0
+    return out
+
+
+@pytest.mark.parametrize("state", ["world_state", "smac"])
 @pytest.mark.parametrize("map_name", ["3m", "2s3z", "5m_vs_6m"])
-def test_lockstep_battles_are_their_replays(map_name):
+def test_lockstep_battles_are_their_replays(map_name, state):
     """N = 12 battles (enough to be shared with the thread pool) step for step against the replay
-    of each one's seed and actions."""
+    of each one's seed and actions; the state jaxmarl's world state, or that scaled by hand."""
     n = 12
-    env = SmaxVecEnv(map_name, n)
+    env = SmaxVecEnv(map_name, n, state=state)
+    types = _core.SmaxBatch(map_name, 1).unit_types
     seeds = EpisodeSeeds.from_env_seeds(np.arange(100, 100 + n))
     env.reset(seeds)
     rng = np.random.default_rng(0)
@@ -60,7 +85,12 @@ def test_lockstep_battles_are_their_replays(map_name):
         assert np.flatnonzero(np.array(ends)[:, e]).tolist() == [t_end - 1]
         for t in range(t_end + 1):
             np.testing.assert_array_equal(obs[t].obs[e], ref["obs"][t])
-            np.testing.assert_array_equal(obs[t].state[e], ref["world_state"][t])
+            if state == "world_state":
+                np.testing.assert_array_equal(obs[t].state[e], ref["world_state"][t])
+            else:
+                np.testing.assert_allclose(obs[t].state[e], smac_state_by_hand(ref["world_state"][t], types),
+                                           rtol=1e-6, atol=1e-7)
+                assert obs[t].state[e].min() >= 0.0 and obs[t].state[e].max() <= 1.0
             np.testing.assert_array_equal(obs[t].avail[e], ref["avail"][t])
         np.testing.assert_array_equal(np.array(rewards)[:t_end, e], ref["reward"][:, 0].astype(np.float64))
         assert np.all(np.array(rewards)[t_end:, e] == 0.0), "no reward after the end"
@@ -211,3 +241,18 @@ def test_the_smac_settings_of_appendix_e1_are_the_defaults(map_name, res_lambda,
     # the particle tasks keep theirs
     paper = resolve(TrainConfig(env="predator_prey", algo=algo))
     assert (paper.res_beta, paper.target_update_interval) == (0.05, 200 if algo == "res_vdn" else 800)
+
+
+def test_the_smax_state_setting_is_checked_and_old_runs_keep_jaxmarls_state():
+    from res_core.app.config import ConfigError, TrainConfig, resolve, upgrade_saved_config
+
+    assert resolve(TrainConfig(env_suite="smax", env="3m")).smax_state == "smac"
+    with pytest.raises(ConfigError, match="unknown smax_state 'raw'; valid: smac, world_state"):
+        resolve(TrainConfig(env_suite="smax", env="3m", smax_state="raw"))
+    with pytest.raises(ConfigError, match="smax_state applies to the smax suite only"):
+        resolve(TrainConfig(env="predator_prey", smax_state="world_state"))
+    with pytest.raises(ValueError, match="state: expected one of smac, world_state, got 'x'"):
+        SmaxVecEnv("3m", 1, state="x")
+    # a smax run written before the setting trained on jaxmarl's state as it is
+    assert upgrade_saved_config({"env_suite": "smax", "env": "3m"})["smax_state"] == "world_state"
+    assert upgrade_saved_config({"env_suite": "paper", "env": "world"})["smax_state"] == "smac"

@@ -103,6 +103,12 @@ class SmaxBatch:
     state_dim: int
     episode_limit: int
     unit_types: list[int]
+    unit_weapon_cooldowns: list[float]
+    """each unit's weapon cooldown in seconds (its type's), allies first"""
+    map_size: float
+    """the square map's side, 32"""
+    n_unit_types: int
+    """6: marine, marauder, stalker, zealot, zergling, hydralisk"""
 
     def __init__(self, map_name: str, n_envs: int) -> None: ...
     def reset(self, seeds: npt.NDArray[np.int64], mask: Optional[npt.NDArray[np.bool_]] = None) -> None:

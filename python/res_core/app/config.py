@@ -25,7 +25,7 @@ from typing import Any, Optional
 from res_core._validate import BACKENDS
 from res_core.app import rundir
 from res_core.app.errors import ConfigError
-from res_core.app.envs.registry import SUITES, EnvOptions, check_env_names, env_label
+from res_core.app.envs.registry import SMAX_STATES, SUITES, EnvOptions, check_env_names, env_label
 from res_core.ops import MAX_THREADS
 
 MIXERS = ("qmix", "vdn")
@@ -135,6 +135,8 @@ class TrainConfig:
     """env_suite pettingzoo: the team reward is the sum or the mean of the agents' rewards."""
     reward_scale: float = 1.0
     """env_suite smax: the team reward is SMAX's ally reward times this (SMAX's returns are at most 2, a tenth of SMAC's 20)."""
+    smax_state: str = "smac"
+    """env_suite smax: the mixer's state is SMAX's world state on the scale of its observations (smac: positions over the map's side, cooldowns over the weapon's, every feature in [0, 1], as SMAC's state) or as jaxmarl returns it (world_state: positions 0-32, on which QMIX's mixer starts at Q_tot of tens)."""
     episode_limit: Optional[int] = None
     """env_suite pettingzoo: the most steps of an episode, reaching it is truncation (bootstrapped); default: the env's max_cycles. The particle suites fix it at 25."""
     strict_env: bool = False
@@ -430,6 +432,10 @@ def validate(cfg: TrainConfig) -> None:
     check("reward_scale", lambda v: v > 0, "must be > 0")
     if cfg.env_suite != "smax" and cfg.reward_scale != 1.0:
         errs.append(f"reward_scale applies to the smax suite only (env_suite {cfg.env_suite!r})")
+    if cfg.smax_state not in SMAX_STATES:
+        errs.append(f"unknown smax_state {cfg.smax_state!r}; valid: {', '.join(SMAX_STATES)}")
+    elif cfg.env_suite != "smax" and cfg.smax_state != "smac":
+        errs.append(f"smax_state applies to the smax suite only (env_suite {cfg.env_suite!r})")
     if cfg.env_suite == "smax" and cfg.sticky_prob != 0.0:
         errs.append("sticky_prob: the smax suite has no sticky actions")
     check("gamma", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
@@ -479,8 +485,10 @@ def upgrade_saved_config(d: dict[str, Any]) -> dict[str, Any]:
              "true_value_horizon": 0}
     if "true_value_recurrent" not in d:
         d = {**d, "true_value_recurrent": "carry"}
+    if d.get("env_suite") == "smax" and "smax_state" not in d:
+        d = {**d, "smax_state": "world_state"}  # the smax runs before the setting fed jaxmarl's state as it is
     for name, default in (("env_kwargs", "{}"), ("team_reward", "sum"), ("episode_limit", None), ("use_tensorboard", False),
-                          ("strict_env", False)):
+                          ("strict_env", False), ("smax_state", "smac")):
         if name not in d:
             d = {**d, name: default}
     return d
@@ -537,7 +545,7 @@ def env_options(cfg: TrainConfig) -> EnvOptions:
     """What the run's environments are built from (``registry.make_team_env``)."""
     return EnvOptions(env_suite=cfg.env_suite, env=cfg.env, opponent=cfg.opponent, action_order=cfg.action_order,
                       sticky_prob=cfg.sticky_prob, env_kwargs=cfg.env_kwargs, team_reward=cfg.team_reward,
-                      episode_limit=cfg.episode_limit, reward_scale=cfg.reward_scale)
+                      episode_limit=cfg.episode_limit, reward_scale=cfg.reward_scale, smax_state=cfg.smax_state)
 
 
 def check_env_sizes(cfg: TrainConfig, info: Any) -> None:

@@ -37,7 +37,7 @@ use crate::tasks::for_each_item_set;
 
 /// Unit types: marine, marauder, stalker, zealot, zergling, hydralisk (jaxmarl's order).
 pub const UNIT_TYPE_NAMES: [&str; 6] = ["marine", "marauder", "stalker", "zealot", "zergling", "hydralisk"];
-const UNIT_TYPES: usize = 6;
+pub const UNIT_TYPES: usize = 6;
 const VELOCITY: [f32; UNIT_TYPES] = [3.15, 2.25, 4.13, 3.15, 4.13, 3.15];
 const DAMAGE: [f32; UNIT_TYPES] = [9.0, 10.0, 13.0, 8.0, 5.0, 12.0];
 const ATTACK_RANGE: [f32; UNIT_TYPES] = [5.0, 6.0, 6.0, 2.0, 2.0, 5.0];
@@ -45,6 +45,12 @@ const SIGHT_RANGE: [f32; UNIT_TYPES] = [9.0, 10.0, 10.0, 9.0, 8.0, 9.0];
 const RADIUS: [f32; UNIT_TYPES] = [0.375, 0.5625, 0.625, 0.5, 0.375, 0.625];
 const HEALTH: [f32; UNIT_TYPES] = [45.0, 125.0, 160.0, 150.0, 35.0, 80.0];
 const WEAPON_COOLDOWN: [f32; UNIT_TYPES] = [0.61, 1.07, 1.87, 0.86, 0.5, 0.59];
+
+/// A unit type's weapon cooldown in seconds (the scale of the observations' cooldown feature).
+/// Panics on a type >= UNIT_TYPES (a Scenario's types are all below it).
+pub fn weapon_cooldown(unit_type: usize) -> f32 {
+    WEAPON_COOLDOWN[unit_type]
+}
 
 /// XLA's CPU compiler (jax 0.10.2) hands a dot of at least this many rows to YNNPACK, whose
 /// kernel does not fuse multiply-adds; a smaller one it compiles itself, fused (the move

@@ -23,11 +23,14 @@ from res_core.app.envs.paper.actions import ACTION_ORDERS
 from res_core.app.envs.paper.opponent_policies import PAPER_OPPONENT_NAMES
 from res_core._core import SMAX_MAPS
 
-__all__ = ["PARTICLE_TASKS", "SUITES", "Suite", "EnvOptions", "make_team_env", "env_label", "check_env_names"]
+__all__ = ["PARTICLE_TASKS", "SMAX_STATES", "SUITES", "Suite", "EnvOptions", "make_team_env", "env_label", "check_env_names"]
 
 #: The four particle tasks of the paper, in the order the reports list them.
 PARTICLE_TASKS: tuple[str, ...] = ("predator_prey", "physical_deception", "world", "covert_communication")
 NO_OPPONENT = "none"
+#: The smax suite's states: SMAX's world state on the scale of its observations ("smac", the
+#: default) or as jaxmarl returns it ("world_state"); res_core.app.envs.smax.smac_scaled_state.
+SMAX_STATES: tuple[str, ...] = ("smac", "world_state")
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,7 @@ class EnvOptions:
     team_reward: str = "sum"  #: PettingZoo: how the agents' rewards make the team's
     episode_limit: Optional[int] = None  #: PettingZoo: the time limit (None: the env's max_cycles)
     reward_scale: float = 1.0  #: smax: the team reward is SMAX's ally reward times this
+    smax_state: str = "smac"  #: smax: the state on its observations' scale ("smac") or jaxmarl's ("world_state")
 
 
 def check_env_names(env_suite: str, env: str, opponent: Optional[str], action_order: str) -> list[str]:

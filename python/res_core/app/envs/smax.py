@@ -11,7 +11,9 @@ closest ally in range, won-battle bonus 1, max_steps 100. Maps: jaxmarl's table 
 (:data:`MAPS`).
 
 ``SmaxVecEnv`` is the team env (the ``smax`` suite of ``res-train``): the allies learn, the state
-is SMAX's world_state, the team reward is the allies' reward times ``reward_scale``. A finished
+is SMAX's world_state on the scale of its own observations (``state="smac"``, the default:
+:func:`smac_scaled_state`) or as jaxmarl returns it (``state="world_state"``), the team reward is
+the allies' reward times ``reward_scale``. A finished
 battle (a team dead) is terminal; the time limit is truncation (bootstrapped from the real last
 state). jaxmarl's time limit ends an episode on step 101, not 100: its ``is_terminal`` compares
 the step count from before the step with max_steps, so the episode limit here is 101.
@@ -25,12 +27,42 @@ from typing import Optional
 import numpy as np
 
 from res_core import _core
+from res_core.app.envs.registry import SMAX_STATES
 from res_core.app.envs.base import EnvInfo, Observation, SeedsLike, StepResult, as_episode_seeds, check_seeds, check_team_actions
 
-__all__ = ["MAPS", "SmaxVecEnv", "replay", "make_smax_team_env"]
+__all__ = ["MAPS", "STATES", "SmaxVecEnv", "replay", "make_smax_team_env", "smac_scaled_state"]
 
 #: The maps, in jaxmarl's table order.
 MAPS: tuple[str, ...] = tuple(_core.SMAX_MAPS)
+#: What the team env's state is: "smac" (SMAX's world state on the scale of its observations,
+#: like SMAC's state) or "world_state" (jaxmarl's get_world_state as it is).
+STATES: tuple[str, ...] = SMAX_STATES
+
+
+def smac_scaled_state(world_state: np.ndarray, unit_weapon_cooldowns, map_size: float, n_unit_types: int) -> np.ndarray:
+    """SMAX's world state with every feature in [0, 1], as SMAX scales its own observations.
+
+    jaxmarl's world state (N, 12·U) float32 holds, per unit, 10 features (health fraction, x, y,
+    weapon cooldown in seconds, unit type one-hot of 6; zeros for a dead unit), then the U teams
+    (0/1) and the U type indices (0-5). Its positions (0-32) and type indices put a QMIX mixer's
+    hypernetworks, fed the raw state, at Q_tot of tens at initialisation against returns of at most 2
+    (20 with reward_scale 10). Here, as in jaxmarl's observations (and SMAC's state):
+
+        x' = x / map_size,  y' = y / map_size,  cooldown' = clip(cooldown / weapon_cooldown(type), 0, 1),
+        type index' = type index / (n_unit_types - 1);   everything else unchanged (dead units stay 0)
+
+    Args: world_state (N, 12·U) float32; unit_weapon_cooldowns (U,) seconds per unit, allies first;
+    map_size the map's side; n_unit_types the number of unit types. Returns a new (N, 12·U) float32.
+    """
+    cooldowns = np.asarray(unit_weapon_cooldowns, np.float32)  # (U,)
+    u = cooldowns.size
+    n_features = 4 + n_unit_types
+    out = np.array(world_state, np.float32, copy=True)
+    units = out[:, : n_features * u].reshape(out.shape[0], u, n_features)  # (N, U, 10), a view
+    units[:, :, 1:3] /= np.float32(map_size)
+    units[:, :, 3] = np.clip(units[:, :, 3] / cooldowns, 0.0, 1.0)
+    out[:, n_features * u + u:] /= np.float32(n_unit_types - 1)  # (N, U): the type indices
+    return out
 
 
 def _check_map(map_name: object) -> str:
@@ -47,11 +79,13 @@ class SmaxVecEnv:
         n_envs: N >= 1.
         reward_scale: the team reward is SMAX's ally reward times this (finite, > 0; 1: SMAX's
             own scale, a return of at most 2).
+        state: one of :data:`STATES`: "smac" (default, :func:`smac_scaled_state`) or
+            "world_state" (jaxmarl's, positions in map units).
 
     ``reset(seeds)``: episode e is jaxmarl's episode of ``jax.random.PRNGKey(seeds.env[e])`` (the
     heuristic enemy draws from that same stream, as in jaxmarl; the opponent and sticky seeds are
     unused). ``observe()``: obs (N, n_allies, obs_dim) float32, state (N, 12·U) float32 (the world
-    state), avail (N, n_allies, n_enemies + 5) bool. ``step(actions)``: (N, n_allies) int64, each
+    state, scaled as ``state`` says), avail (N, n_allies, n_enemies + 5) bool. ``step(actions)``: (N, n_allies) int64, each
     available to its ally (ValueError otherwise); an episode that has ended ignores its actions.
     ``battle_won`` (N,) bool: the allies won the battle of the episode so far (every enemy dead,
     an ally alive).
@@ -59,8 +93,11 @@ class SmaxVecEnv:
 
     can_continue = False
 
-    def __init__(self, map_name: str, n_envs: int, *, reward_scale: float = 1.0):
+    def __init__(self, map_name: str, n_envs: int, *, reward_scale: float = 1.0, state: str = "smac"):
         self.map_name = _check_map(map_name)
+        if state not in STATES:
+            raise ValueError(f"state: expected one of {', '.join(STATES)}, got {state!r}")
+        self.state_kind = state
         if isinstance(n_envs, bool) or not isinstance(n_envs, numbers.Integral) or n_envs < 1:
             raise ValueError(f"n_envs: expected an int >= 1, got {n_envs!r}")
         if (isinstance(reward_scale, bool) or not isinstance(reward_scale, numbers.Real)
@@ -85,6 +122,9 @@ class SmaxVecEnv:
 
     def observe(self) -> Observation:
         obs, state, avail = self._batch.observe()
+        if self.state_kind == "smac":
+            b = self._batch
+            state = smac_scaled_state(state, b.unit_weapon_cooldowns, b.map_size, b.n_unit_types)
         return Observation(obs, state, avail)
 
     def step(self, actions: np.ndarray) -> StepResult:
@@ -109,7 +149,7 @@ def make_smax_team_env(options, n_envs: int, *, horizon: Optional[int], sticky_p
         raise ValueError(f"horizon: SMAX episodes cannot run past their limit, got horizon={horizon}")
     if sticky_prob:
         raise ValueError(f"sticky_prob: the smax suite has no sticky actions, got {sticky_prob}")
-    return SmaxVecEnv(options.env, n_envs, reward_scale=options.reward_scale)
+    return SmaxVecEnv(options.env, n_envs, reward_scale=options.reward_scale, state=options.smax_state)
 
 
 def replay(map_name: str, seed: int, actions: np.ndarray, *, check_avail: bool = False) -> dict:

@@ -69,6 +69,19 @@ impl SmaxBatch {
     fn unit_types(&self) -> Vec<u8> {
         self.inner.scenario.unit_types.clone()
     }
+    /// Each unit's weapon cooldown in seconds (its type's), allies first.
+    #[getter]
+    fn unit_weapon_cooldowns(&self) -> Vec<f32> {
+        self.inner.scenario.unit_types.iter().map(|&t| smax::weapon_cooldown(t as usize)).collect()
+    }
+    #[getter]
+    fn map_size(&self) -> f32 {
+        smax::MAP_SIZE
+    }
+    #[getter]
+    fn n_unit_types(&self) -> usize {
+        smax::UNIT_TYPES
+    }
 
     /// Starts one episode per env from seeds (N,) int64 in [0, 2**32 - 1]; with mask (N,) bool,
     /// only the envs where it is true (the others keep their battles).
