@@ -16,7 +16,10 @@ after every 25th step (both sides pay their resets):
             transcription (``physics="numpy"``, bit-identical) at the same N.
 
 Reported: median time per call, environment steps per second (N / time per call) and the ratio of
-that to mpe2's steps per second (the issue's figure: >= 50x at N = 64). Writes bench/env_speed.json.
+that to mpe2's steps per second (the goal: >= 50x at N = 64). Writes bench/env_speed.json.
+
+SMAX against jaxmarl is bench/env_speed_smax.py (``make bench-smax``): it needs jax and jaxmarl,
+which live in their own environment (the smax-record extra), never in the one this script runs in.
 """
 
 from __future__ import annotations
