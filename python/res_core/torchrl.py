@@ -138,7 +138,7 @@ class RESQMixerLoss(QMixerLoss):
             raise TypeError(f"mixer_network: target='res' needs a TorchRL Mixer (torchrl.modules.models.multiagent) inside "
                             f"the TensorDictModule, got {type(self.mixer_network.module).__name__}")
         self.res_beta, self.res_lambda, self.double_q, self.target, self.fused = res_beta, float(res_lambda), double_q, target, fused
-        self._recurrent()  # refuses the recurrent networks it does not handle
+        self._is_recurrent = self._recurrent()  # refuses the recurrent networks it does not handle
         # A second mixer object for the target parameters, so that res_core sees both mixers at once.
         self.__dict__["_target_mixer"] = copy.deepcopy(self.mixer_network)
         self.last_target_info: Optional[compat.TargetInfo] = None
@@ -167,7 +167,7 @@ class RESQMixerLoss(QMixerLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.clone(False)
         action = tensordict.get(self.tensor_keys.action)
-        if self._recurrent():
+        if self._is_recurrent:
             q_tot, select_q, target_q = self._sequence_passes(td, tensordict.get("next"), action)
         else:
             q_tot = self._q_tot(td, action)  # (*B), with grad
@@ -411,16 +411,13 @@ class EpisodeReturns:
 
     def __init__(self, gamma: float, *, reward_key: NestedKey = ("next", "reward"), done_key: NestedKey = ("next", "done"),
                  return_key: NestedKey = "discounted_return"):
-        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma: expected a float in [0, 1], got {gamma!r}")
+        _check_gamma(gamma)
         self.gamma, self.reward_key, self.done_key, self.return_key = float(gamma), reward_key, done_key, return_key
         self._pending: Optional[TensorDictBase] = None  # (n_envs, P): the last P frames of each env
         self._start: Optional[torch.Tensor] = None  # (n_envs,) long: env e's running episode starts at column start[e]
 
     def __call__(self, frames: TensorDictBase) -> TensorDictBase:
-        if not isinstance(frames, TensorDictBase) or frames.batch_dims != 2:
-            got = tuple(frames.batch_size) if isinstance(frames, TensorDictBase) else type(frames).__name__
-            raise ValueError(f"frames: expected a TensorDict of batch size (n_envs, T), got {got}")
+        _check_frames(frames)
         n_envs, t = frames.batch_size
         if self._pending is not None and self._pending.batch_size[0] != n_envs:
             raise ValueError(f"frames: {n_envs} envs, but the pending episodes are of {self._pending.batch_size[0]}")
@@ -432,7 +429,7 @@ class EpisodeReturns:
         done = joined.get(self.done_key).reshape(n_envs, width).bool()  # (n_envs, P + T)
         returns = _backward_returns(reward.reshape(n_envs, width), done, self.gamma)  # (n_envs, P + T)
         columns = torch.arange(width)
-        last_end = torch.where(done, columns, -1).max(dim=1).values  # (n_envs,), -1: no episode ended
+        last_end = _last_end(done)  # (n_envs,), -1: no episode ended
         released = (columns >= start.unsqueeze(1)) & (columns <= last_end.unsqueeze(1))  # (n_envs, P + T)
         joined.set(self.return_key, returns.reshape(reward.shape).to(reward.dtype))
         out = joined[released]  # (M,), env-major
@@ -509,21 +506,34 @@ def sequence_returns(frames: TensorDictBase, gamma: float, *, reward_key: Nested
         reward_key, done_key: r_t and the episode end, (n_envs, T[, 1]).
         return_key, known_key: where R_t and known_t go, shaped as the reward.
     """
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"gamma: expected a float in [0, 1], got {gamma!r}")
-    if not isinstance(frames, TensorDictBase) or frames.batch_dims != 2:
-        got = tuple(frames.batch_size) if isinstance(frames, TensorDictBase) else type(frames).__name__
-        raise ValueError(f"frames: expected a TensorDict of batch size (n_envs, T), got {got}")
+    _check_gamma(gamma)
+    _check_frames(frames)
     n_envs, width = frames.batch_size
     reward = frames.get(reward_key)
     done = frames.get(done_key).reshape(n_envs, width).bool()  # (n_envs, T)
     columns = torch.arange(width)
-    last_end = torch.where(done, columns, -1).max(dim=1).values  # (n_envs,)
+    last_end = _last_end(done)  # (n_envs,)
     known = columns <= last_end.unsqueeze(1)  # (n_envs, T)
     returns = _backward_returns(reward.reshape(n_envs, width), done, float(gamma)).masked_fill(~known, 0.0)
     frames.set(return_key, returns.reshape(reward.shape).to(reward.dtype))
     frames.set(known_key, known.reshape(reward.shape))
     return frames
+
+
+def _check_gamma(gamma: object) -> None:
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma: expected a float in [0, 1], got {gamma!r}")
+
+
+def _check_frames(frames: object) -> None:
+    if not isinstance(frames, TensorDictBase) or frames.batch_dims != 2:
+        got = tuple(frames.batch_size) if isinstance(frames, TensorDictBase) else type(frames).__name__
+        raise ValueError(f"frames: expected a TensorDict of batch size (n_envs, T), got {got}")
+
+
+def _last_end(done: torch.Tensor) -> torch.Tensor:
+    """(n_envs,) long: the column of each row's last episode end in done (n_envs, W) bool, -1 if none."""
+    return torch.where(done, torch.arange(done.shape[1]), -1).max(dim=1).values
 
 
 def _backward_returns(reward: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:

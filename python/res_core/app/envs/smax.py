@@ -107,6 +107,8 @@ class SmaxVecEnv:
         self.n_envs = int(n_envs)
         self._batch = _core.SmaxBatch(self.map_name, self.n_envs)
         b = self._batch
+        # smac_scaled_state's constants, read once: each getter builds a new list
+        self._state_scale = (np.asarray(b.unit_weapon_cooldowns, np.float32), b.map_size, b.n_unit_types)
         self.info = EnvInfo(n_agents=b.n_allies, n_actions=b.n_actions, obs_dim=b.obs_dim, state_dim=b.state_dim,
                             episode_limit=b.episode_limit)
         self.battle_won = np.zeros(self.n_envs, np.bool_)
@@ -123,8 +125,7 @@ class SmaxVecEnv:
     def observe(self) -> Observation:
         obs, state, avail = self._batch.observe()
         if self.state_kind == "smac":
-            b = self._batch
-            state = smac_scaled_state(state, b.unit_weapon_cooldowns, b.map_size, b.n_unit_types)
+            state = smac_scaled_state(state, *self._state_scale)
         return Observation(obs, state, avail)
 
     def step(self, actions: np.ndarray) -> StepResult:
