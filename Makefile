@@ -33,9 +33,11 @@ develop: $(UV)
 
 # The TorchRL / BenchMARL integration tests (tests/test_*torchrl*.py, tests/test_benchmarl.py) need the
 # extras torchrl and benchmarl in SYNC's install; without them those tests skip.
+# cargo fmt --check: rustfmt ships in rustup's default profile, and unformatted Rust had crept in.
 # The docs build without --quiet: with mkdocs 1.6 --quiet drops the warnings, so --strict never
 # saw a broken link (tests/test_docs_build.py builds a copy with one and expects the failure).
 test: develop
+	cargo fmt --check
 	cargo test -q -p res_core_kernels
 	$(BIN)/python -m pytest -q
 	$(BIN)/mkdocs build --strict --site-dir site

@@ -217,7 +217,8 @@ mod tests {
     #[test]
     fn matches_the_equations_in_f64_and_f32() {
         // under Miri (a thousand times slower) only the small shapes
-        let cases: &[(usize, usize, usize, usize)] = if cfg!(miri) { &[(1, 1, 1, 1), (7, 3, 9, 4)] } else { &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] };
+        let cases: &[(usize, usize, usize, usize)] =
+            if cfg!(miri) { &[(1, 1, 1, 1), (7, 3, 9, 4)] } else { &[(1, 1, 1, 1), (24, 24, 64, 5), (7, 3, 9, 4), (70, 40, 16, 13)] };
         for &(m, i, h, k) in cases {
             let d = DrqnDims::new(m, i, h, k).unwrap();
             let w = params(d, 3);

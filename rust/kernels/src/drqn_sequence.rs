@@ -477,7 +477,10 @@ mod tests {
     }
 
     #[test]
-    #[cfg_attr(miri, ignore = "did not finish in 75 s under Miri (a forward per finite difference); gru::tests::backward_matches_finite_differences runs the recurrence's backward there")]
+    #[cfg_attr(
+        miri,
+        ignore = "did not finish in 75 s under Miri (a forward per finite difference); gru::tests::backward_matches_finite_differences runs the recurrence's backward there"
+    )]
     fn backward_is_the_gradient_of_the_equations() {
         // central differences of the f64 reference forward, for every parameter entry, h0 and x
         // two blocks (smaller sequences under Miri)
@@ -525,7 +528,10 @@ mod tests {
     }
 
     #[test]
-    #[cfg_attr(miri, ignore = "did not finish in 75 s under Miri; forward_matches_the_equations_with_and_without_saving runs two tasks on the pool there")]
+    #[cfg_attr(
+        miri,
+        ignore = "did not finish in 75 s under Miri; forward_matches_the_equations_with_and_without_saving runs two tasks on the pool there"
+    )]
     fn same_bits_on_any_thread_count_and_without_dx() {
         // four blocks (three of smaller sequences under Miri)
         let d = if cfg!(miri) { DrqnSequenceDims::new(65, 2, 3, 4, 2) } else { DrqnSequenceDims::new(100, 5, 6, 8, 4) }.unwrap();

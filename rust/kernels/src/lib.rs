@@ -19,8 +19,8 @@ pub mod real;
 #[cfg(test)]
 mod regressions;
 pub mod returns;
-pub mod smax;
 mod scratch;
+pub mod smax;
 pub mod softmax;
 pub mod subspace;
 pub mod tasks;

@@ -881,13 +881,19 @@ mod tests {
     }
 
     #[test]
-    #[cfg_attr(miri, ignore = "did not finish in 20 min under Miri; infinite_greedy_utilities_are_computed_from_the_joint_action runs both layouts and lane widths there")]
+    #[cfg_attr(
+        miri,
+        ignore = "did not finish in 20 min under Miri; infinite_greedy_utilities_are_computed_from_the_joint_action runs both layouts and lane widths there"
+    )]
     fn both_layouts_match_the_plain_computation() {
         // K = 5 (8 lanes), K = 16 and K = 20 (16 lanes, one partial block); E = 32 (the
         // constant-size path), E = 20 and E = 7 (the general path, partial lanes)
         // under Miri one case of each layout and lane width (it is a thousand times slower)
-        let cases: &[(usize, usize, usize)] =
-            if cfg!(miri) { &[(3, 5, 32), (2, 13, 7), (1, 1, 1)] } else { &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)] };
+        let cases: &[(usize, usize, usize)] = if cfg!(miri) {
+            &[(3, 5, 32), (2, 13, 7), (1, 1, 1)]
+        } else {
+            &[(3, 5, 32), (10, 16, 32), (4, 20, 20), (2, 13, 7), (3, 5, 20), (1, 1, 1)]
+        };
         for &(n, k, e) in cases {
             let s = if cfg!(miri) { 65 } else { 70 }; // more than one task
             let q: Vec<f64> = noise(1, s * n * k).iter().map(|x| 3.0 * x).collect();
@@ -961,7 +967,10 @@ mod tests {
     }
 
     #[test]
-    #[cfg_attr(miri, ignore = "did not finish in 75 s under Miri; tasks::tests run the same task split on the pool, shared and on the calling thread there")]
+    #[cfg_attr(
+        miri,
+        ignore = "did not finish in 75 s under Miri; tasks::tests run the same task split on the pool, shared and on the calling thread there"
+    )]
     fn same_bits_on_any_thread_count_and_nan_stays_in_its_state() {
         // still three tasks under Miri, of smaller states
         let (s, n, k, e) = if cfg!(miri) { (130, 3, 5, 32) } else { (300, 10, 16, 32) };

@@ -42,7 +42,16 @@ fn subspace_dims_built_without_new() {
     refused(vdn_subspace_target::<f64>(&[], &[], Some(&[]), dims, 1.0, false, &mut [0.0], &mut [0]));
     // (these two refused such dims before, through other checks; now through Dims::checked)
     refused(subspace_mask(&[0], Some(&[]), dims, false, &mut []));
-    refused(full_space_target::<f64>(&[], &[], QMixWeights { w1: &[], b1: &[], w2: &[], b2: &[0.0], embed: 1 }, QMixWeights { w1: &[], b1: &[], w2: &[], b2: &[0.0], embed: 1 }, dims, 1.0, 16, &mut [0.0]));
+    refused(full_space_target::<f64>(
+        &[],
+        &[],
+        QMixWeights { w1: &[], b1: &[], w2: &[], b2: &[0.0], embed: 1 },
+        QMixWeights { w1: &[], b1: &[], w2: &[], b2: &[0.0], embed: 1 },
+        dims,
+        1.0,
+        16,
+        &mut [0.0],
+    ));
 }
 
 #[test]

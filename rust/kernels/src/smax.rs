@@ -217,7 +217,8 @@ impl World {
         let u = sc.units();
         let pos = (0..u)
             .map(|i| {
-                let (noise_key, row, x0) = if i < sc.allies { (ally_key, i, MAP_SIZE / 4.0) } else { (enemy_key, i - sc.allies, MAP_SIZE / 4.0 * 3.0) };
+                let (noise_key, row, x0) =
+                    if i < sc.allies { (ally_key, i, MAP_SIZE / 4.0) } else { (enemy_key, i - sc.allies, MAP_SIZE / 4.0 * 3.0) };
                 let noise = |c: usize| jax_random::uniform(noise_key, (2 * row + c) as u64, -2.0, 2.0);
                 [x0 + noise(0), MAP_SIZE / 2.0 + noise(1)]
             })
@@ -295,10 +296,18 @@ impl World {
     /// every other unit in index order; for an enemy the others in reverse (its team first).
     fn slot_unit(sc: &Scenario, i: usize, j: usize) -> usize {
         if i < sc.allies {
-            if j < i { j } else { j + 1 }
+            if j < i {
+                j
+            } else {
+                j + 1
+            }
         } else {
             let r = sc.units() - 1 - j;
-            if r > i { r } else { r - 1 }
+            if r > i {
+                r
+            } else {
+                r - 1
+            }
         }
     }
 
@@ -730,12 +739,8 @@ impl SmaxBatch {
         check_len("won", out.won.len(), n)?;
         let sc = &self.scenario;
         let na = sc.allies;
-        let items: Vec<_> = self
-            .worlds
-            .chunks_mut(ENVS_PER_TASK)
-            .zip(self.scratch.iter_mut())
-            .zip(actions.chunks(ENVS_PER_TASK * na))
-            .collect();
+        let items: Vec<_> =
+            self.worlds.chunks_mut(ENVS_PER_TASK).zip(self.scratch.iter_mut()).zip(actions.chunks(ENVS_PER_TASK * na)).collect();
         let outcomes = for_each_item_set(items, |_, ((worlds, scratch), actions)| {
             let step = |(w, a): (&mut World, &[i64])| {
                 if w.done {
@@ -771,7 +776,9 @@ impl SmaxBatch {
             .zip(out.avail.chunks_mut(ENVS_PER_TASK * na * k))
             .collect();
         for_each_item_set(items, |_, (((worlds, obs), state), avail)| {
-            for (((w, obs), state), avail) in worlds.iter().zip(obs.chunks_exact_mut(na * d)).zip(state.chunks_exact_mut(s)).zip(avail.chunks_exact_mut(na * k)) {
+            for (((w, obs), state), avail) in
+                worlds.iter().zip(obs.chunks_exact_mut(na * d)).zip(state.chunks_exact_mut(s)).zip(avail.chunks_exact_mut(na * k))
+            {
                 for i in 0..na {
                     w.observe(sc, i, &mut obs[i * d..(i + 1) * d]);
                     w.avail(sc, i, &mut avail[i * k..(i + 1) * k]);
