@@ -62,4 +62,10 @@ def test_the_summary_reads_benchmarl_s_own_evaluation_log(tmp_path):
     assert summary.collect(tmp_path) == {}
     (run_dir / "done.json").write_text(json.dumps({"max_n_frames": 60}))
     (collected,) = summary.collect(tmp_path)["res_qmix"].values()
-    np.testing.assert_array_equal(collected[1], returns)
+    np.testing.assert_array_equal(collected.eval_return, returns)
+    # Q_tot comes per iteration, at the frames each iteration ends on.
+    np.testing.assert_array_equal(collected.iter_frames, [20, 40, 60])
+    assert collected.q_tot.shape == (3,) and np.isfinite(collected.q_tot).all()
+    # By fifth of 60 frames, [0, 12), [12, 24), ...: the evaluation at 20 frames is the second's.
+    assert summary.fifth_mean(frames, returns, 12, 24) == returns[0]
+    assert np.isnan(summary.fifth_mean(frames, returns, 0, 12))

@@ -6,10 +6,11 @@
 
 Each run directory (TASK-ARM-sSEED) holds BenchMARL's json log: per evaluation, the frames
 collected so far and the 10 evaluation episodes' returns (the mean over agents of each agent's
-episode reward, BenchMARL's "return"). Per run: the mean return of each evaluation. Per arm: the
-mean over seeds with a 95 % t-interval; RES-QMIX − QMIX with Welch's interval, in the Claims
-format of res-report (res_core.app.report.claims). Writes RESULTS.md and returns.png beside
-this script (or --out).
+episode reward, BenchMARL's "return"), and the csv scalars, among them the loss's mean Q_tot per
+iteration. Per run and fifth of the run (res-report's windows): the mean evaluation return and the
+mean Q_tot. Per arm: the mean over seeds with a 95 % t-interval; RES-QMIX − QMIX with Welch's
+interval, in the Claims format of res-report (res_core.app.report.claims). Writes RESULTS.md and
+returns.png beside this script (or --out).
 """
 from __future__ import annotations
 
@@ -19,19 +20,29 @@ import re
 import shutil
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from res_core.app.report import mean_ci
 from res_core.app.report.claims import HEADER, every_pair, one_arm
+from res_core.app.report.fifths import fifth_bounds
 
 HERE = Path(__file__).resolve().parent
 RUN_NAME = re.compile(r"^(?P<task>[a-z_]+)-(?P<arm>[a-z_]+)-s(?P<seed>\d+)$")
 ARM_LABELS = {"qmix": "QMIX (double-Q)", "res_qmix": "RES-QMIX"}
 
 
+class Run(NamedTuple):
+    """One finished run's curves."""
+    eval_frames: np.ndarray   # (E,) int64: frames collected at each evaluation
+    eval_return: np.ndarray   # (E,) float64: mean return of that evaluation's episodes
+    iter_frames: np.ndarray   # (I,) int64: frames collected at the end of each iteration
+    q_tot: np.ndarray         # (I,) float64: the loss's mean Q_tot(s, u) over that iteration's batches
+
+
 def read_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(frames (E,), mean evaluation return (E,)) of one run, from its json log."""
+    """(frames (E,), mean evaluation return (E,)) of one run, from its marl-eval json log."""
     logs = sorted(run_dir.glob("*/*.json")) or sorted(run_dir.glob("resqmix*.json"))
     if len(logs) != 1:
         raise SystemExit(f"{run_dir}: expected one BenchMARL json log, found {len(logs)}")
@@ -46,30 +57,49 @@ def read_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     return frames, returns
 
 
-def collect(root: Path) -> dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]:
-    """{arm: {seed: (frames, returns)}} of the run directories under ``root``."""
-    arms: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+def read_scalar(run_dir: Path, pattern: str) -> np.ndarray:
+    """(I,) float64: one csv scalar of BenchMARL's csv logger ("iteration,value" rows), by iteration."""
+    (csv,) = sorted(run_dir.glob(f"**/scalars/{pattern}.csv"))
+    rows = np.loadtxt(csv, delimiter=",", ndmin=2)  # (I, 2)
+    return rows[np.argsort(rows[:, 0], kind="stable"), 1]
+
+
+def load_run(run_dir: Path) -> Run:
+    """A run's evaluation returns (json log) and Q_tot per iteration (the loss's csv scalar)."""
+    frames, returns = read_run(run_dir)
+    return Run(frames, returns, read_scalar(run_dir, "counters_total_frames").astype(np.int64),
+               read_scalar(run_dir, "train_*_q_tot_mean"))
+
+
+def collect(root: Path) -> dict[str, dict[int, Run]]:
+    """{arm: {seed: Run}} of the finished run directories under ``root``."""
+    arms: dict[str, dict[int, Run]] = {}
     for run_dir in sorted(p for p in root.iterdir() if p.is_dir() and RUN_NAME.match(p.name)):
         m = RUN_NAME.match(run_dir.name)
         if not (run_dir / "done.json").exists():
             print(f"{run_dir.name}: not finished, left out")
             continue
-        arms.setdefault(m["arm"], {})[int(m["seed"])] = read_run(run_dir)
+        arms.setdefault(m["arm"], {})[int(m["seed"])] = load_run(run_dir)
     return arms
 
 
 def copy_logs(root: Path, dest: Path) -> None:
-    """The json log and the scalar csv files of every run, without configs, videos or checkpoints."""
+    """The json log and the scalar csv files of every finished run, without configs, videos or
+    checkpoints."""
     for run_dir in sorted(p for p in root.iterdir() if p.is_dir() and RUN_NAME.match(p.name)):
+        if not (run_dir / "done.json").exists():
+            continue
         for src in [*run_dir.glob("*/*.json"), *run_dir.glob("**/scalars/*.csv"), run_dir / "code.json", run_dir / "done.json"]:
             out = dest / run_dir.name / (src.name if src.suffix == ".json" else f"scalars/{src.name}")
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, out)
 
 
-def window_values(runs: dict[int, tuple[np.ndarray, np.ndarray]], last: int) -> dict[int, float]:
-    """{seed: mean of the last ``last`` evaluations' returns}."""
-    return {seed: float(ret[-last:].mean()) for seed, (_, ret) in runs.items() if ret.size}
+def fifth_mean(frames: np.ndarray, curve: np.ndarray, lo: float, hi: float) -> float:
+    """The mean of ``curve`` (X,) over its points whose ``frames`` (X,) lie in [lo, hi), the
+    windows of res-report's fifths (the last one holds the run's end)."""
+    inside = (frames >= lo) & (frames < hi)
+    return float(curve[inside].mean()) if inside.any() else float("nan")
 
 
 def header_lines(root: Path, arms) -> list[str]:
@@ -83,31 +113,39 @@ def header_lines(root: Path, arms) -> list[str]:
     commits = sorted({json.loads((root / d / "code.json").read_text()).get("commit", "?")
                       for d in (p.name for p in root.iterdir() if RUN_NAME.match(p.name))
                       if (root / d / "code.json").exists()})
-    lengths = sorted({int(f[-1]) for runs in arms.values() for f, _ in runs.values()})
+    lengths = sorted({int(r.eval_frames[-1]) for runs in arms.values() for r in runs.values()})
     runs = ", ".join(f"{ARM_LABELS.get(a, a)} seeds {sorted(r)}" for a, r in sorted(arms.items()))
     return ["# BenchMARL on VMAS: RES-QMIX against QMIX (double-Q)", "",
             f"Generated by `python docs/results/benchmarl/summary.py {shown}` from the runs' json logs. "
             f"Runs: {runs}; last evaluation at {lengths} frames; code {', '.join(commits) or 'unknown'}.", ""]
 
 
-def figure(arms, out: Path) -> None:
+def _band(ax, x: np.ndarray, values: np.ndarray, label: str) -> None:
+    """Mean over seeds of values (seeds, X) with its 95 % t-interval."""
+    stats = [mean_ci(values[:, i]) for i in range(values.shape[1])]
+    mean = np.array([m for m, _, _ in stats])
+    half = np.nan_to_num(np.array([h for _, h, _ in stats]))
+    ax.plot(x, mean, label=label)
+    ax.fill_between(x, mean - half, mean + half, alpha=0.2)
+
+
+def figure(arms: dict[str, dict[int, Run]], out: Path) -> None:
+    """returns.png: the evaluation return and the training Q_tot against frames, per arm."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax_ret, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
     for arm, runs in sorted(arms.items()):
-        length = min(f.size for f, _ in runs.values())
-        frames = next(iter(runs.values()))[0][:length]
-        values = np.stack([r[:length] for _, r in runs.values()])  # (seeds, E)
-        stats = [mean_ci(values[:, e]) for e in range(length)]
-        mean = np.array([m for m, _, _ in stats])
-        half = np.nan_to_num(np.array([h for _, h, _ in stats]))
-        ax.plot(frames, mean, label=f"{ARM_LABELS.get(arm, arm)} (n={values.shape[0]})")
-        ax.fill_between(frames, mean - half, mean + half, alpha=0.2)
-    ax.set_xlabel("frames")
-    ax.set_ylabel("evaluation return (mean of 10 episodes)")
-    ax.legend()
+        label = f"{ARM_LABELS.get(arm, arm)} (n={len(runs)})"
+        e = min(r.eval_frames.size for r in runs.values())
+        i = min(r.iter_frames.size for r in runs.values())
+        first = next(iter(runs.values()))
+        _band(ax_ret, first.eval_frames[:e], np.stack([r.eval_return[:e] for r in runs.values()]), label)
+        _band(ax_q, first.iter_frames[:i], np.stack([r.q_tot[:i] for r in runs.values()]), label)
+    ax_ret.set(xlabel="frames", ylabel="evaluation return (mean of 10 episodes)")
+    ax_q.set(xlabel="frames", ylabel="mean Q_tot(s, u) of the training batches")
+    ax_ret.legend()
     fig.tight_layout()
     fig.savefig(out, dpi=120)
 
@@ -116,7 +154,6 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", type=Path, help="the runs' directory (run.py --out) or the committed logs")
     p.add_argument("--copy-logs", type=Path, help="copy the runs' logs here first, then summarize the copy")
-    p.add_argument("--last", type=int, default=3, help="evaluations averaged for the final value (default 3)")
     p.add_argument("--out", type=Path, default=HERE)
     args = p.parse_args(argv)
     root = args.root
@@ -127,16 +164,18 @@ def main(argv=None) -> int:
     if not arms:
         print(f"{root}: no finished run")
         return 2
-    lines = header_lines(root, arms) + ["![evaluation return](returns.png)", "", "## Claims", "", *HEADER]
-    first_frames = sorted({int(f[0]) for runs in arms.values() for f, _ in runs.values()})
-    first = {arm: {s: float(r[0]) for s, (_, r) in runs.items() if r.size} for arm, runs in arms.items()}
-    final = {arm: window_values(runs, args.last) for arm, runs in arms.items()}
-    labelled = lambda d: {ARM_LABELS.get(a, a): v for a, v in sorted(d.items())}  # noqa: E731
-    for arm, values in labelled(first).items():
-        lines.append(one_arm("evaluation return", arm, f"first evaluation ({', '.join(map(str, first_frames))} frames)", values))
-    for arm, values in labelled(final).items():
-        lines.append(one_arm("evaluation return", arm, f"last {args.last} evaluations", values))
-    lines += every_pair("evaluation return", f"last {args.last} evaluations", labelled(final))
+    t_max = max(int(r.eval_frames[-1]) for runs in arms.values() for r in runs.values())
+    lines = header_lines(root, arms) + ["![evaluation return and Q_tot](returns.png)", "", "## Claims", "",
+                                        "By fifth of the run's frames; each run's mean over the evaluations (or, for Q_tot, "
+                                        "the iterations) that end in it.", "", *HEADER]
+    for quantity, frames_of, curve_of in (("evaluation return", lambda r: r.eval_frames, lambda r: r.eval_return),
+                                          ("Q_tot (training batches)", lambda r: r.iter_frames, lambda r: r.q_tot)):
+        for lo, hi in fifth_bounds(t_max):
+            window = f"frames {lo / 1e3:g}k–{min(hi, t_max) / 1e3:g}k"
+            values = {ARM_LABELS.get(arm, arm): {s: fifth_mean(frames_of(r), curve_of(r), lo, hi) for s, r in runs.items()}
+                      for arm, runs in sorted(arms.items())}
+            lines += [one_arm(quantity, arm, window, v) for arm, v in values.items()]
+            lines += every_pair(quantity, window, values)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "RESULTS.md").write_text("\n".join(lines) + "\n")
     figure(arms, args.out / "returns.png")
