@@ -2,10 +2,11 @@
 and every verdict word beside it agrees with its interval (and, for "in every seed", with the
 per-seed values of a generated Claims list).
 
-The summaries: README.md, docs/results.md, docs/results/paper/README.md and every NOTES.md under
-docs/results. The generated files: each REPORT.md without the notes it copies (``res-report``),
-each ``res-analyze --out`` table (softmax.md, continuation.md, horizon.md), each docs script's
-committed output (``by_beta.py`` -> ``by_beta.md``), and two tables measured by hand
+The summaries: README.md, docs/results.md, docs/results/paper/README.md, docs/benchmarl.md and
+every NOTES.md under docs/results. The generated files: each REPORT.md without the notes it copies
+(``res-report``), each ``res-analyze --out`` table (softmax.md, continuation.md, horizon.md), each
+docs script's committed output (``by_beta.py`` -> ``by_beta.md``, ``summary.py`` -> its
+RESULTS.md), and two tables measured by hand
 (MEASURED_TABLES). A quoted figure matches a generated one when both its mean and its half-width
 are the generated ones rounded to the quote's decimals (a quote with no sign matches either sign:
 "below by 117.49 ± 32.78").
@@ -38,7 +39,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 SUMMARIES = [ROOT / "README.md", ROOT / "docs" / "results.md", RESULTS / "paper" / "README.md",
-             *sorted(RESULTS.rglob("NOTES.md"))]
+             ROOT / "docs" / "benchmarl.md", *sorted(RESULTS.rglob("NOTES.md"))]
 ANALYSES = ("softmax.md", "continuation.md", "horizon.md")
 # Tables measured once by hand and kept as written (random teams' returns, ± a standard error, and
 # single default runs): not generated, but the only record of those measurements.
@@ -127,6 +128,8 @@ def generated_texts() -> dict[Path, str]:
     # every committed script output, the paper scripts' and any other (docs/results/pursuit/random_team.md)
     out.update({py.with_suffix(".md"): py.with_suffix(".md").read_text() for py in sorted(RESULTS.rglob("*.py"))
                 if py.with_suffix(".md").exists()})
+    # summary scripts that write a RESULTS.md beside themselves (docs/results/benchmarl/summary.py)
+    out.update({p: p.read_text() for p in sorted(RESULTS.rglob("RESULTS.md"))})
     out.update({p: p.read_text() for p in MEASURED_TABLES})
     return out
 
