@@ -90,6 +90,25 @@ def test_without_ray_says_how_to_install(monkeypatch, tmp_path, capsys):
     assert "pip install res_core[sweep]" in capsys.readouterr().err
 
 
+def test_ray_that_does_not_start_is_one_line_and_touches_no_run(monkeypatch, tmp_path, capsys):
+    class RayThatTimesOut:
+        @staticmethod
+        def is_initialized():
+            return False
+
+        @staticmethod
+        def init(**kwargs):
+            raise Exception("The current node timed out during startup. This could happen because\nmore")
+
+    monkeypatch.setattr(sweep, "_import_ray", lambda: RayThatTimesOut)
+    rc = res_sweep_main(sweep_argv(tmp_path / "s"))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1
+    assert err == ["res-sweep: Ray did not start: The current node timed out during startup. This could happen "
+                   "because; no run was started, run the same command again to resume"]
+    assert not any(p.is_dir() for p in (tmp_path / "s").iterdir())
+
+
 def test_dry_run_lists_the_commands(tmp_path, capsys):
     assert res_sweep_main(sweep_argv(tmp_path / "s") + ["--dry-run"]) == 0
     out = capsys.readouterr().out.splitlines()

@@ -189,13 +189,27 @@ def res_sweep_main(argv: Optional[Sequence[str]] = None) -> int:
     return _run_on_ray(ray, records, args, extra, out)
 
 
-def _run_on_ray(ray, records: list[RunRecord], args, extra: list[str], out: Path) -> int:
-    started_ray = not ray.is_initialized()
-    if started_ray:
+def _start_ray(ray, args) -> str | None:
+    """Start or join Ray as ``args`` say; None, or why it did not start (one line)."""
+    try:
         if args.address:
             ray.init(address=args.address, log_to_driver=False)
         else:
             ray.init(num_cpus=args.num_cpus or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
+    except Exception as e:  # noqa: BLE001 - Ray raises bare Exception for a node that timed out
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        return f"Ray did not start{' at ' + args.address if args.address else ''}: {first}"
+    return None
+
+
+def _run_on_ray(ray, records: list[RunRecord], args, extra: list[str], out: Path) -> int:
+    started_ray = not ray.is_initialized()
+    if started_ray:
+        why = _start_ray(ray, args)
+        if why is not None:
+            # nothing ran: the runs' directories are as they were, so the same command resumes
+            print(f"res-sweep: {why}; no run was started, run the same command again to resume", file=sys.stderr)
+            return 1
     res = ray.cluster_resources()
     print(f"res-sweep: {len(records)} runs ({len(args.envs)} envs x {len(args.algos)} algos x {len(args.seeds)} seeds), "
           f"t_max {args.t_max}, {args.cpus_per_run:g} CPU per run, Ray with {res.get('CPU', 0):g} CPUs"
