@@ -58,7 +58,7 @@ record-smax: $(UV)
 	UV_PROJECT_ENVIRONMENT=$(abspath $(RECORD_VENV)) $(UV) sync --locked --no-install-project --extra smax-record --python $(PY)
 	$(RECORD_VENV)/bin/python tools/record_smax.py --out tests/data/smax
 
-# SMAX's raw speed against jaxmarl's jitted, vmapped SMAX (bench/env_speed_smax.py), both in one
+# SMAX's raw speed against jaxmarl's jitted, vmapped SMAX (bench/env_speed.py --suite smax), both in one
 # process: a venv of its own (.venv-smax-bench) from the lock with the smax-record extra (jaxmarl,
 # jax) and the project (its base dependencies resolve with jaxmarl's pins; the extra conflicts with
 # train's, so it never enters .venv). The extension is built with the `dist` profile, as for `make bench`
@@ -68,7 +68,7 @@ BENCH_SMAX_PROFILE ?= dist
 bench-smax: $(UV)
 	MATURIN_PEP517_ARGS="--profile $(BENCH_SMAX_PROFILE)" UV_PROJECT_ENVIRONMENT=$(abspath $(BENCH_SMAX_VENV)) \
 	  $(UV) sync --locked --no-dev --extra smax-record --python $(PY) --reinstall-package res-core
-	$(BENCH_SMAX_VENV)/bin/python bench/env_speed_smax.py
+	$(BENCH_SMAX_VENV)/bin/python bench/env_speed.py --suite smax
 
 # Mutation probes over the learner, the returns and the targets (tools/mutants.py); not part of make test.
 mutants: develop

@@ -162,8 +162,8 @@ def _dist_version(dist: str) -> Optional[str]:
 def machine_info() -> dict:
     """CPU model, cores and the versions the numbers depend on.
 
-    Imports neither torch nor res_core: a benchmark that did not import them (bench/env_speed_smax.py
-    loads res_core's extension alone) gets their installed versions, and no torch capability.
+    Imports neither torch nor res_core: a benchmark that did not import them (bench/env_speed.py --suite
+    smax loads res_core's extension alone) gets their installed versions, and no torch capability.
     """
     import numpy
 

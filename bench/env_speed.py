@@ -1,8 +1,11 @@
 #!/usr/bin/env python
-"""Raw environment speed: res_core.app.envs.paper.PaperVecEnv at N = 1, 8, 64 against mpe2 1.1.1.
+"""Raw environment speed, native against the reference implementation, N = 1, 8, 64, side by side.
 
-    python bench/env_speed.py            # all four tasks (~1-2 min)
-    python bench/env_speed.py --quick    # fewer rounds
+    python bench/env_speed.py                 # the paper's four tasks against mpe2 1.1.1 (~1-2 min)
+    python bench/env_speed.py --quick         # fewer rounds
+    make bench-smax                           # = bench/env_speed.py --suite smax in its own venv
+
+``--suite paper`` (the default) is res_core.app.envs.paper.PaperVecEnv against mpe2, below.
 
 For each task, in one process and interleaved (bench/_timing.time_row), one call is one env step
 with uniformly random actions of every agent (pre-drawn, so drawing costs nothing), and a reset
@@ -18,8 +21,11 @@ after every 25th step (both sides pay their resets):
 Reported: median time per call, environment steps per second (N / time per call) and the ratio of
 that to mpe2's steps per second (the goal: >= 50x at N = 64). Writes bench/env_speed.json.
 
-SMAX against jaxmarl is bench/env_speed_smax.py (``make bench-smax``): it needs jax and jaxmarl,
-which live in their own environment (the smax-record extra), never in the one this script runs in.
+``--suite smax`` is the native SMAX against JaxMARL 0.2.0's jitted, vmapped SMAX on 3m, 2s3z, 3s5z
+and 27m_vs_30m (bench/_env_speed_smax.py says what is timed; its own options follow ``--suite
+smax``). It needs jax and jaxmarl, which live in their own environment (the smax-record extra,
+``make bench-smax``), never in the one the paper suite runs in; it imports neither torch nor
+res_core's Python package, only the extension.
 """
 
 from __future__ import annotations
@@ -32,8 +38,6 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-
-from res_core.app.envs.paper import PaperVecEnv  # noqa: E402
 
 from _timing import fmt_ratio, fmt_time, machine_info, print_table, time_row, write_json  # noqa: E402
 
@@ -83,6 +87,8 @@ class PaperStepper:
     """One PaperVecEnv of N environments: each call is one batched step (reset after 25)."""
 
     def __init__(self, task: str, n_envs: int, seed: int = 0, physics: str = "native") -> None:
+        from res_core.app.envs.paper import PaperVecEnv  # here: --suite smax runs without torch
+
         self.env = PaperVecEnv(task, n_envs, physics=physics)
         self.n = n_envs
         self.episode = 0
@@ -100,12 +106,26 @@ class PaperStepper:
             self.env.reset(self.episode * self.n + np.arange(self.n))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    suite_parser = argparse.ArgumentParser(add_help=False)
+    suite_parser.add_argument("--suite", choices=("paper", "smax"), default="paper")
+    suite, rest = suite_parser.parse_known_args(argv)
+    if suite.suite == "smax":
+        import _env_speed_smax
+
+        _env_speed_smax.main(rest, prog="env_speed.py --suite smax")
+        return
+    bench_paper(rest)
+
+
+def bench_paper(argv: list[str]) -> None:
+    """The paper's tasks, PaperVecEnv at N = 1, 8, 64 against one mpe2 env; writes bench/env_speed.json."""
+    parser = argparse.ArgumentParser(prog="env_speed.py", description=__doc__.split("\n")[0])
+    parser.add_argument("--suite", choices=("paper", "smax"), default="paper", help="paper (this) or smax")
     parser.add_argument("--quick", action="store_true", help="fewer rounds")
     parser.add_argument("--tasks", nargs="*", default=list(MPE2_MODULE))
     parser.add_argument("--out", default=os.path.join(HERE, "env_speed.json"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rounds, budget = (5, 3.0) if args.quick else (15, 10.0)
     results = []
     table = []

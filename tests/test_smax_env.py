@@ -150,7 +150,7 @@ def test_bad_input_is_a_value_error_before_any_change():
 
 
 def test_a_masked_reset_restarts_only_those_battles():
-    """SmaxBatch.reset(seeds, mask) (the auto-reset of bench/env_speed_smax.py): N = 12 battles (shared
+    """SmaxBatch.reset(seeds, mask) (the auto-reset of bench/env_speed.py --suite smax): N = 12 battles (shared
     with the thread pool) play 6 random steps, those of the mask restart from new seeds, then all
     play on. Each restarted battle from there is the replay of its new seed and the actions after the
     reset; every other battle is the replay of its first seed and all its actions."""

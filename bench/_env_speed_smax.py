@@ -1,8 +1,10 @@
 #!/usr/bin/env python
 """Raw SMAX speed: res_core's native SMAX against JaxMARL 0.2.0's jitted, vmapped SMAX, N = 1, 8, 64.
 
-    make bench-smax                                   # its venv from the lock, then this script
-    .venv-smax-bench/bin/python bench/env_speed_smax.py [--quick] [--maps 3m 2s3z] [--n 1 8]
+The ``--suite smax`` half of bench/env_speed.py:
+
+    make bench-smax                                   # its venv from the lock, then the script
+    .venv-smax-bench/bin/python bench/env_speed.py --suite smax [--quick] [--maps 3m 2s3z] [--n 1 8]
 
 Needs jaxmarl and jax (the ``smax-record`` extra) and res_core's extension in one process;
 ``make bench-smax`` syncs .venv-smax-bench from the committed lock with that extra and the project
@@ -66,10 +68,10 @@ def load_core():
         return sys.modules["res_core._core"]
     spec = importlib.util.find_spec("res_core")  # finds the package, does not import it
     if spec is None or not spec.submodule_search_locations:
-        raise SystemExit("env_speed_smax: res_core is not installed (make bench-smax installs it)")
+        raise SystemExit("env_speed --suite smax: res_core is not installed (make bench-smax installs it)")
     paths = [p for d in spec.submodule_search_locations for p in glob.glob(os.path.join(d, "_core*.so"))]
     if not paths:
-        raise SystemExit("env_speed_smax: res_core's extension res_core/_core*.so is not built")
+        raise SystemExit("env_speed --suite smax: res_core's extension res_core/_core*.so is not built")
     loader = importlib.machinery.ExtensionFileLoader("res_core._core", paths[0])
     core_spec = importlib.util.spec_from_file_location("res_core._core", paths[0], loader=loader)
     core = importlib.util.module_from_spec(core_spec)
@@ -197,13 +199,13 @@ def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: f
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None, prog: str | None = None) -> None:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer rounds")
     parser.add_argument("--maps", nargs="*", default=list(MAPS))
     parser.add_argument("--n", nargs="*", type=int, default=list(N_VALUES), help="numbers of battles N")
     parser.add_argument("--out", default=os.path.join(HERE, "env_speed_smax.json"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     core = load_core()
     bad = [m for m in args.maps if m not in core.SMAX_MAPS]
     if bad or any(n < 1 for n in args.n):
@@ -213,7 +215,7 @@ def main() -> None:
         import jaxmarl
         from jaxmarl.environments.smax import map_name_to_scenario
     except ImportError as exc:
-        raise SystemExit(f"env_speed_smax: needs jaxmarl and jax (make bench-smax): {exc}") from None
+        raise SystemExit(f"env_speed --suite smax: needs jaxmarl and jax (make bench-smax): {exc}") from None
     machine = machine_info()  # before the timing: the load average at the start
     rounds, budget = (5, 3.0) if args.quick else (15, 10.0)
     results, table = [], []
@@ -240,7 +242,3 @@ def _version(dist: str) -> str:
         return version(dist)
     except PackageNotFoundError:
         return "?"
-
-
-if __name__ == "__main__":
-    main()
