@@ -58,6 +58,9 @@ def test_the_summary_reads_benchmarl_s_own_evaluation_log(tmp_path):
     logged = np.loadtxt(csv, delimiter=",", ndmin=2)[:, 1]  # (E,): BenchMARL's own mean per evaluation
     np.testing.assert_array_equal(frames, [20, 40, 60])
     np.testing.assert_allclose(returns, logged, rtol=1e-6)
+    # BenchMARL logs every entry of the loss's output: the bias against the batch's return too.
+    (bias_csv,) = run_dir.glob("**/scalars/train_agents_q_tot_minus_return_mean.csv")
+    assert np.isfinite(np.loadtxt(bias_csv, delimiter=",", ndmin=2)[:, 1]).all()
     # The run is only summarized once run.py marks it finished; then every evaluation counts.
     assert summary.collect(tmp_path) == {}
     (run_dir / "done.json").write_text(json.dumps({"max_n_frames": 60}))

@@ -121,6 +121,8 @@ def test_td0_target_and_loss_equal_the_brute_force(kind, double_q):
     torch.testing.assert_close(out["loss_res_reg"], want_reg.detach(), rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(out["loss"], (want_td + want_reg).detach(), rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(out["target_value_mean"], y.mean(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["discounted_return_mean"], ret.mean(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["q_tot_minus_return_mean"], (q_tot - ret).mean().detach(), rtol=1e-10, atol=1e-10)
     assert bool(term.any()) and bool((~term).any())  # the batch has both
 
 
@@ -153,8 +155,28 @@ def test_the_regularizer_averages_over_the_known_returns_only():
     ret, k = td["discounted_return"].squeeze(-1), known.squeeze(-1)
     want = 0.25 * (q_tot[k] - ret[k]).pow(2).sum() / k.sum()
     torch.testing.assert_close(out["loss_res_reg"], want.detach(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["discounted_return_mean"], ret[k].mean(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["q_tot_minus_return_mean"], (q_tot[k] - ret[k]).mean().detach(),
+                               rtol=1e-10, atol=1e-10)
     del td["discounted_return_known"]  # without the key every return counts
     assert float(loss(td.clone())["loss_res_reg"]) > 1e10
+
+
+def test_without_the_regularizer_the_return_is_logged_where_the_batch_has_it():
+    """QMIX's arm (res_lambda = 0) logs the same mean return and bias as RES's, and needs no return."""
+    loss, *nets = _loss("qmix", res_beta=0.8, res_lambda=0.0)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    td = _batch((9,), seed=5)
+    out = loss(td.clone())
+    q_tot, _ = _reference(td, *nets, 0.8)
+    ret = td["discounted_return"].squeeze(-1)
+    assert float(out["loss_res_reg"]) == 0.0
+    torch.testing.assert_close(out["discounted_return_mean"], ret.mean(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["q_tot_minus_return_mean"], (q_tot - ret).mean().detach(), rtol=1e-10, atol=1e-10)
+    del td["discounted_return"]
+    out = loss(td.clone())
+    assert "discounted_return_mean" not in out.keys() and "q_tot_minus_return_mean" not in out.keys()
+    torch.testing.assert_close(out["q_tot_mean"], q_tot.mean().detach(), rtol=1e-10, atol=1e-10)
 
 
 def test_td_lambda_over_sequences_equals_the_recursion():

@@ -95,7 +95,10 @@ class RESQMixerLoss(QMixerLoss):
         loss_function, delay_value, action_space, priority_key: as QMixerLoss.
         fused: res_core.compat's `fused=` ("auto", True, False).
     Output (a TensorDict, batch size []): loss (backpropagate this one), loss_td and
-        loss_res_reg (detached: their sum is loss), target_value_mean, q_tot_mean.
+        loss_res_reg (detached: their sum is loss), target_value_mean, q_tot_mean; and where the
+        batch holds the discounted return (any res_lambda), over the transitions whose R_t is
+        known: discounted_return_mean, mean(R_t), and q_tot_minus_return_mean, mean(Q_tot - R_t),
+        the estimate's bias against the return the sampled transitions collected.
     Keys (set_keys): QMixerLoss's, plus discounted_return ("discounted_return", (*B, 1) or
         (*B,)) and action_mask (None: found as above).
     """
@@ -180,17 +183,19 @@ class RESQMixerLoss(QMixerLoss):
             tensordict.set(self.tensor_keys.priority, (q_tot - y).pow(2).unsqueeze(-1), inplace=True)
         loss_td = distance_loss(q_tot, y, self.loss_function).mean()
         loss_reg = q_tot.new_zeros(())
-        if self.res_lambda > 0:
-            ret = _return_tensor(tensordict, self.tensor_keys.discounted_return, q_tot)
+        out = {"target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}
+        if self.res_lambda > 0 or self.tensor_keys.discounted_return in tensordict.keys(True):
+            ret = _return_tensor(tensordict, self.tensor_keys.discounted_return, q_tot)  # (*B)
             known = tensordict.get(self.tensor_keys.return_known, None)
-            if known is None:
-                loss_reg = self.res_lambda * (q_tot - ret).pow(2).mean()
-            else:  # the mean over the transitions whose return is known
-                known = _return_tensor(tensordict, self.tensor_keys.return_known, q_tot).bool()
-                squares = (q_tot - ret).pow(2).masked_fill(~known, 0.0)
-                loss_reg = self.res_lambda * squares.sum() / known.sum().clamp(min=1)
+            known = torch.ones_like(q_tot, dtype=torch.bool) if known is None else \
+                _return_tensor(tensordict, self.tensor_keys.return_known, q_tot).bool()  # (*B)
+            n_known = known.sum().clamp(min=1)  # the means below are over the transitions whose R_t is known
+            gap = (q_tot - ret).masked_fill(~known, 0.0)
+            loss_reg = self.res_lambda * gap.pow(2).sum() / n_known
+            out["discounted_return_mean"] = ret.masked_fill(~known, 0.0).sum().detach() / n_known
+            out["q_tot_minus_return_mean"] = gap.sum().detach() / n_known
         return TensorDict({"loss": loss_td + loss_reg, "loss_td": loss_td.detach(), "loss_res_reg": loss_reg.detach(),
-                           "target_value_mean": y.detach().mean(), "q_tot_mean": q_tot.detach().mean()}, [])
+                           **out}, [])
 
     def _q_tot(self, td: TensorDictBase, action: torch.Tensor, values: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Q_tot(s, a) of the taken joint action with the current parameters, (*B), as QMixerLoss.
