@@ -72,6 +72,90 @@ def test_buffer_fifo_sample_and_state_dict():
     assert torch.equal(b1.obs, b2.obs)
 
 
+def _ragged_buffer(lengths, size=5, T=6) -> ReplayBuffer:
+    buf = ReplayBuffer(size, 2, 3, 4, 5, T)
+    for i, length in enumerate(lengths):
+        buf.insert(_episode(T=T, length=length, fill=100.0 * i))
+    return buf
+
+
+def test_packed_checkpoint_restores_every_slot_and_keeps_only_the_filled_steps():
+    import io
+    lengths = [3, 6, 1, 4, 6, 2, 5]  # 7 into 5 slots: the ring wrapped, full-length episodes included
+    buf = _ragged_buffer(lengths)
+    sd = buf.state_dict()
+    stored = [lengths[5], lengths[6], lengths[2], lengths[3], lengths[4]]  # slots 0, 1: episodes 5, 6 (wrapped)
+    assert sd["lengths"].tolist() == stored
+    # per field: the filled steps only (obs, state, avail: one slot more per episode)
+    per_step = {"obs": 2 * 4, "state": 5, "avail": 2 * 3, "actions": 2, "reward": 1, "terminated": 1, "filled": 1}
+    for f, width in per_step.items():
+        rows = sum(stored) + (len(stored) if f in ("obs", "state", "avail") else 0)
+        assert sd["packed"][f].numel() == rows * width, f
+    f = io.BytesIO()
+    torch.save(sd, f)
+    f.seek(0)
+    buf2 = ReplayBuffer(5, 2, 3, 4, 5, 6)
+    buf2.data["obs"].fill_(7.0)  # whatever a fresh buffer held before, the padding is restored
+    buf2.load_state_dict(torch.load(f, weights_only=True))
+    for k in buf.data:
+        assert torch.equal(buf.data[k], buf2.data[k]), k
+    assert (buf2.index, buf2.size, buf2.episodes_seen) == (buf.index, buf.size, buf.episodes_seen) == (2, 5, 7)
+    b1, b2 = buf.sample(4, np.random.default_rng(3)), buf2.sample(4, np.random.default_rng(3))
+    for k in ("obs", "state", "avail", "actions", "reward", "terminated", "filled"):
+        assert torch.equal(getattr(b1, k), getattr(b2, k)), k
+
+
+def test_a_buffer_of_full_episodes_packs_to_its_slots_whole():
+    """Every episode at the limit (the copy shortcut): the same packed layout as the general gather."""
+    buf = _ragged_buffer([6, 6, 6])
+    sd = buf.state_dict()
+    assert sd["lengths"].tolist() == [6, 6, 6]
+    for k, v in buf.data.items():
+        rows = 7 if k in ("obs", "state", "avail") else 6
+        assert torch.equal(sd["packed"][k], v[:3].reshape(3 * rows, *v.shape[2:])), k
+    buf2 = ReplayBuffer(5, 2, 3, 4, 5, 6)
+    buf2.load_state_dict(sd)
+    for k in buf.data:
+        assert torch.equal(buf.data[k], buf2.data[k]), k
+
+
+def test_checkpoints_of_padded_buffers_still_load():
+    """The format before packing: each stored slot whole, under "data"."""
+    buf = _ragged_buffer([3, 6, 2])
+    old = {"data": {k: v[: buf.size].clone() for k, v in buf.data.items()}, "index": buf.index, "size": buf.size,
+           "episodes_seen": buf.episodes_seen}
+    buf2 = ReplayBuffer(5, 2, 3, 4, 5, 6)
+    buf2.load_state_dict(old)
+    for k in buf.data:
+        assert torch.equal(buf.data[k], buf2.data[k]), k
+
+
+def test_insert_writes_the_padding_and_refuses_a_mask_that_is_not_a_prefix():
+    ep = _episode(length=3)
+    ep.obs[0, 4:] = 9.0  # a producer's leftovers past s'_L (slot L = 3 is s' and stays)
+    ep.reward[0, 3:] = 5.0
+    ep.avail[0, 4:] = False
+    buf = ReplayBuffer(2, 2, 3, 4, 5, 6)
+    buf.insert(ep)
+    assert torch.equal(buf.data["obs"][0, :4], ep.obs[0, :4]) and bool((buf.data["obs"][0, 4:] == 0).all())
+    assert buf.data["reward"][0].tolist() == [0.0, 1.0, 2.0, 0.0, 0.0, 0.0]
+    assert bool(buf.data["avail"][0, 4:].all())
+    holed = _episode(length=4)
+    holed.filled[0, 1] = 0.0
+    with pytest.raises(ValueError, match="episode.filled must be 1 on each episode's first steps"):
+        buf.insert(holed)
+
+
+def test_sample_equals_the_whole_slots_cut_to_the_longest():
+    buf = _ragged_buffer([2, 5, 3, 1], size=6)
+    got = buf.sample(3, np.random.default_rng(11))
+    idx = torch.from_numpy(np.random.default_rng(11).choice(4, size=3, replace=False).astype(np.int64))
+    whole = EpisodeBatch(**{k: v[idx] for k, v in buf.data.items()})
+    want = whole.truncate(whole.max_filled())
+    for k in ("obs", "state", "avail", "actions", "reward", "terminated", "filled"):
+        assert torch.equal(getattr(got, k), getattr(want, k)), k
+
+
 def test_sample_truncates_to_longest_episode():
     buf = ReplayBuffer(4, 2, 3, 4, 5, 6)
     buf.insert(_episode(length=3))

@@ -121,7 +121,12 @@ def replay_buffer_bytes(buffer_size: int, n_agents: int, n_actions: int, obs_dim
 
 
 class ReplayBuffer:
-    """First-in-first-out store of ``buffer_size`` episodes, preallocated as tensors."""
+    """First-in-first-out store of ``buffer_size`` episodes, preallocated as tensors.
+
+    A slot holds its episode's L filled steps (L + 1 observation slots) and the padding after them:
+    zeros, and True in ``avail`` (what ``collect`` and ``EpisodeRecorder`` write). ``insert``
+    writes that padding whatever the producer's was, so a checkpoint keeps only the filled steps.
+    """
 
     def __init__(self, buffer_size: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int, episode_limit: int):
         if buffer_size <= 0:
@@ -138,10 +143,16 @@ class ReplayBuffer:
         return self.size
 
     def insert(self, episode: EpisodeBatch) -> None:
-        """Store the B episodes of ``episode`` (each overwrites the oldest when full)."""
+        """Store the B episodes of ``episode`` (each overwrites the oldest when full): the filled
+        prefix of each, which ``filled`` must mark (1 on its first L steps, then 0), then the padding."""
+        lengths = _prefix_lengths(episode.filled, "episode.filled")  # (B,)
         for b in range(episode.batch_size):
+            L = int(lengths[b])
             for f in FIELDS:
-                self.data[f][self.index] = getattr(episode, f)[b]
+                n = L + 1 if f in OBSERVATION_FIELDS else L
+                slot = self.data[f][self.index]
+                slot[:n] = getattr(episode, f)[b, :n]
+                slot[n:] = PADDING[f]
             self.index = (self.index + 1) % self.buffer_size
             self.size = min(self.size + 1, self.buffer_size)
             self.episodes_seen += 1
@@ -154,28 +165,71 @@ class ReplayBuffer:
         if not self.can_sample(batch_size):
             raise ValueError(f"cannot sample {batch_size} episodes from a buffer holding {self.size}")
         idx = torch.from_numpy(rng.choice(self.size, size=batch_size, replace=False).astype(np.int64))
-        batch = EpisodeBatch(**{f: self.data[f][idx] for f in FIELDS})  # (B, ...) copies
-        return batch.truncate(batch.max_filled())
+        t = int(self.data["filled"][idx].sum(1).max().item())  # the longest: copy no step past it
+        return EpisodeBatch(**{f: self.data[f][idx, : t + 1 if f in OBSERVATION_FIELDS else t] for f in FIELDS})
 
     # --- checkpointing: plain containers of tensors and ints (torch.load(weights_only=True)) ---
     def state_dict(self) -> dict:
-        """The stored episodes (only the filled slots) and the counters."""
-        return {
-            "data": {f: self.data[f][: self.size].clone() for f in FIELDS},
-            "index": self.index,
-            "size": self.size,
-            "episodes_seen": self.episodes_seen,
-        }
+        """The stored episodes packed, and the counters: "lengths" (E,) int64, the filled steps L_e
+        of each stored episode e, and per field the filled steps of all of them in slot order,
+        concatenated, (sum_e L_e, ...) (obs, state, avail: their L_e + 1 slots, (sum_e (L_e + 1), ...)).
+        On SMAX's 3m late in training (L about 14 of 101) that is a tenth of the padded slots."""
+        size = self.size
+        lengths = self.data["filled"][:size].sum(1).to(torch.int64)  # (E,)
+        T = self.data["filled"].shape[1]
+        if bool((lengths == T).all()):  # every episode ran to the limit: the slots whole, a plain copy
+            packed = {f: self.data[f][:size].flatten(0, 1).clone() for f in FIELDS}
+        else:
+            steps = torch.arange(T) < lengths[:, None]  # (E, T)
+            slots = torch.arange(T + 1) <= lengths[:, None]  # (E, T+1)
+            packed = {f: self.data[f][:size][slots if f in OBSERVATION_FIELDS else steps] for f in FIELDS}
+        return {"lengths": lengths, "packed": packed, "index": self.index, "size": size,
+                "episodes_seen": self.episodes_seen}
 
     def load_state_dict(self, sd: dict) -> None:
+        """Restore ``state_dict``'s episodes (or the padded "data" of checkpoints written before
+        the packed format), padding included."""
         size = int(sd["size"])
         if size > self.buffer_size:
             raise ValueError(f"checkpoint buffer holds {size} episodes, more than buffer_size={self.buffer_size}")
-        for f in FIELDS:
-            src = sd["data"][f]
-            if tuple(src.shape[1:]) != tuple(self.data[f].shape[1:]):
-                raise ValueError(f"checkpoint buffer field {f!r} has shape {tuple(src.shape[1:])}, expected {tuple(self.data[f].shape[1:])}")
-            self.data[f][:size] = src
+        if "packed" in sd:
+            self._load_packed(sd["lengths"], sd["packed"], size)
+        else:
+            for f in FIELDS:
+                src = sd["data"][f]
+                if tuple(src.shape[1:]) != tuple(self.data[f].shape[1:]):
+                    raise ValueError(f"checkpoint buffer field {f!r} has shape {tuple(src.shape[1:])}, expected {tuple(self.data[f].shape[1:])}")
+                self.data[f][:size] = src
         self.index = int(sd["index"])
         self.size = size
         self.episodes_seen = int(sd["episodes_seen"])
+
+    def _load_packed(self, lengths: torch.Tensor, packed: dict, size: int) -> None:
+        T = self.data["filled"].shape[1]
+        if tuple(lengths.shape) != (size,) or bool((lengths < 0).any()) or bool((lengths > T).any()):
+            raise ValueError(f"checkpoint buffer lengths must be {size} episode lengths in [0, {T}], "
+                             f"got shape {tuple(lengths.shape)}")
+        steps = torch.arange(T) < lengths[:, None]  # (E, T)
+        slots = torch.arange(T + 1) <= lengths[:, None]  # (E, T+1)
+        for f in FIELDS:
+            mask = slots if f in OBSERVATION_FIELDS else steps
+            src, want = packed[f], (int(mask.sum()), *self.data[f].shape[2:])
+            if tuple(src.shape) != want:
+                raise ValueError(f"checkpoint buffer field {f!r} has shape {tuple(src.shape)}, expected {want}")
+            region = self.data[f][:size]  # a view: writes land in the buffer
+            region.fill_(PADDING[f])
+            region[mask] = src
+
+
+OBSERVATION_FIELDS = frozenset({"obs", "state", "avail"})  # T+1 slots: o_0 .. o_L; the others have T
+PADDING = {"obs": 0.0, "state": 0.0, "avail": True, "actions": 0, "reward": 0.0, "terminated": 0.0, "filled": 0.0}
+
+
+def _prefix_lengths(filled: torch.Tensor, name: str) -> torch.Tensor:
+    """(B,) int64 lengths L_b of masks (B, T) that are 1 on their first L_b steps and 0 after, or a
+    ValueError naming ``name``."""
+    lengths = filled.sum(1).to(torch.int64)  # (B,)
+    prefix = (torch.arange(filled.shape[1]) < lengths[:, None]).to(filled.dtype)  # (B, T)
+    if not torch.equal(filled, prefix):
+        raise ValueError(f"{name} must be 1 on each episode's first steps and 0 after them (a prefix mask)")
+    return lengths

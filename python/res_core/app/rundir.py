@@ -41,10 +41,11 @@ PLOTS = "plots"
 TRAIN_LOG = "train.log"  # res-sweep: the output of each res-train it started
 ATTEMPT = "sweep_attempt.json"  # res-sweep: the task running this directory
 SWEEP_SPEC = "sweep.json"  # in a sweep directory (the parent of its run directories)
-#: The layout ``res_core.app.state`` writes. 2: the team-env loop (mpe2 episodes changed; paper ones did not).
-CHECKPOINT_FORMAT = 2
+#: The layout ``res_core.app.state`` writes. 2: the team-env loop (mpe2 episodes changed; paper ones did
+#: not). 3: the buffer keeps only each episode's filled steps (ReplayBuffer.state_dict), the same episodes.
+CHECKPOINT_FORMAT = 3
 #: The layouts it reads (state.restore refuses format 1 for all but paper-suite runs).
-READABLE_CHECKPOINT_FORMATS = (1, 2)
+READABLE_CHECKPOINT_FORMATS = (1, 2, 3)
 
 # Names a run directory of ours may contain (temporary files end in ".tmp" or ".tmp<pid>").
 TENSORBOARD = "tensorboard"  # the event files of --use-tensorboard (res_core.app.tensorboard)

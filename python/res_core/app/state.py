@@ -12,7 +12,8 @@ last test round, the sampling stream, and the learner's and the buffer's own sta
     metrics_lines             metrics.jsonl's rows when it was written (resume cuts the file back to them)
 
 Format 1 (before the team-env interface) is read for paper-suite runs, whose trajectories did not
-change; its mpe2 runs explored from one run-long generator and are refused.
+change; its mpe2 runs explored from one run-long generator and are refused. Formats 1 and 2 hold
+the buffer's slots whole (padding included); 3 packs them to the filled steps; all restore alike.
 """
 from __future__ import annotations
 
