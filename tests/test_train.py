@@ -67,7 +67,9 @@ def test_every_preset_trains_on_every_task(env, tmp_path):
 # ----------------------------------------------------------------------------- outputs
 def test_outputs_config_checkpoint_plots(tmp_path):
     cfg = tiny_cfg(tmp_path)
+    cpu0 = time.process_time()
     res = train(cfg, make_env=fake_make_env)
+    cpu_used = time.process_time() - cpu0  # this process's CPU time over the whole train() call
     out = Path(cfg.out)
     conf = json.loads((out / "config.json").read_text())
     assert conf["algo"] == "res_qmix" and conf["seed"] == 0 and conf["res_lambda"] == 0.05
@@ -77,6 +79,9 @@ def test_outputs_config_checkpoint_plots(tmp_path):
     assert not any(r["final"] for r in rows)  # t_max on a log boundary: no extra line
     assert rows[-1]["n_updates"] == 40 - 3  # one per episode once 4 episodes are stored
     assert rows[0]["epsilon"] == pytest.approx(1.0 - 0.95 * 0.5)
+    # cpu_s: the CPU seconds the run had used at each row, growing, within what train() used
+    cpu = [r["cpu_s"] for r in rows]
+    assert 0 < cpu[0] < cpu[1] < cpu[2] < cpu[3] <= cpu_used
     ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["counters"]["t_env"] == 200 and ck["buffer"]["size"] == 16 and ck["metrics_lines"] == 4
     assert set(ck["learner"]) >= {"agent", "mixer", "target_agent", "target_mixer", "optimiser"}

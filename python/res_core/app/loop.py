@@ -92,6 +92,7 @@ class Timers:
     """Wall-clock of the current metrics interval (not checkpointed: timings are not results)."""
 
     start: float = field(default_factory=time.perf_counter)
+    cpu_start: float = field(default_factory=time.process_time)  # this process's CPU time (all threads)
     t0: float = field(default_factory=time.perf_counter)
     t_env0: int = 0
     ms: dict[str, list[float]] = field(default_factory=lambda: {"update": [], "rollout": [], "test": []})
@@ -155,7 +156,7 @@ def metrics_row(run: Run, final: bool) -> dict[str, Any]:
         "epsilon": epsilon_at(run.cfg, st.t_env),
         "steps_per_s": (st.t_env - timers.t_env0) / max(now - timers.t0, 1e-9),
         "update_ms": ms["update"], "rollout_ms": ms["rollout"], "test_ms": ms["test"],
-        "time_s": now - timers.start,
+        "time_s": now - timers.start, "cpu_s": time.process_time() - timers.cpu_start,
         "final": final,
     }
 

@@ -9,7 +9,7 @@ import math
 from typing import Any, Optional
 
 # Metrics that measure time, not learning (they differ between otherwise identical runs).
-TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s")
+TIMING_KEYS = ("steps_per_s", "update_ms", "rollout_ms", "test_ms", "time_s", "cpu_s")
 
 # Metrics of a test round: their step is the row's ``test_t_env`` (rows between test rounds repeat
 # the last round's values). The true_value keys are null on the rounds that did not measure it
