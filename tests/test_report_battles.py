@@ -77,6 +77,9 @@ def test_the_report_has_the_win_rate_by_fifth_and_every_pair(tmp_path):
     # the final Claims list has the win rate too (the last test round: 0.2 apart as well)
     claims = text.split("## Claims")[1]
     assert f"| test win rate | RES-QMIX − QMIX | last test round | +0.20 ± {h:.2f} | not distinguishable |" in claims
+    # the baselines section says what the cut return is in a battle
+    baselines = text.split("## Two baselines")[1].split("## Final values")[0]
+    assert "**In battles**" in baselines and "its whole return with nothing to bootstrap" in baselines
 
 
 def test_runs_without_battles_have_no_battle_sections(tmp_path):
@@ -84,5 +87,5 @@ def test_runs_without_battles_have_no_battle_sections(tmp_path):
         for seed in range(3):
             make_run(tmp_path, algo, seed, battles=False)
     text = write_report([tmp_path], tmp_path / "out").read_text()
-    assert "By fifth of the run" not in text and "win rate" not in text
+    assert "By fifth of the run" not in text and "win rate" not in text and "In battles" not in text
     assert not (tmp_path / "out" / "figures" / "win_rate.png").exists()

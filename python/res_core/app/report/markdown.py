@@ -126,7 +126,16 @@ def baselines_text(runs: Sequence[Run]) -> str:
         f"With `true_value_recurrent=\"restart\"` (the default) the agents' recurrent state restarts {_every_text(runs)} "
         "of the continuation, as at an episode's start, while the world runs on, so the DRQN never runs longer on one "
         "state than it was trained to; with `carry` it runs on, and the policy's decay off its training horizon "
-        "dominates the value (docs/results/defaults/README.md).")
+        "dominates the value (docs/results/defaults/README.md)." + (_battles_baseline_text() if fights_battles(runs) else ""))
+
+
+def _battles_baseline_text() -> str:
+    """What the cut return is where episodes are battles (smax): most end before the limit."""
+    return (" **In battles** (these runs report a win rate) an episode ends, as a terminal step, when a team is "
+            "dead. The cut return of such a battle is its whole return with nothing to bootstrap, so there the bias "
+            "vs the cut return is the estimate's own error; the time-limit effect above enters only through the "
+            "battles that reach the limit. The smax suite does not run a battle past the limit, so these runs "
+            "measure no continued value.")
 
 #: The paper's ablation (appendix E.5, theorem 3): pairs (better, worse) in return; in bias the
 #: first should be the lower. RES-QMIX <= RE-QMIX <= QMIX is theorem 3's bias order.
