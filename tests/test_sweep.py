@@ -109,6 +109,29 @@ def test_ray_that_does_not_start_is_one_line_and_touches_no_run(monkeypatch, tmp
     assert not any(p.is_dir() for p in (tmp_path / "s").iterdir())
 
 
+def test_the_progress_table_has_a_win_rate_column_only_for_battles(tmp_path):
+    from res_core.app.sweep.plan import RunSpec
+    from res_core.app.sweep.supervise import RunRecord, summary
+
+    def record(name, row):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+        return RunRecord(RunSpec(name.split("-")[0], "qmix", 0, d), "new", status="running")
+
+    base = {"t_env": 5000, "return_mean": 1.5, "test_return_mean": 2.25, "q_estimate": 3.0, "true_return": 2.0,
+            "steps_per_s": 400.0}
+    smax = [record("3m-qmix-s0", {**base, "test_battle_won_mean": 0.71875}), record("3m-qmix-s1", {**base})]
+    head, first, second = summary(smax, 10_000, tmp_path, time.time()).splitlines()[1:]
+    assert head.split() == ["run", "status", "t_env", "return", "test", "won", "q_est", "true", "steps/s"]
+    assert first.split() == ["3m-qmix-s0", "running", "5000", "1.50", "2.25", "0.72", "3.00", "2.00", "400"]
+    assert second.split()[5] == "-"  # no test round with a battle yet
+    rows = json.loads((tmp_path / sweep.STATUS).read_text())["runs"]
+    assert [r["test_battle_won_mean"] for r in rows] == [0.71875, None]
+    other = [record("world-qmix-s0", base)]
+    assert "won" not in summary(other, 10_000, tmp_path, time.time()).splitlines()[1].split()
+
+
 def test_dry_run_lists_the_commands(tmp_path, capsys):
     assert res_sweep_main(sweep_argv(tmp_path / "s") + ["--dry-run"]) == 0
     out = capsys.readouterr().out.splitlines()

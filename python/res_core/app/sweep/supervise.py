@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from res_core.app import rundir
+from res_core.app.metrics import BATTLE_WON_KEY
 from res_core.app.rundir import RunDirError, is_finished, last_metrics
 from res_core.app.sweep.execute import read_attempt, sweep_task
 from res_core.app.sweep.plan import RunSpec, now
@@ -47,17 +48,20 @@ def summary(records: list[RunRecord], t_max: int, out: Path, t0: float, final: b
     head = ", ".join(f"{counts[k]} {k}" for k in order if counts.get(k))
     lines = [f"res-sweep [{now()}, {(time.time() - t0) / 60:.1f} min{' , final' if final else ''}] {len(records)} runs: {head}"]
     w = max(len(r.spec.name) for r in records)
-    lines.append(f"  {'run':<{w}}  {'status':<11} {'t_env':>9} {'return':>8} {'test':>8} {'q_est':>8} {'true':>8} {'steps/s':>8}")
+    rows = [last_metrics(r.spec.dir) or {} for r in records]
+    battles = any(row.get(BATTLE_WON_KEY) is not None for row in rows)  # a win-rate column for smax runs
+    lines.append(f"  {'run':<{w}}  {'status':<11} {'t_env':>9} {'return':>8} {'test':>8}"
+                 + (f" {'won':>6}" if battles else "") + f" {'q_est':>8} {'true':>8} {'steps/s':>8}")
     status_rows = []
-    for r in records:
-        row = last_metrics(r.spec.dir) or {}
+    for r, row in zip(records, rows):
         lines.append(
             f"  {r.spec.name:<{w}}  {r.status:<11} {_fmt(row.get('t_env')):>9} {_fmt(row.get('return_mean')):>8} "
-            f"{_fmt(row.get('test_return_mean')):>8} {_fmt(row.get('q_estimate')):>8} {_fmt(row.get('true_return')):>8} "
-            f"{_fmt(row.get('steps_per_s'), 0):>8}")
+            f"{_fmt(row.get('test_return_mean')):>8}" + (f" {_fmt(row.get(BATTLE_WON_KEY)):>6}" if battles else "")
+            + f" {_fmt(row.get('q_estimate')):>8} {_fmt(row.get('true_return')):>8} {_fmt(row.get('steps_per_s'), 0):>8}")
         status_rows.append({"run": r.spec.name, "env": r.spec.env, "algo": r.spec.algo, "seed": r.spec.seed,
                             "status": r.status, "t_env": row.get("t_env"), "t_max": t_max,
                             "return_mean": row.get("return_mean"), "test_return_mean": row.get("test_return_mean"),
+                            BATTLE_WON_KEY: row.get(BATTLE_WON_KEY),
                             "q_estimate": row.get("q_estimate"), "true_return": row.get("true_return"),
                             "attempt": r.extra.get("attempt"), "resumed_from": r.extra.get("resumed_from"),
                             "error": r.error})
