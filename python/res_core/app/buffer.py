@@ -180,8 +180,7 @@ class ReplayBuffer:
         if bool((lengths == T).all()):  # every episode ran to the limit: the slots whole, a plain copy
             packed = {f: self.data[f][:size].flatten(0, 1).clone() for f in FIELDS}
         else:
-            steps = torch.arange(T) < lengths[:, None]  # (E, T)
-            slots = torch.arange(T + 1) <= lengths[:, None]  # (E, T+1)
+            steps, slots = _filled_masks(lengths, T)
             packed = {f: self.data[f][:size][slots if f in OBSERVATION_FIELDS else steps] for f in FIELDS}
         return {"lengths": lengths, "packed": packed, "index": self.index, "size": size,
                 "episodes_seen": self.episodes_seen}
@@ -209,8 +208,7 @@ class ReplayBuffer:
         if tuple(lengths.shape) != (size,) or bool((lengths < 0).any()) or bool((lengths > T).any()):
             raise ValueError(f"checkpoint buffer lengths must be {size} episode lengths in [0, {T}], "
                              f"got shape {tuple(lengths.shape)}")
-        steps = torch.arange(T) < lengths[:, None]  # (E, T)
-        slots = torch.arange(T + 1) <= lengths[:, None]  # (E, T+1)
+        steps, slots = _filled_masks(lengths, T)
         for f in FIELDS:
             mask = slots if f in OBSERVATION_FIELDS else steps
             src, want = packed[f], (int(mask.sum()), *self.data[f].shape[2:])
@@ -223,6 +221,11 @@ class ReplayBuffer:
 
 OBSERVATION_FIELDS = frozenset({"obs", "state", "avail"})  # T+1 slots: o_0 .. o_L; the others have T
 PADDING = {"obs": 0.0, "state": 0.0, "avail": True, "actions": 0, "reward": 0.0, "terminated": 0.0, "filled": 0.0}
+
+
+def _filled_masks(lengths: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(steps (E, T), slots (E, T+1)) bool: the L_e filled steps and their L_e + 1 observation slots."""
+    return torch.arange(T) < lengths[:, None], torch.arange(T + 1) <= lengths[:, None]
 
 
 def _prefix_lengths(filled: torch.Tensor, name: str) -> torch.Tensor:
