@@ -12,6 +12,7 @@ import json
 import math
 from pathlib import Path
 
+import matplotlib.image
 import numpy as np
 import pytest
 
@@ -28,7 +29,7 @@ def win(algo: str, seed: int, t: int) -> float:
     return BASE[algo] + seed / 10 + t / 100_000
 
 
-def make_run(root: Path, algo: str, seed: int, battles: bool = True) -> None:
+def make_run(root: Path, algo: str, seed: int, battles: bool = True, true_value: bool = False) -> None:
     d = root / f"3m-{algo}-s{seed}"
     d.mkdir(parents=True)
     cfg = {"env": "3m", "env_suite": "smax", "algo": algo, "seed": seed, "t_max": T_MAX, "gamma": 0.99,
@@ -41,6 +42,8 @@ def make_run(root: Path, algo: str, seed: int, battles: bool = True) -> None:
                "final": t == T_MAX}
         if battles:
             row["test_battle_won_mean"] = win(algo, seed, t)
+        if true_value:  # as a paper-suite run measures it
+            row.update(true_value=4.5, bias_value=0.5, normalized_bias_value=0.5 / 4.5)
         rows.append(row)
     (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
@@ -89,3 +92,69 @@ def test_runs_without_battles_have_no_battle_sections(tmp_path):
     text = write_report([tmp_path], tmp_path / "out").read_text()
     assert "By fifth of the run" not in text and "win rate" not in text and "In battles" not in text
     assert not (tmp_path / "out" / "figures" / "win_rate.png").exists()
+
+
+def final_section(text: str) -> str:
+    return text.split("## Final values")[1].split("## The paper's claims")[0]
+
+
+def test_the_final_tables_lead_with_the_win_rate_and_leave_out_the_unmeasured_value(tmp_path):
+    for algo in BASE:
+        for seed in range(3):
+            make_run(tmp_path, algo, seed)
+    text = write_report([tmp_path], tmp_path / "out").read_text()
+    section = final_section(text)
+    assert "| task | method | seeds | t_env | test win rate | greedy test return | training return (ε-greedy) |" in section
+    assert "true value (continued)" not in section and "bias vs continued value" not in section
+    assert "No run logged the continued value" in section
+    assert "smax-suite run: its episodes cannot run past the" in section
+    for algo, name in (("qmix", "QMIX"), ("res_qmix", "RES-QMIX")):
+        last = [win(algo, s, T_MAX) for s in range(3)]  # the last test round, t = 10 000
+        half = T975[2] * np.std(last, ddof=1) / math.sqrt(3)
+        ret_half = T975[2] * np.std([10 * v for v in last], ddof=1) / math.sqrt(3)
+        assert (f"| 3m | {name} | 3 | {T_MAX} | {np.mean(last):.2f} ± {half:.2f} | "
+                f"{10 * np.mean(last):.2f} ± {ret_half:.2f} |") in section
+        late = [np.mean([win(algo, s, t) for t in STEPS if t >= T_MAX / 2]) for s in range(3)]
+        late_half = T975[2] * np.std(late, ddof=1) / math.sqrt(3)
+        assert f"| 3m | {name} | {np.mean(late):.2f} ± {late_half:.2f} |" in section
+    # one row per task in the value figure, one in the normalized bias, two in the ablation:
+    # no panels for a value nobody measured (figsize rows x 3.0 / 3.5 / 3.2 inches at 110 dpi)
+    figures = tmp_path / "out" / "figures"
+    assert matplotlib.image.imread(figures / "value_estimates.png").shape[0] == round(3.0 * 110)
+    assert matplotlib.image.imread(figures / "normalized_bias.png").shape[0] == round(3.5 * 110)
+    assert matplotlib.image.imread(figures / "ablation.png").shape[0] == round(2 * 3.2 * 110)
+
+
+def test_runs_that_measured_the_continued_value_keep_its_columns_and_panels(tmp_path):
+    for algo in BASE:
+        for seed in range(3):
+            make_run(tmp_path, algo, seed, battles=False, true_value=True)
+    text = write_report([tmp_path], tmp_path / "out").read_text()
+    section = final_section(text)
+    assert ("| greedy test return | training return (ε-greedy) | estimate Q_tot | true return (cut) | bias vs cut return | "
+            "normalized | true value (continued) | bias vs continued value | normalized |") in section
+    assert "test win rate" not in section and "No run logged the continued value" not in section
+    assert "| 4.50 ± 0.00 | 0.50 ± 0.00 | 0.11 ± 0.00 |" in section
+    figures = tmp_path / "out" / "figures"
+    assert matplotlib.image.imread(figures / "value_estimates.png").shape[0] == round(2 * 3.0 * 110)
+    assert matplotlib.image.imread(figures / "normalized_bias.png").shape[0] == round(2 * 3.5 * 110)
+    assert matplotlib.image.imread(figures / "ablation.png").shape[0] == round(3 * 3.2 * 110)
+
+
+def test_a_rates_band_is_cut_to_its_range():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from res_core.app.report.aggregate import Curve
+    from res_core.app.report.figures import _band
+
+    x = np.array([0.0, 1.0, 2.0])
+    c = Curve(x=x, mean=np.array([0.2, 0.9, 0.5]), half=np.array([0.4, 0.3, 0.1]), n=np.full(3, 2), values=np.zeros((2, 3)))
+    for bounds, lo, hi in ((None, -0.2, 1.2), ((0.0, 1.0), 0.0, 1.0)):
+        fig, ax = plt.subplots()
+        assert _band(ax, c, "red", "x", bounds=bounds)
+        y = ax.collections[0].get_paths()[0].vertices[:, 1]
+        assert y.min() == pytest.approx(lo) and y.max() == pytest.approx(hi)
+        plt.close(fig)

@@ -23,10 +23,11 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from res_core.app.config import upgrade_saved_config
+from res_core.app.envs.registry import SUITES
 from res_core.app.report.labels import arm_name, method_key
 from res_core.app.envs.paper.vec_env import EPISODE_LIMIT as PARTICLE_EPISODE_LIMIT
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
-from res_core.app.metrics import CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
+from res_core.app.metrics import BATTLE_WON_KEY, CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
 from res_core.app.rundir import CONFIG, RESUME_OVERRIDABLE, read_metrics
 from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 
@@ -36,8 +37,9 @@ TEST_KEYS = TEST_ROUND_KEYS
 #: the return cut at the limit (every test round) and against the continued true value (sparse).
 #: ``return_mean`` is the training return (epsilon-greedy episodes, epsilon at its floor after the
 #: anneal), logged every log_interval: the return the authors' MPE curves most likely show, since
-#: their runner skips test runs on MPE.
-TABLE_KEYS = ("test_return_mean", "return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS)
+#: their runner skips test runs on MPE. ``test_battle_won_mean`` is the test win rate of runs that fight
+#: battles (the smax suite; n = 0 for the others).
+TABLE_KEYS = ("test_return_mean", "return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS, BATTLE_WON_KEY)
 
 
 @dataclass
@@ -76,13 +78,15 @@ class Run:
 
     def true_value_missing_reason(self) -> Optional[str]:
         """Why the run has no ``true_value`` (None when it has one), from its config.json:
-        an mpe2-suite run (its episodes cannot run past the limit), ``true_value_horizon`` 0, a run
-        written before res-train measured it (no ``true_value_horizon`` in its config), or no test
-        round measured it yet."""
+        a run of a suite whose episodes cannot run past their limit (mpe2, pettingzoo, smax),
+        ``true_value_horizon`` 0, a run written before res-train measured it (no
+        ``true_value_horizon`` in its config), or no test round measured it yet."""
         if self.has_true_value:
             return None
-        if self.config.get("env_suite") == "mpe2":
-            return f"mpe2-suite run: its episodes cannot run past the {self.episode_limit}-step limit"
+        name = self.config.get("env_suite")
+        if name in SUITES and not SUITES[name].can_continue:
+            limit = f"{self.episode_limit}-step limit" if self.episode_limit else "episode limit"
+            return f"{name}-suite run: its episodes cannot run past the {limit}"
         if "true_value_horizon" not in self.config:
             return "written before res-train measured true_value (no true_value_horizon in its config.json)"
         if self.config.get("true_value_horizon") == 0:
@@ -115,7 +119,7 @@ def episode_limit_of(config: dict) -> Optional[int]:
     ``"_meta"`` records it (``env.info.episode_limit``); else the particle suites' (paper, mpe2, and
     runs from before env_suite) fixed limit; on the pettingzoo suite its ``episode_limit`` setting,
     else the ``max_cycles`` of its ``env_kwargs`` (what the adapter takes first), else None: the
-    env's own default, which older config.json files do not record."""
+    env's own default, which older config.json files do not record (and on any other suite)."""
     meta = config.get("_meta")
     env = meta.get("env") if isinstance(meta, dict) else None
     info = env.get("info") if isinstance(env, dict) else None
@@ -123,8 +127,10 @@ def episode_limit_of(config: dict) -> Optional[int]:
     if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded >= 1:
         return recorded
     cfg = upgrade_saved_config(config)
-    if cfg.get("env_suite") != "pettingzoo":
+    if cfg.get("env_suite") in ("paper", "mpe2"):
         return PARTICLE_EPISODE_LIMIT
+    if cfg.get("env_suite") != "pettingzoo":
+        return None  # another suite's limit is what its env reported, and this run did not record it
     limit = cfg.get("episode_limit")
     if isinstance(limit, int) and not isinstance(limit, bool):
         return limit
@@ -444,6 +450,12 @@ def _mean_of_rounds(rows: list[dict], key: str) -> float:
         return math.inf
     values = values[np.isfinite(values)]
     return float(values.mean()) if values.size else math.nan
+
+
+def measured_true_value(runs: Sequence[Run]) -> bool:
+    """Whether any run logged the continued value ``true_value`` (the tables and figures show its
+    columns and panels only then)."""
+    return any(r.has_true_value for r in runs)
 
 
 def final_values(runs: Sequence[Run], key: str, window: int = 1) -> list[float]:

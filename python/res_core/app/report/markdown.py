@@ -11,11 +11,11 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from res_core.app.metrics import BATTLE_WON_KEY
+from res_core.app.metrics import BATTLE_WON_KEY, TRUE_VALUE_KEYS
 from res_core.app.provenance import describe_commits, run_segments
 from res_core.app.report.fifths import by_fifth_section, fights_battles
 from res_core.app.report.aggregate import (Collection, ReportInputError, Run, collect, final_table, final_values,
-                                       groups, no_runs_message, second_half_values)
+                                       groups, measured_true_value, no_runs_message, second_half_values)
 from res_core.app.report.claims import report_claims
 from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
@@ -278,15 +278,16 @@ def _diff_verdict(d: float, h: float, pos: str, neg: str) -> str:
 
 def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool, smooth: int) -> list[tuple[str, Path, str]]:
     """Draw the figures into fig_dir: (title, path, caption) of each."""
+    continued = measured_true_value(col.runs)
     figs: list[tuple[str, Path, str]] = []
     figs.append(("Learning curves (greedy test return)", fig_learning_curves(col, fig_dir / "learning_curves.png", confidence, smooth=smooth),
                  f"Mean greedy test return (ε = 0, `test_nepisode` episodes per test round) over seeds with the "
                  f"{level_text(confidence)} confidence band, per task and method."))
     if fights_battles(col.runs):
         figs.append(("Test win rate", fig_learning_curves(col, fig_dir / "win_rate.png", confidence, key=BATTLE_WON_KEY,
-                                                          ylabel="test win rate", smooth=smooth),
+                                                          ylabel="test win rate", smooth=smooth, bounds=(0.0, 1.0)),
                      f"The share of the greedy test episodes of each test round won (SMAC's test win rate), mean over "
-                     f"seeds with the {level_text(confidence)} confidence band."))
+                     f"seeds with the {level_text(confidence)} confidence band (cut to [0, 1])."))
     figs.append(("Learning curves (training return, ε-greedy)",
                  fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
                                      ylabel="training return (ε-greedy)", smooth=smooth),
@@ -297,17 +298,19 @@ def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool,
                  fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
                  "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
                  f"true return cut at {limit_text(col.runs)} (the discounted return collected from the same steps up to "
-                 "the limit; the gap to it is the bias vs the cut return); dotted with markers: the true value of "
-                 "the same episodes continued past the limit, measured only in every `true_value_interval`-th test "
-                 "round (the gap to it is the bias vs the continued value, the overestimation itself)."))
+                 "the limit; the gap to it is the bias vs the cut return)"
+                 + ("; dotted with markers: the true value of the same episodes continued past the limit, measured "
+                    "only in every `true_value_interval`-th test round (the gap to it is the bias vs the continued "
+                    "value, the overestimation itself)." if continued else ".")))
     if log_scale:
         figs.append(("Value estimates, symmetric log scale",
                      fig_value_estimates(col, fig_dir / "value_estimates_log.png", confidence, log_scale=True, smooth=smooth), ""))
     figs.append(("Normalized bias", fig_normalized_bias(col, fig_dir / "normalized_bias.png", confidence, log_scale, smooth),
-                 "Top row: bias vs the cut return, (q_estimate - true_return) / |true_return|, at each test round "
-                 "(includes the time-limit bootstrapping effect); bottom row: bias vs the continued value, "
-                 "(q_estimate - true_value) / |true_value|, at the rounds that measured true_value (markers). "
-                 "Undefined, so absent, where the baseline is 0."))
+                 ("Top row: bias" if continued else "Bias") + " vs the cut return, (q_estimate - true_return) / "
+                 "|true_return|, at each test round (includes the time-limit bootstrapping effect)"
+                 + ("; bottom row: bias vs the continued value, (q_estimate - true_value) / |true_value|, at the "
+                    "rounds that measured true_value (markers)" if continued else "")
+                 + ". Undefined, so absent, where the baseline is 0."))
     figs.append(("Mean normalized return across tasks (paper's figure 7)",
                  fig_normalized_returns(col, fig_dir / "normalized_returns.png", confidence, smooth),
                  "Each task's test returns min-max normalized with the minimum and maximum of the methods' mean "
@@ -315,8 +318,9 @@ def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool,
     abl = fig_ablation(col, fig_dir / "ablation.png", confidence, smooth)
     if abl is not None:
         figs.append(("Ablation RES / RE / S / QMIX (paper's figure 10)", abl,
-                     "Top: greedy test return; middle: bias of the value estimate vs the cut return; bottom: vs the "
-                     "continued value (markers: the rounds that measured it)."))
+                     "Top: greedy test return; " + ("middle: bias of the value estimate vs the cut return; bottom: vs "
+                                                    "the continued value (markers: the rounds that measured it)."
+                                                    if continued else "bottom: bias of the value estimate vs the cut return.")))
 
     return figs
 
@@ -420,33 +424,28 @@ def _settings_section(col: Collection) -> list[str]:
     return L
 
 
-def _values_section(col: Collection, confidence: float, final_window: int) -> list[str]:
-    """The baselines, the final and second-half tables, and the paper's claims."""
-    pct = level_text(confidence)
+#: The final and second-half tables' columns: metric key -> header (``_table_columns`` picks them).
+VALUE_COLUMNS = {BATTLE_WON_KEY: "test win rate", "test_return_mean": "greedy test return",
+                 "return_mean": "training return (ε-greedy)", "q_estimate": "estimate Q_tot", "true_return": "true return (cut)",
+                 "bias": "bias vs cut return", "normalized_bias": "normalized", "true_value": "true value (continued)",
+                 "bias_value": "bias vs continued value", "normalized_bias_value": "normalized"}
+
+
+def _table_columns(runs: Sequence[Run]) -> list[str]:
+    """The tables' columns: the win rate only for runs that fight battles, the continued value's
+    only when some run measured it (a column of n/a in every row says nothing the text does not)."""
+    return [k for k in VALUE_COLUMNS
+            if (k != BATTLE_WON_KEY or fights_battles(runs)) and (k not in TRUE_VALUE_KEYS or measured_true_value(runs))]
+
+
+def _value_notes(col: Collection, final_window: int) -> list[str]:
+    """Which test round the value-based columns come from, and the runs without them and why."""
     L: list[str] = []
-    table = final_table(col, confidence, final_window)
-    which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
-    L.append("## Two baselines: which bias is which")
-    L.append("")
-    L.append(baselines_text(col.runs) + " In the figures, the value estimates show Q_tot with both baselines (dashed: cut "
-             "return; dotted with markers: continued value); the normalized-bias figure shows the bias vs the cut "
-             "return in its top row and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
-    L.append("")
-    L.append("## Final values")
-    L.append("")
-    L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
-    L.append("")
-    cols = ("test_return_mean", "return_mean", "q_estimate", "true_return", "bias", "normalized_bias",
-            "true_value", "bias_value", "normalized_bias_value")
-    head = ("greedy test return | training return (ε-greedy) | estimate Q_tot | true return (cut) | bias vs cut return | "
-            "normalized | true value (continued) | bias vs continued value | normalized")
-    L.append(f"| task | method | seeds | t_env | {head} |")
-    L.append("|---|---|---|---|" + "---|" * len(cols))
-    for row in table:
-        t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
-        L.append(f"| {task_label(row['env'])} | {label(row['arm'])} | {row['n']} | {t_env} | "
-                 + " | ".join(_cell(row[k], row["n"], row[k + "_non_finite"]) for k in cols) + " |")
-    L.append("")
+    missing_value = _value_missing_lines(col)
+    if not measured_true_value(col.runs):
+        L.append("No run logged the continued value (`true_value`), so the tables have no columns for it. Why:")
+        L.extend(missing_value)
+        return L
     L.append("The value-based columns (true value, bias vs continued value) are taken at each run's latest test "
              f"round{'s' if final_window > 1 else ''} that measured `true_value` (it is measured only every "
              "`true_value_interval`-th round and at the end; the other rows log null).")
@@ -458,17 +457,54 @@ def _values_section(col: Collection, confidence: float, final_window: int) -> li
                  "(its last round was not a measuring one), so their value-based columns are from that earlier step:")
         L.extend(f"- {r.task} / {r.arm} / seed {r.seed}: true_value at t_env {int(tv_t)}, last test round at "
                  f"t_env {int(q_t)}" for r, tv_t, q_t in stale)
-    missing_value = _value_missing_lines(col)
     if missing_value:
         L.append("")
         n_missing = sum(not r.has_true_value for r in col.runs)
         L.append(f"**n/a**: {n_missing} of {len(col.runs)} runs logged no `true_value`, so their value-based "
                  "columns are n/a (or average the other seeds, as noted). Why:")
         L.extend(missing_value)
+    return L
+
+
+def _figures_text(runs: Sequence[Run]) -> str:
+    """Which baseline each figure draws."""
+    if not measured_true_value(runs):
+        return (" In the figures, the value estimates show Q_tot with the cut return (dashed), and the normalized "
+                "bias and the ablation's bias are vs the cut return.")
+    return (" In the figures, the value estimates show Q_tot with both baselines (dashed: cut return; dotted with "
+            "markers: continued value); the normalized-bias figure shows the bias vs the cut return in its top row "
+            "and vs the continued value in its bottom row; the ablation's bias is vs the cut return.")
+
+
+def _values_section(col: Collection, confidence: float, final_window: int) -> list[str]:
+    """The baselines, the final and second-half tables, and the paper's claims."""
+    pct = level_text(confidence)
+    L: list[str] = []
+    table = final_table(col, confidence, final_window)
+    which = "last test round" if final_window == 1 else f"mean of the last {final_window} test rounds"
+    L.append("## Two baselines: which bias is which")
     L.append("")
+    L.append(baselines_text(col.runs) + _figures_text(col.runs))
+    L.append("")
+    L.append("## Final values")
+    L.append("")
+    L.append(f"Per run the {which}; mean ± half-width of the {pct} Student-t confidence interval over seeds.")
+    L.append("")
+    cols = _table_columns(col.runs)
+    head = " | ".join(VALUE_COLUMNS[k] for k in cols)
+    L.append(f"| task | method | seeds | t_env | {head} |")
+    L.append("|---|---|---|---|" + "---|" * len(cols))
+    for row in table:
+        t_env = str(row["t_env_min"]) if row["t_env_min"] == row["t_env_max"] else f"{row['t_env_min']}-{row['t_env_max']}"
+        L.append(f"| {task_label(row['env'])} | {label(row['arm'])} | {row['n']} | {t_env} | "
+                 + " | ".join(_cell(row[k], row["n"], row[k + "_non_finite"]) for k in cols) + " |")
+    L.append("")
+    L.extend(_value_notes(col, final_window))
+    L.append("")
+    continued = (", for the continued value over the rounds that measured it" if measured_true_value(col.runs) else "")
     L.append(f"Averaged over each run's test rounds in the second half of training (t_env >= t_max / 2), less noisy "
-             f"than a single round (normalized bias here: mean bias / |mean baseline| per run, for the continued "
-             f"value over the rounds that measured it); same {pct} intervals:")
+             f"than a single round (normalized bias here: mean bias / |mean baseline| per run{continued}); same {pct} "
+             "intervals:")
     L.append("")
     L.append(f"| task | method | {head} |")
     L.append("|---|---|" + "---|" * len(cols))
