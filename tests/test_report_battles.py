@@ -107,7 +107,9 @@ def test_the_final_tables_lead_with_the_win_rate_and_leave_out_the_unmeasured_va
     assert "| task | method | seeds | t_env | test win rate | greedy test return | training return (ε-greedy) |" in section
     assert "true value (continued)" not in section and "bias vs continued value" not in section
     assert "No run logged the continued value" in section
-    assert "smax-suite run: its episodes cannot run past the" in section
+    # the runs' config.json records no env limit: the report names none (never the particle suites' 25)
+    assert "smax-suite run: its episodes cannot run past the episode limit" in section
+    assert "25-step" not in text
     for algo, name in (("qmix", "QMIX"), ("res_qmix", "RES-QMIX")):
         last = [win(algo, s, T_MAX) for s in range(3)]  # the last test round, t = 10 000
         half = T975[2] * np.std(last, ddof=1) / math.sqrt(3)
