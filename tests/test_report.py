@@ -454,6 +454,8 @@ def test_report_shows_both_baselines_and_na(value_dir):
             "world / res_qmix seeds 0,1,2") in text
     assert "run with true_value_horizon=0 (not measured): predator_prey / res_qmix seed 1" in text
     assert "**n/a**: 7 of 12 runs logged no `true_value`" in text
+    # particle-task runs: the training curves' caption says what the authors' MPE runner plots
+    assert "The authors' runner skips test runs on MPE" in text
     # RES-QMIX seed 2's last test round (2000) did not measure true_value: the report says which step it used
     assert "- predator_prey / res_qmix / seed 2: true_value at t_env 1000, last test round at t_env 2000" in text
     assert "seed 0: true_value at" not in text

@@ -110,6 +110,7 @@ def test_the_final_tables_lead_with_the_win_rate_and_leave_out_the_unmeasured_va
     # the runs' config.json records no env limit: the report names none (never the particle suites' 25)
     assert "smax-suite run: its episodes cannot run past the episode limit" in section
     assert "25-step" not in text
+    assert "The authors' runner skips test runs on MPE" not in text  # said of particle-task runs only
     for algo, name in (("qmix", "QMIX"), ("res_qmix", "RES-QMIX")):
         last = [win(algo, s, T_MAX) for s in range(3)]  # the last test round, t = 10 000
         half = T975[2] * np.std(last, ddof=1) / math.sqrt(3)

@@ -42,6 +42,10 @@ TEST_KEYS = TEST_ROUND_KEYS
 TABLE_KEYS = ("test_return_mean", "return_mean", *CUT_RETURN_KEYS, *TRUE_VALUE_KEYS, BATTLE_WON_KEY)
 
 
+#: The suites of the paper's particle tasks: the fixed 25-step limit, and the authors' MPE runner.
+PARTICLE_SUITES = ("paper", "mpe2")
+
+
 @dataclass
 class Run:
     dir: Path
@@ -57,6 +61,11 @@ class Run:
     def __post_init__(self) -> None:
         self.arm = self.arm or self.algo
         self.task = self.task or self.env
+
+    @property
+    def suite(self) -> str:
+        """The run's env suite (a run from before env_suite was mpe2's: ``upgrade_saved_config``)."""
+        return str(upgrade_saved_config(self.config).get("env_suite"))
 
     @property
     def episode_limit(self) -> Optional[int]:
@@ -127,7 +136,7 @@ def episode_limit_of(config: dict) -> Optional[int]:
     if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded >= 1:
         return recorded
     cfg = upgrade_saved_config(config)
-    if cfg.get("env_suite") in ("paper", "mpe2"):
+    if cfg.get("env_suite") in PARTICLE_SUITES:
         return PARTICLE_EPISODE_LIMIT
     if cfg.get("env_suite") != "pettingzoo":
         return None  # another suite's limit is what its env reported, and this run did not record it

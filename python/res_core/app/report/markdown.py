@@ -14,8 +14,9 @@ import numpy as np
 from res_core.app.metrics import BATTLE_WON_KEY, TRUE_VALUE_KEYS
 from res_core.app.provenance import describe_commits, run_segments
 from res_core.app.report.fifths import by_fifth_section, fights_battles
-from res_core.app.report.aggregate import (Collection, ReportInputError, Run, collect, final_table, final_values,
-                                       groups, measured_true_value, no_runs_message, second_half_values)
+from res_core.app.report.aggregate import (PARTICLE_SUITES, Collection, ReportInputError, Run, collect, final_table,
+                                       final_values, groups, measured_true_value, no_runs_message,
+                                       second_half_values)
 from res_core.app.report.claims import report_claims
 from res_core.app.report.figures import (fig_ablation, fig_learning_curves, fig_normalized_bias,
                                      fig_normalized_returns, fig_value_estimates)
@@ -292,8 +293,10 @@ def _figures(col: Collection, fig_dir: Path, confidence: float, log_scale: bool,
                  fig_learning_curves(col, fig_dir / "training_curves.png", confidence, key="return_mean",
                                      ylabel="training return (ε-greedy)", smooth=smooth),
                  "Mean return of the training episodes (ε-greedy, ε annealed to its floor, then at it) of each "
-                 "`log_interval`, over seeds. The authors' runner skips test runs on MPE, so the paper's MPE curves "
-                 "are most likely this return, not the greedy one."))
+                 "`log_interval`, over seeds."
+                 + (" The authors' runner skips test runs on MPE, so the paper's MPE curves are most likely this "
+                    "return, not the greedy one." if any(r.suite in PARTICLE_SUITES for r in col.runs)
+                    else "")))
     figs.append(("Value estimates against both baselines (paper's figure 9)",
                  fig_value_estimates(col, fig_dir / "value_estimates.png", confidence, smooth=smooth),
                  "Solid: the mixer's Q_tot of the joint actions taken in greedy test episodes; dashed: the "
