@@ -9,23 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from res_core.app.metrics import BATTLE_WON_KEY
-from res_core.app.rundir import read_metrics
+from res_core.app.report import load_run
 
 HERE = Path(__file__).resolve().parent
 MAPS = ("3m", "2s3z", "3s5z")
 LAST_ROUNDS = 10
 
 
-def test_rounds(rows: list[dict]) -> list[dict]:
-    """One row per test round (a round's metrics repeat on the log rows until the next round)."""
-    rounds: list[dict] = []
-    for r in rows:
-        if r.get(BATTLE_WON_KEY) is not None and (not rounds or rounds[-1]["test_t_env"] != r["test_t_env"]):
-            rounds.append(r)
-    return rounds
-
-
-def mean_sd(values: list[float]) -> str:
+def mean_sd(values: np.ndarray) -> str:
     return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
 
 
@@ -33,9 +24,9 @@ if __name__ == "__main__":
     print("| map | steps | test return, last 10 rounds | test win rate, last 10 rounds | CPU | wall |")
     print("|---|---|---|---|---|---|")
     for map_name in MAPS:
-        rows = read_metrics(HERE / map_name, missing_ok=False)
-        last = test_rounds(rows)[-LAST_ROUNDS:]
-        ret = mean_sd([r["test_return_mean"] for r in last])
-        won = mean_sd([r[BATTLE_WON_KEY] for r in last])
-        end = rows[-1]
+        run = load_run(HERE / map_name)
+        # Run.series: one value per test round, at its test_t_env
+        ret = mean_sd(run.series("test_return_mean")[1][-LAST_ROUNDS:])
+        won = mean_sd(run.series(BATTLE_WON_KEY)[1][-LAST_ROUNDS:])
+        end = run.rows[-1]
         print(f"| {map_name} | {end['t_env']} | {ret} | {won} | {end['cpu_s'] / 60:.1f} CPU-min | {end['time_s'] / 60:.1f} min |")

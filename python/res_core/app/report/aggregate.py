@@ -27,7 +27,8 @@ from res_core.app.envs.registry import SUITES
 from res_core.app.report.labels import arm_name, method_key
 from res_core.app.envs.paper.vec_env import EPISODE_LIMIT as PARTICLE_EPISODE_LIMIT
 from res_core.app.report.stats import mean_ci, t_quantile, two_sided_quantile
-from res_core.app.metrics import BATTLE_WON_KEY, CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS, normalized_bias
+from res_core.app.metrics import (BATTLE_WON_KEY, CUT_RETURN_KEYS, NON_FINITE_KEY, TEST_ROUND_KEYS, TRUE_VALUE_KEYS,
+                                  normalized_bias)
 from res_core.app.rundir import CONFIG, RESUME_OVERRIDABLE, read_metrics
 from res_core.app.rundir import SWEEP_SPEC as MANIFEST
 

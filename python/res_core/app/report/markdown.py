@@ -437,8 +437,10 @@ VALUE_COLUMNS = {BATTLE_WON_KEY: "test win rate", "test_return_mean": "greedy te
 def _table_columns(runs: Sequence[Run]) -> list[str]:
     """The tables' columns: the win rate only for runs that fight battles, the continued value's
     only when some run measured it (a column of n/a in every row says nothing the text does not)."""
-    return [k for k in VALUE_COLUMNS
-            if (k != BATTLE_WON_KEY or fights_battles(runs)) and (k not in TRUE_VALUE_KEYS or measured_true_value(runs))]
+    left_out = set() if fights_battles(runs) else {BATTLE_WON_KEY}
+    if not measured_true_value(runs):
+        left_out |= set(TRUE_VALUE_KEYS)
+    return [k for k in VALUE_COLUMNS if k not in left_out]
 
 
 def _value_notes(col: Collection, final_window: int) -> list[str]:
