@@ -80,6 +80,12 @@ def test_the_report_has_the_win_rate_by_fifth_and_every_pair(tmp_path):
     # the final Claims list has the win rate too (the last test round: 0.2 apart as well)
     claims = text.split("## Claims")[1]
     assert f"| test win rate | RES-QMIX − QMIX | last test round | +0.20 ± {h:.2f} | not distinguishable |" in claims
+    # and so do the plain statements, for the last round and the 2nd half (both 0.2 apart, the same h)
+    prose = text.split("## The paper's claims against these runs")[1].split("## Claims")[0]
+    assert (f"- RES-QMIX test win rate minus QMIX's: final 0.20 ± {h:.2f} (not distinguishable: the interval "
+            f"contains 0), 2nd-half mean 0.20 ± {h:.2f} (not distinguishable: the interval contains 0).") in prose
+    # no run measured the continued value: the statements leave it out (the final tables say why)
+    assert "continued value" not in prose
     # the baselines section says what the cut return is in a battle
     baselines = text.split("## Two baselines")[1].split("## Final values")[0]
     assert "**In battles**" in baselines and "its whole return with nothing to bootstrap" in baselines
@@ -138,6 +144,10 @@ def test_runs_that_measured_the_continued_value_keep_its_columns_and_panels(tmp_
             "normalized | true value (continued) | bias vs continued value | normalized |") in section
     assert "test win rate" not in section and "No run logged the continued value" not in section
     assert "| 4.50 ± 0.00 | 0.50 ± 0.00 | 0.11 ± 0.00 |" in section
+    # the plain statements keep the continued value: every arm's bias_value is 0.5 in every round
+    prose = text.split("## The paper's claims against these runs")[1].split("## Claims")[0]
+    assert prose.count("Bias vs the continued value (estimate - true value) over the 2nd half 0.50 ± 0.00") == 2
+    assert "- RES-QMIX bias minus QMIX bias, vs the continued value (2nd half): 0.00" in prose
     figures = tmp_path / "out" / "figures"
     assert matplotlib.image.imread(figures / "value_estimates.png").shape[0] == round(2 * 3.0 * 110)
     assert matplotlib.image.imread(figures / "normalized_bias.png").shape[0] == round(2 * 3.5 * 110)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -179,22 +180,25 @@ def _common_settings(runs: Sequence[Run]) -> tuple[dict[str, Any], dict[tuple[st
 def _claims(col: Collection, confidence: float, window: int) -> list[str]:
     """Plain statements of the paper's claims against the data, per task: each arm's bias against
     both baselines, then RES-QMIX vs QMIX and the ablation pairs (ABLATION_PAIRS) present, then the
-    arms of one preset (e.g. two betas) each against its first."""
+    arms of one preset (e.g. two betas) each against its first. The continued value's lines only
+    when some run measured it (the final tables say why none did), the win rate's only when the
+    runs fought battles."""
     out = []
+    shown = _ClaimsShown(continued=measured_true_value(col.runs), battles=fights_battles(col.runs))
     for env, methods in groups(col.runs).items():
         lines = [f"**{task_label(env)}**"]
         if not _arms_of(methods, "qmix"):
             lines.append("- no QMIX runs: the claims against QMIX cannot be checked.")
         for a in [x for p in ("qmix", "res_qmix", "re_qmix", "s_qmix") for x in _arms_of(methods, p)]:
-            lines.extend(_bias_lines(methods[a], label(a), confidence, window))
+            lines.extend(_bias_lines(methods[a], label(a), confidence, window, shown.continued))
         for pa, pb in ABLATION_PAIRS:
             for a in _arms_of(methods, pa):
                 for b in _arms_of(methods, pb):
-                    lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window))
+                    lines.extend(_pair_lines(methods[a], methods[b], label(a), label(b), confidence, window, shown))
         for preset in dict.fromkeys(arm_preset(a) for a in methods):
             first, *others = _arms_of(methods, preset)
             for a in others:
-                lines.extend(_pair_lines(methods[a], methods[first], label(a), label(first), confidence, window))
+                lines.extend(_pair_lines(methods[a], methods[first], label(a), label(first), confidence, window, shown))
         returns = {a: mean_ci(second_half_values(methods[a], "test_return_mean"), confidence)
                    for a in ABLATION[0] if a in methods}  # the QMIX family, each (mean, half-width, n)
         if len(returns) >= 3:
@@ -211,15 +215,25 @@ def _arms_of(methods: dict[str, list[Run]], preset: str) -> list[str]:
     return [a for a in methods if arm_preset(a) == preset]
 
 
-def _bias_lines(rs: Sequence[Run], name: str, confidence: float, window: int) -> list[str]:
-    """One arm's bias against the cut return and against the continued value: the 2nd-half mean and
-    the last round's, each with its verdict."""
+@dataclass(frozen=True)
+class _ClaimsShown:
+    """Which optional lines the claims list has: the continued value's (some run measured it) and
+    the win rate's (the runs fought battles)."""
+    continued: bool
+    battles: bool
+
+
+def _bias_lines(rs: Sequence[Run], name: str, confidence: float, window: int, continued: bool) -> list[str]:
+    """One arm's bias against the cut return and (if ``continued``) against the continued value:
+    the 2nd-half mean and the last round's, each with its verdict."""
     b_fin = mean_ci(final_values(rs, "bias", window), confidence)
     b_half = mean_ci(second_half_values(rs, "bias"), confidence)
     nb_half = mean_ci(second_half_values(rs, "normalized_bias"), confidence)
     lines = [f"- {name} ({len(rs)} seed{'s' if len(rs) != 1 else ''}): bias vs the cut return (estimate - true return) over the 2nd half of training "
              f"{_pm(*b_half[:2])}, {_sign_verdict(*b_half[:2])} (normalized {_pm(*nb_half[:2])}); "
              f"at the last test round {_pm(*b_fin[:2])}, {_sign_verdict(*b_fin[:2])}."]
+    if not continued:
+        return lines
     v_fin = mean_ci(final_values(rs, "bias_value", window), confidence)
     v_half = mean_ci(second_half_values(rs, "bias_value"), confidence)
     nv_half = mean_ci(second_half_values(rs, "normalized_bias_value"), confidence)
@@ -233,9 +247,11 @@ def _bias_lines(rs: Sequence[Run], name: str, confidence: float, window: int) ->
     return lines
 
 
-def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confidence: float, window: int) -> list[str]:
-    """Method A minus method B, 2nd half of training (and the final round for the returns): the
-    bias vs both baselines, the greedy test return and the epsilon-greedy training return."""
+def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confidence: float, window: int,
+                shown: _ClaimsShown) -> list[str]:
+    """Method A minus method B, 2nd half of training (and the final round for the rates and
+    returns): the bias vs both baselines (the continued value's if ``shown``), the test win rate (if
+    ``shown``), the greedy test return and the epsilon-greedy training return."""
     def diff(key: str, final: bool = False) -> tuple[float, float]:
         pick = (lambda rs: final_values(rs, key, window)) if final else (lambda rs: second_half_values(rs, key))
         return welch_diff_ci(pick(ra), pick(rb), confidence)
@@ -244,10 +260,12 @@ def _pair_lines(ra: Sequence[Run], rb: Sequence[Run], la: str, lb: str, confiden
     out = []
     d, h = diff("bias")
     out.append(f"- {la} bias minus {lb} bias, vs the cut return (2nd half): {_pm(d, h)} ({_diff_verdict(d, h, hi, lo)}).")
-    d, h = diff("bias_value")
-    out.append(f"- {la} bias minus {lb} bias, vs the continued value (2nd half): "
-               + (f"{_pm(d, h)} ({_diff_verdict(d, h, hi, lo)})." if np.isfinite(d) else "n/a (true_value not logged by both)."))
-    for key, name in (("test_return_mean", "greedy test return"), ("return_mean", "training return (ε-greedy)")):
+    if shown.continued:
+        d, h = diff("bias_value")
+        out.append(f"- {la} bias minus {lb} bias, vs the continued value (2nd half): "
+                   + (f"{_pm(d, h)} ({_diff_verdict(d, h, hi, lo)})." if np.isfinite(d) else "n/a (true_value not logged by both)."))
+    rates = ((BATTLE_WON_KEY, "test win rate"),) if shown.battles else ()
+    for key, name in (*rates, ("test_return_mean", "greedy test return"), ("return_mean", "training return (ε-greedy)")):
         d1, h1 = diff(key, final=True)
         d2, h2 = diff(key)
         out.append(f"- {la} {name} minus {lb}'s: final {_pm(d1, h1)} ({_diff_verdict(d1, h1, hi, lo)}), "
