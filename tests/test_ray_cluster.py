@@ -160,15 +160,22 @@ def two_node_cluster():
     port = free_port()
     address = f"127.0.0.1:{port}"
     nodes: list[Node] = []
-    try:
-        nodes.append(start_node(root, "head", ["--head", "--port", str(port), "--include-dashboard", "false"], env))
-        nodes.append(start_node(root, "worker", ["--address", address], env))
-        deadline = time.time() + 120
-        while alive_nodes(address, env) < 2:
+
+    def wait_for(count: int, deadline: float) -> None:
+        while alive_nodes(address, env) < count:
             for n in nodes:
                 assert n.proc.poll() is None, f"ray start ({n.name}) exited:\n{n.log.read_text()[-3000:]}"
-            assert time.time() < deadline, "the two-node cluster did not come up in 120 s"
+            assert time.time() < deadline, f"{count} Ray node(s) did not come up in time"
             time.sleep(1)
+
+    try:
+        deadline = time.time() + 180
+        nodes.append(start_node(root, "head", ["--head", "--port", str(port), "--include-dashboard", "false"], env))
+        # The worker gives up if the head's GCS does not answer within about 40 s, which a loaded
+        # machine can miss: it starts once the head is up.
+        wait_for(1, deadline)
+        nodes.append(start_node(root, "worker", ["--address", address], env))
+        wait_for(2, deadline)
         yield Cluster(address, env, nodes[0], nodes[1], root)
     finally:
         for n in reversed(nodes):
