@@ -5,6 +5,7 @@ The ``--suite smax`` half of bench/env_speed.py:
 
     make bench-smax                                   # its venv from the lock, then the script
     .venv-smax-bench/bin/python bench/env_speed.py --suite smax [--quick] [--maps 3m 2s3z] [--n 1 8]
+    .venv-smax-bench/bin/python bench/env_speed.py --suite smax --baseline-ref REF   # and commit REF's native SMAX
 
 Needs jaxmarl and jax (the ``smax-record`` extra) and res_core's extension in one process;
 ``make bench-smax`` syncs .venv-smax-bench from the committed lock with that extra and the project
@@ -27,8 +28,13 @@ actions, the same rule on both sides), and every battle that ended restarting at
     battles that ended, ``observe()`` (obs, world state, avail as numpy arrays), with the
     actions drawn by numpy from pre-drawn uniforms.
 
+  * native REF N (``--baseline-ref REF``): the same on commit REF's extension (bench/_baseline.py
+    builds it once, with ``--baseline-profile``, default ``dist`` as `make bench-smax` builds this
+    one), the same actions and seeds, so the same battles: what a kernel change bought.
+
 Reported: median time per call, env steps per second (N / time per call), the process CPU time
-per call, and native over jaxmarl steps per second at the same N. Both run on one thread
+per call, native over jaxmarl steps per second at the same N, and with a baseline, native over
+native REF. Both run on one thread
 (RES_CORE_NUM_THREADS=1, XLA_FLAGS=--xla_cpu_multi_thread_eigen=false, unless set). The mean
 episode length each side saw is kept in the JSON (the two sides play the same random policy, so
 their episodes should be alike). Each side first takes 101 untimed calls (the episode limit), so
@@ -53,6 +59,7 @@ import numpy as np  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+from _baseline import build_checkout  # noqa: E402
 from _timing import fmt_ratio, fmt_time, machine_info, print_table, time_row, write_json  # noqa: E402
 
 MAPS = ("3m", "2s3z", "3s5z", "27m_vs_30m")
@@ -72,9 +79,14 @@ def load_core():
     paths = [p for d in spec.submodule_search_locations for p in glob.glob(os.path.join(d, "_core*.so"))]
     if not paths:
         raise SystemExit("env_speed --suite smax: res_core's extension res_core/_core*.so is not built")
-    loader = importlib.machinery.ExtensionFileLoader("res_core._core", paths[0])
-    core_spec = importlib.util.spec_from_file_location("res_core._core", paths[0], loader=loader)
-    core = importlib.util.module_from_spec(core_spec)
+    return load_extension(paths[0], "res_core._core")
+
+
+def load_extension(path: str, name: str):
+    """The extension module at ``path`` under the module name ``name`` (its last part must be
+    ``_core``, the name its init function has): a second build loads beside the first."""
+    loader = importlib.machinery.ExtensionFileLoader(name, path)
+    core = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path, loader=loader))
     loader.exec_module(core)
     return core
 
@@ -168,12 +180,15 @@ def check_alike(native_out: tuple, jax_out: tuple, map_name: str, n: int) -> dic
     return dtypes
 
 
-def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: float) -> list:
+def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: float, baseline=None) -> list:
+    """The rows of one map; ``baseline``: (REF, its extension module) or None."""
     env = make_env(map_name)
     variants = {}
     for n in n_values:
         variants[f"jaxmarl N={n}"] = JaxmarlStepper(jax, env, n)
         variants[f"native N={n}"] = NativeStepper(core, map_name, n)
+        if baseline is not None:
+            variants[f"native {baseline[0]} N={n}"] = NativeStepper(baseline[1], map_name, n)
     for v in variants.values():  # the steady state of auto-reset, as in a long rollout
         for _ in range(BURN_IN):
             v()
@@ -183,9 +198,11 @@ def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: f
     rows = []
     for n in n_values:
         jname, nname = f"jaxmarl N={n}", f"native N={n}"
+        bname = f"native {baseline[0]} N={n}" if baseline is not None else None
         dtypes = check_alike(outputs[nname], outputs[jname], map_name, n) if jname in outputs and nname in outputs else None
         jax_sps = n / timings[jname].median if timings[jname].median else None
-        for name in (jname, nname):
+        base_sps = n / timings[bname].median if bname and timings[bname].median else None
+        for name in (jname, nname) + ((bname,) if bname else ()):
             tm, v = timings[name], variants[name]
             sps = n / tm.median if tm.median else None
             rows.append({
@@ -193,6 +210,7 @@ def run_map(core, jax, make_env, map_name: str, n_values, rounds: int, budget: f
                 "p75": tm.p75, "cpu_seconds_per_call": tm.cpu_median, "rounds": tm.rounds, "number": tm.number,
                 "first_call_s": tm.first_call, "error": tm.error, "env_steps_per_s": sps,
                 "ratio_to_jaxmarl": sps / jax_sps if sps and jax_sps else None,
+                "ratio_to_baseline": sps / base_sps if name == nname and sps and base_sps else None,
                 "env_steps_timed": v.steps, "episodes_ended_timed": v.episodes,
                 "mean_episode_length": v.steps / v.episodes if v.episodes else None, "dtypes": dtypes,
             })
@@ -205,8 +223,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> None:
     parser.add_argument("--maps", nargs="*", default=list(MAPS))
     parser.add_argument("--n", nargs="*", type=int, default=list(N_VALUES), help="numbers of battles N")
     parser.add_argument("--out", default=os.path.join(HERE, "env_speed_smax.json"))
+    parser.add_argument("--baseline-ref", default=None, help="a commit whose native SMAX runs beside this one (built once)")
+    parser.add_argument("--baseline-profile", default="dist", help="the cargo profile the baseline is built with")
     args = parser.parse_args(argv)
     core = load_core()
+    baseline = None
+    if args.baseline_ref:
+        python_dir = build_checkout(args.baseline_ref, args.baseline_profile)
+        baseline = (args.baseline_ref[:12], load_extension(os.path.join(python_dir, "res_core", "_core.abi3.so"), "baseline._core"))
     bad = [m for m in args.maps if m not in core.SMAX_MAPS]
     if bad or any(n < 1 for n in args.n):
         parser.error(f"--maps: unknown map {bad[0]!r}" if bad else f"--n: expected N >= 1, got {args.n}")
@@ -221,17 +245,20 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> None:
     results, table = [], []
     for map_name in args.maps:
         rows = run_map(core, jax, lambda m: jaxmarl.make("HeuristicEnemySMAX", scenario=map_name_to_scenario(m)),
-                       map_name, args.n, rounds, budget)
+                       map_name, args.n, rounds, budget, baseline)
         results += rows
         for r in rows:
             sps = r["env_steps_per_s"]
             table.append([r["map"], r["variant"], fmt_time(r["seconds_per_call"]), fmt_time(r["cpu_seconds_per_call"]),
-                          f"{sps:,.0f}" if sps else r["error"], fmt_ratio(r["ratio_to_jaxmarl"])])
+                          f"{sps:,.0f}" if sps else r["error"], fmt_ratio(r["ratio_to_jaxmarl"])]
+                         + ([fmt_ratio(r["ratio_to_baseline"])] if baseline else []))
     print("\nRaw SMAX speed, 1 thread, random available actions, auto-reset and host copies included (medians)\n")
-    print_table(["map", "variant", "time per call", "CPU per call", "env steps/s", "vs jaxmarl"], table)
+    print_table(["map", "variant", "time per call", "CPU per call", "env steps/s", "vs jaxmarl"]
+                + ([f"vs {baseline[0]}"] if baseline else []), table)
     machine.update(jax=jax.__version__, jaxlib=_version("jaxlib"), jaxmarl=_version("jaxmarl"),
                    XLA_FLAGS=os.environ.get("XLA_FLAGS"), loadavg_at_end=os.getloadavg())
-    write_json(args.out, {"machine": machine, "rows": results})
+    write_json(args.out, {"machine": machine, "rows": results, "baseline_ref": args.baseline_ref,
+                          "baseline_profile": args.baseline_profile if args.baseline_ref else None})
     print(f"\nwrote {args.out}")
 
 

@@ -41,11 +41,9 @@ import cProfile
 import json
 import os
 import pstats
-import shutil
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 
@@ -53,12 +51,12 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
 from res_core.app.config import TrainConfig, resolve  # noqa: E402
 from res_core.app.learner import Learner  # noqa: E402
 
+from _baseline import build_checkout  # noqa: E402
 from _timing import machine_info, print_table, set_threads, write_json  # noqa: E402
 
 ENV, ALGO, WARMUP_EPISODES = "predator_prey", "res_qmix", 32
@@ -69,32 +67,6 @@ VARIANTS = {
     "paper, episode N=1": dict(env_suite="paper", runner="episode", batch_size_run=1),
     "paper, parallel N=8": dict(env_suite="paper", runner="parallel", batch_size_run=8),
 }
-
-
-def build_checkout(ref: str) -> str:
-    """The python/ directory of commit ``ref``, with its own native module, under target/baseline/REF.
-
-    Extracted with ``git archive`` and built with ``cargo build --release`` (its own lock and
-    target directory) the first time; reused afterwards."""
-    base = os.path.join(ROOT, "target", "baseline", ref[:12])
-    python_dir = os.path.join(base, "src", "python")
-    module = os.path.join(python_dir, "res_core", "_core.abi3.so")
-    if os.path.exists(module):
-        return python_dir
-    src = os.path.join(base, "src")
-    shutil.rmtree(src, ignore_errors=True)
-    os.makedirs(src)
-    archive = subprocess.run(["git", "-C", ROOT, "archive", "--format=tar", ref], check=True, capture_output=True).stdout
-    with tempfile.TemporaryFile() as f:
-        f.write(archive)
-        f.seek(0)
-        with tarfile.open(fileobj=f) as tar:
-            tar.extractall(src, filter="data")
-    print(f"building the native module of {ref[:12]} (cargo, once) ...", file=sys.stderr)
-    subprocess.run(["cargo", "build", "--release", "--locked", "-q", "-p", "res_core_bindings",
-                    "--target-dir", os.path.join(base, "cargo-target")], cwd=src, check=True)
-    shutil.copy(os.path.join(base, "cargo-target", "release", "lib_core.so"), module)
-    return python_dir
 
 
 def run_variant(name: str, settings: dict, episodes: int, tmp: str, round_index: int, python_dir: str | None) -> dict:
