@@ -28,6 +28,7 @@ const ROTATIONS: [[u32; 4]; 2] = [[13, 15, 26, 6], [17, 29, 16, 24]];
 const PARITY: u32 = 0x1BD1_1BDA;
 
 /// Threefry-2x32 with 20 rounds of the two words `count` under `key` (jax's `threefry2x32_p`).
+#[inline(always)]
 pub fn threefry2x32(key: Key, count: [u32; 2]) -> [u32; 2] {
     let ks = [key[0], key[1], key[0] ^ key[1] ^ PARITY];
     let (mut x0, mut x1) = (count[0].wrapping_add(ks[0]), count[1].wrapping_add(ks[1]));
@@ -45,6 +46,7 @@ pub fn threefry2x32(key: Key, count: [u32; 2]) -> [u32; 2] {
 }
 
 /// The threefry counter of element `index`: its 64-bit index as (high word, low word).
+#[inline(always)]
 fn counter(index: u64) -> [u32; 2] {
     [(index >> 32) as u32, index as u32]
 }
@@ -58,16 +60,19 @@ pub fn prng_key(seed: u32) -> Key {
 
 /// Key `index` of `jax.random.split(key, num)` (any num > index): partitionable threefry hashes
 /// the index under `key`.
+#[inline(always)]
 pub fn split_nth(key: Key, index: u64) -> Key {
     threefry2x32(key, counter(index))
 }
 
 /// `jax.random.split(key, N)`, all N keys.
+#[inline(always)]
 pub fn split<const N: usize>(key: Key) -> [Key; N] {
     std::array::from_fn(|i| split_nth(key, i as u64))
 }
 
 /// Element `index` (flat, row-major) of `jax.random.bits(key, shape, uint32)`.
+#[inline(always)]
 pub fn bits32(key: Key, index: u64) -> u32 {
     let [x0, x1] = threefry2x32(key, counter(index));
     x0 ^ x1
@@ -75,6 +80,7 @@ pub fn bits32(key: Key, index: u64) -> u32 {
 
 /// Element `index` of `jax.random.uniform(key, shape)`: a float32 in [0, 1) from the top 23 of
 /// its 32 bits.
+#[inline(always)]
 pub fn unit_uniform(key: Key, index: u64) -> f32 {
     f32::from_bits(bits32(key, index) >> 9 | 0x3F80_0000) - 1.0
 }
@@ -82,6 +88,7 @@ pub fn unit_uniform(key: Key, index: u64) -> f32 {
 /// Element `index` of `jax.random.uniform(key, shape, float32, minval, maxval)`:
 /// max(minval, u·(maxval − minval) + minval) in float32, the multiply-add fused as XLA's CPU
 /// compiler fuses it (one rounding; jax 0.10's draws differ from the twice-rounded value).
+#[inline(always)]
 pub fn uniform(key: Key, index: u64, minval: f32, maxval: f32) -> f32 {
     let u = unit_uniform(key, index);
     let scaled = u.mul_add(maxval - minval, minval);

@@ -215,6 +215,33 @@ macro_rules! simd_dispatch {
 }
 pub(crate) use simd_dispatch;
 
+/// [`simd_dispatch`] for a function that is not generic over [`Real`] (SMAX's float32 battle
+/// steps): `$name` runs `$inner` compiled for AVX2 and FMA where the CPU has them, else for
+/// baseline x86-64. Without the `fma` feature every `f32::mul_add` is a call to compiler_builtins'
+/// `fmaf`; with it, one instruction. Both round once, so the results are the same bits. What
+/// `$inner` calls gets the features only where it is inlined: mark its callees
+/// `#[inline(always)]`.
+macro_rules! fma_dispatch {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty => $inner:path) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma,bmi2")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                    $inner($($arg),*)
+                }
+                if $crate::real::has_avx2() {
+                    // SAFETY: this CPU has the features `avx2` is compiled for.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $inner($($arg),*)
+        }
+    };
+}
+pub(crate) use fma_dispatch;
+
 #[cfg(target_arch = "x86_64")]
 #[inline]
 pub(crate) fn has_avx512() -> bool {

@@ -33,6 +33,7 @@
 
 use crate::error::{check_len, KernelError, Result};
 use crate::jax_random::{self, Key};
+use crate::real::fma_dispatch;
 use crate::tasks::for_each_item_set;
 
 /// Unit types: marine, marauder, stalker, zealot, zergling, hydralisk (jaxmarl's order).
@@ -177,10 +178,12 @@ pub struct World {
 /// sqrt(x² + y²) as XLA's own CPU code computes jnp.linalg.norm of a 2-vector (jax 0.10.2, read
 /// from the machine code of every norm in SMAX's step, reset and avail, scalar or vector): x²
 /// fused onto the rounded y².
+#[inline(always)]
 fn norm(x: f32, y: f32) -> f32 {
     x.mul_add(x, y * y).sqrt()
 }
 
+#[inline(always)]
 fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
     norm(a[0] - b[0], a[1] - b[1])
 }
@@ -190,6 +193,7 @@ fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
 /// move. Attack actions are kept, moves become attack 0. XLA's CPU code fuses the dot's second
 /// product onto the first for a team of fewer than 8 (north is (−1.27e−8, 0.99999994), not
 /// (0, 1)); the YNNPACK kernel it calls for larger teams does not (jax 0.10.2).
+#[inline(always)]
 fn decode(action: i32, team: usize) -> ([f32; 2], i32) {
     if action >= MOVE_ACTIONS as i32 - 1 {
         let attack = if action > MOVE_ACTIONS as i32 - 1 { action } else { 0 };
@@ -211,6 +215,12 @@ impl World {
     /// (key, k) = split(key), reset(k): allies at (8, 16) and enemies at (24, 16), each plus
     /// U(−2, 2)², then pushed apart.
     pub fn reset(sc: &Scenario, seed: u32) -> Self {
+        reset_world(sc, seed)
+    }
+
+    /// [`World::reset`]'s body, built twice by `reset_world` (with and without FMA).
+    #[inline(always)]
+    fn reset_body(sc: &Scenario, seed: u32) -> Self {
         let [key, k] = jax_random::split::<2>(jax_random::prng_key(seed));
         let reset_key = jax_random::split_nth(k, 1);
         let [_, ally_key, enemy_key] = jax_random::split::<3>(reset_key);
@@ -241,6 +251,7 @@ impl World {
 
     /// Ally i's available actions into `avail` (K,): the moves if alive, stop always, attack k
     /// if alive and enemy k is alive and within the attack range.
+    #[inline(always)]
     pub fn avail(&self, sc: &Scenario, i: usize, avail: &mut [bool]) {
         let alive = self.alive[i];
         avail[..MOVE_ACTIONS - 1].fill(alive);
@@ -254,6 +265,7 @@ impl World {
 
     /// jaxmarl's `_observe_features(i, j)` into `f` (UNIT_FEATURES,), or zeros unless j is
     /// visible (closer than i's sight range) and both are alive.
+    #[inline(always)]
     fn observe_unit(&self, sc: &Scenario, i: usize, j: usize, f: &mut [f32]) {
         f.fill(0.0);
         let sight = SIGHT_RANGE[sc.unit_type(i)];
@@ -279,6 +291,7 @@ impl World {
     }
 
     /// Unit i's own features into `f` (OWN_FEATURES,), zeros if dead.
+    #[inline(always)]
     fn observe_own(&self, sc: &Scenario, i: usize, f: &mut [f32]) {
         f.fill(0.0);
         if !self.alive[i] {
@@ -312,6 +325,7 @@ impl World {
     }
 
     /// Unit i's unit_list observation into `obs` (obs_dim,).
+    #[inline(always)]
     pub fn observe(&self, sc: &Scenario, i: usize, obs: &mut [f32]) {
         let (others, own) = obs.split_at_mut(UNIT_FEATURES * (sc.units() - 1));
         for (j, f) in others.chunks_exact_mut(UNIT_FEATURES).enumerate() {
@@ -323,6 +337,7 @@ impl World {
     /// jaxmarl's `get_world_state` into `state` (12·U,): per unit health fraction, x, y,
     /// cooldown (seconds, unclipped) and unit type if alive (else zeros), then every unit's team
     /// (0 ally, 1 enemy) and type index.
+    #[inline(always)]
     pub fn world_state(&self, sc: &Scenario, state: &mut [f32]) {
         let u = sc.units();
         let (units, rest) = state.split_at_mut(OWN_FEATURES * u);
@@ -392,6 +407,7 @@ pub struct StepOutcome {
 }
 
 /// The first index of the largest value (jnp.argmax on NaN-free values).
+#[inline(always)]
 fn argmax(values: impl Iterator<Item = f32>) -> usize {
     let mut best = (0, f32::NEG_INFINITY);
     for (i, v) in values.enumerate() {
@@ -408,6 +424,7 @@ fn argmax(values: impl Iterator<Item = f32>) -> usize {
 /// (jax.random.choice on the first half of `key`) or, seeing none, towards its start position
 /// mirrored through the map's centre. Positions are read back from the observation as it does
 /// (scaled by the sight range and the map size).
+#[inline(always)]
 fn heuristic_action(sc: &Scenario, obs: &[f32], key: Key, memory: &mut EnemyMemory, s: &mut Scratch) -> i32 {
     let (f, moves) = (UNIT_FEATURES, MOVE_ACTIONS as i32);
     let own = (sc.units() - 1) * f;
@@ -465,6 +482,7 @@ impl World {
     /// jaxmarl's `_world_step` on the decoded actions (every unit reads the state before it):
     /// moves, attacks (damage summed per target, health floored at 0) and cooldowns; unit u's
     /// cooldown jitter is U(−dt, 2dt) from split(key, U)[u].
+    #[inline(always)]
     fn world_step(&mut self, sc: &Scenario, key: Key, s: &mut Scratch) {
         let u = sc.units();
         let dt = TIME_PER_STEP;
@@ -509,6 +527,7 @@ impl World {
     }
 
     /// Walls cause death: a unit at x or y <= 0 or >= 32 gets health 0; then alive = health > 0.
+    #[inline(always)]
     fn kill_at_walls_and_update_alive(&mut self) {
         for (p, h) in self.pos.iter().zip(self.health.iter_mut()) {
             if p.iter().any(|&c| c <= 0.0 || c >= MAP_SIZE) {
@@ -525,6 +544,7 @@ impl World {
     /// summed in j order with fused multiply-adds, |p_i − p_j| as [`norm`] computes it (XLA's
     /// kernels, scalar or vector, on every map below [`YNN_UNITS`] units; from there on
     /// YNNPACK's, without the fused square); dead units stay.
+    #[inline(always)]
     fn push_units_away(&mut self, sc: &Scenario) {
         let u = sc.units();
         let old = self.pos.clone();
@@ -551,6 +571,7 @@ impl World {
 
     /// Every unit's action: the allies' given ones, the enemies' from the heuristic on their
     /// observations of the current state, then decoded into `s.moves`, `s.attacks`.
+    #[inline(always)]
     fn decide(&mut self, sc: &Scenario, ally_actions: &[i64], enemy_key: Key, s: &mut Scratch) {
         s.moves.clear();
         s.attacks.clear();
@@ -577,6 +598,12 @@ impl World {
     /// [0, K) (unchecked here: [`SmaxBatch::step`] checks): jaxmarl's `step_env` with the next
     /// key of the episode's stream.
     pub fn step(&mut self, sc: &Scenario, ally_actions: &[i64], s: &mut Scratch) -> StepOutcome {
+        step_world(self, sc, ally_actions, s)
+    }
+
+    /// [`World::step`]'s body, built twice by `step_world` (with and without FMA).
+    #[inline(always)]
+    fn step_body(&mut self, sc: &Scenario, ally_actions: &[i64], s: &mut Scratch) -> StepOutcome {
         let [key, k] = jax_random::split::<2>(self.key);
         self.key = key;
         let [mut step_key, enemy_key] = jax_random::split::<2>(k);
@@ -602,6 +629,35 @@ impl World {
         // XLA divides by the constant team size as a product with its inverse
         StepOutcome { reward: decrease.abs() * (1.0 / sc.enemies as f32) + bonus, done: self.done, battle_over, won: self.won(sc) }
     }
+}
+
+// The battle's entry points, compiled with FMA where the CPU has it (`fma_dispatch`): SMAX's
+// norms, moves, pushes and cooldown draws are fused multiply-adds, as XLA computes them.
+fma_dispatch!(fn reset_world(sc: &Scenario, seed: u32) -> World => World::reset_body);
+fma_dispatch!(fn step_world(w: &mut World, sc: &Scenario, ally_actions: &[i64], s: &mut Scratch) -> StepOutcome => World::step_body);
+fma_dispatch!(fn observe_world(w: &World, sc: &Scenario, obs: &mut [f32], state: &mut [f32], avail: &mut [bool]) -> () => observe_world_body);
+fma_dispatch!(fn first_unavailable(w: &World, sc: &Scenario, actions: &[i64], avail: &mut [bool]) -> Option<usize> => first_unavailable_body);
+
+/// One battle's allies' observations (n_allies, obs_dim), its world state and the allies' available
+/// actions (n_allies, K).
+#[inline(always)]
+fn observe_world_body(w: &World, sc: &Scenario, obs: &mut [f32], state: &mut [f32], avail: &mut [bool]) {
+    let (d, k) = (sc.obs_dim(), sc.ally_actions());
+    for i in 0..sc.allies {
+        w.observe(sc, i, &mut obs[i * d..(i + 1) * d]);
+        w.avail(sc, i, &mut avail[i * k..(i + 1) * k]);
+    }
+    w.world_state(sc, state);
+}
+
+/// The first ally whose action in `actions` (n_allies,) is not available to it; `avail` (K,)
+/// is scratch.
+#[inline(always)]
+fn first_unavailable_body(w: &World, sc: &Scenario, actions: &[i64], avail: &mut [bool]) -> Option<usize> {
+    actions.iter().enumerate().position(|(i, &action)| {
+        w.avail(sc, i, avail);
+        !avail[action as usize]
+    })
 }
 
 /// Battles handled by one task: a battle step is a few µs on the small maps.
@@ -715,13 +771,8 @@ impl SmaxBatch {
         }
         let mut avail = vec![false; k];
         for (e, (w, a)) in self.worlds.iter().zip(actions.chunks_exact(na)).enumerate().filter(|(_, (w, _))| !w.done) {
-            for (i, &action) in a.iter().enumerate() {
-                w.avail(sc, i, &mut avail);
-                if !avail[action as usize] {
-                    return Err(KernelError::Value(format!(
-                        "actions: action {action} of agent {i} in env {e} is not available (see avail)"
-                    )));
-                }
+            if let Some(i) = first_unavailable(w, sc, a, &mut avail) {
+                return Err(KernelError::Value(format!("actions: action {} of agent {i} in env {e} is not available (see avail)", a[i])));
             }
         }
         Ok(())
@@ -779,11 +830,7 @@ impl SmaxBatch {
             for (((w, obs), state), avail) in
                 worlds.iter().zip(obs.chunks_exact_mut(na * d)).zip(state.chunks_exact_mut(s)).zip(avail.chunks_exact_mut(na * k))
             {
-                for i in 0..na {
-                    w.observe(sc, i, &mut obs[i * d..(i + 1) * d]);
-                    w.avail(sc, i, &mut avail[i * k..(i + 1) * k]);
-                }
-                w.world_state(sc, state);
+                observe_world(w, sc, obs, state, avail);
             }
         });
         Ok(())
@@ -1023,5 +1070,43 @@ mod tests {
         assert_eq!(b.worlds[0], frozen);
         assert_eq!((r[0], d[0]), (0.0, true));
         assert_eq!(b.worlds[1].step, 1);
+    }
+
+    #[test]
+    fn the_fma_build_gives_the_baseline_builds_bits() {
+        // World::reset / step and observe_world run their FMA build where the CPU has FMA
+        // (fma_dispatch); the *_body functions called here are this test's own baseline build of
+        // the same code. Random available actions, a new battle whenever one ends; every float
+        // compared by its shortest round-trip text (bit for bit, the sign of zero too).
+        let steps = if cfg!(miri) { 3 } else { 120 };
+        let mut lcg = 0x2545_f491_4f6c_dd1d_u64;
+        for map in map_names() {
+            let sc = Scenario::new(map).unwrap();
+            let (mut fma, mut base) = (World::reset(&sc, 1), World::reset_body(&sc, 1));
+            let (mut s_fma, mut s_base) = (Scratch::default(), Scratch::default());
+            let (d, k, st) = (sc.obs_dim(), sc.ally_actions(), sc.state_dim());
+            let mut avail = vec![false; k];
+            for t in 0..steps {
+                if fma.done {
+                    (fma, base) = (World::reset(&sc, t), World::reset_body(&sc, t));
+                }
+                assert_eq!(format!("{fma:?}"), format!("{base:?}"), "{map} before step {t}");
+                let (mut obs, mut state, mut av) =
+                    (vec![vec![0.0; sc.allies * d]; 2], vec![vec![0.0; st]; 2], vec![vec![false; sc.allies * k]; 2]);
+                observe_world(&fma, &sc, &mut obs[0], &mut state[0], &mut av[0]);
+                observe_world_body(&base, &sc, &mut obs[1], &mut state[1], &mut av[1]);
+                assert_eq!(format!("{:?}", (&obs[0], &state[0], &av[0])), format!("{:?}", (&obs[1], &state[1], &av[1])), "{map} step {t}");
+                let actions: Vec<i64> = (0..sc.allies)
+                    .map(|i| {
+                        fma.avail(&sc, i, &mut avail);
+                        lcg = lcg.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                        let options: Vec<usize> = (0..k).filter(|&a| avail[a]).collect();
+                        options[(lcg >> 33) as usize % options.len()] as i64
+                    })
+                    .collect();
+                let (a, b) = (fma.step(&sc, &actions, &mut s_fma), base.step_body(&sc, &actions, &mut s_base));
+                assert_eq!(format!("{a:?}"), format!("{b:?}"), "{map} step {t}");
+            }
+        }
     }
 }
