@@ -1078,9 +1078,10 @@ mod tests {
         // (fma_dispatch); the *_body functions called here are this test's own baseline build of
         // the same code. Random available actions, a new battle whenever one ends; every float
         // compared by its shortest round-trip text (bit for bit, the sign of zero too).
-        let steps = if cfg!(miri) { 3 } else { 120 };
+        // under Miri (no FMA detected, so both are the baseline build) 3m only, briefly
+        let (steps, maps) = if cfg!(miri) { (3, vec!["3m"]) } else { (120, map_names().collect()) };
         let mut lcg = 0x2545_f491_4f6c_dd1d_u64;
-        for map in map_names() {
+        for map in maps {
             let sc = Scenario::new(map).unwrap();
             let (mut fma, mut base) = (World::reset(&sc, 1), World::reset_body(&sc, 1));
             let (mut s_fma, mut s_base) = (Scratch::default(), Scratch::default());
